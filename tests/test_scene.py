@@ -551,7 +551,7 @@ STRIP = (0.42, 0.10, 0.3)  # x, y, yaw
 def _seated(socket, charger_yaw_offset=0.0):
     """World origin (plug bottom) and yaw of a charger seated in `socket` of STRIP."""
     x, y, yaw = STRIP
-    local = np.array([0.0, float(plug.socket_y(3)[socket]), plug.POCKET_FLOOR])
+    local = np.array([0.0, float(plug.socket_y()[socket]), plug.POCKET_FLOOR])
     world = np.array([x, y, 0.0]) + np.asarray(spatial.yaw_matrix(jnp.float32(yaw))) @ local
     return world, yaw + charger_yaw_offset
 

@@ -1,57 +1,71 @@
 """The `vinejax` command.
 
-vinejax demo                  # scripted plug-insertion demos on CPU, per-order statistics
-vinejax demo --episodes 64    # more of them (fast on a GPU)
+vinejax demo                          # a tiny plug-insertion dataset on CPU and its statistics
+vinejax collect --task drawer --episodes 240 --out runs/data/drawer --png drawer.png
 """
 
 from __future__ import annotations
 
 import argparse
-import itertools
 import sys
-import time
 
 
-def _demo(args) -> int:
+def _collect(args) -> int:
     import jax
-    import jax.numpy as jnp
-    import numpy as np
 
-    from vinejax.data import collect
-    from vinejax.data import operators as ops
-    from vinejax.envs import base, plug
+    from vinejax import io, parallel
+    from vinejax.data import collect, datasets, report
+    from vinejax.envs import drawer, plug
 
-    params = plug.make_params()
-    (cid,) = base.config_ids(params, [args.config])
-    cfg = plug.config_table()[int(cid)]
-    orders = list(itertools.permutations(cfg["instructed"]))
-    n = max(args.episodes, len(orders))
-    order_ids = np.arange(n) % len(orders)
-    plans = [ops.plug_plan(orders[i], cfg["n_sockets"]) for i in order_ids]
+    task = {"plug": plug, "drawer": drawer}[args.task]
+    configs = {"seen": task.SEEN, "unseen": task.UNSEEN, "all": task.CONFIG_NAMES}.get(
+        args.configs, tuple(c for c in args.configs.split(",") if c)
+    )
+    schedule = collect.balanced_schedule(task, args.episodes, configs)
+    mesh = parallel.make_mesh() if jax.device_count() > 1 else None
     print(
-        f"{n} scripted episodes of {args.config} ({len(orders)} insertion orders), "
-        f"{jax.devices()[0].device_kind}; the first run compiles MJX (a few minutes on CPU)",
+        f"{args.episodes} {args.task} episodes over {len(schedule.paths)} paths on "
+        f"{jax.device_count()} x {jax.devices()[0].device_kind}; the first batch compiles MJX "
+        "(minutes on a CPU)",
         flush=True,
     )
-    start = time.perf_counter()
-    out, _ = collect.rollout(
-        plug,
-        params,
-        jax.random.split(jax.random.key(args.seed), n),
-        jnp.full(n, cid, jnp.int32),
-        jnp.arange(n, dtype=jnp.int32) % len(ops.PROFILE_NAMES),
-        jnp.stack([p for p, _ in plans]),
-        jnp.array([k for _, k in plans], jnp.int32),
-        n_steps=params.max_steps,
+    timing = collect.collect_dataset(
+        task,
+        schedule,
+        args.out,
+        jax.random.key(args.seed),
+        args.batch,
+        n_steps=args.steps,
+        mesh=mesh,
+        info={"seed": args.seed, "configs": list(configs)},
     )
-    success = np.asarray(out.success)
-    print(f"done in {time.perf_counter() - start:.0f} s\n")
-    print(f"{'order':36} {'trials':>6} {'successes':>9} {'p':>5}")
-    for i, order in enumerate(orders):
-        s = success[order_ids == i]
-        print(f"{'>'.join(order):36} {s.size:6d} {int(s.sum()):9d} {s.mean():5.2f}")
-    print(f"{'all':36} {n:6d} {int(success.sum()):9d} {success.mean():5.2f}")
+    ds = datasets.load(args.out)
+    print(report.summary(ds, timing))
+    rows = report.dataset_rows(ds)
+    if args.png:
+        report.plot_tree(rows, args.png, f"{args.task}: {len(ds)} demonstrations")
+        print(f"path tree: {args.png}")
+    if args.json:
+        io.atomic_write_json(args.json, {"task": args.task, "paths": rows, "timing": timing})
     return 0
+
+
+def _add_collect_args(p, task="plug", episodes=16, configs="seen", out=None) -> None:
+    p.add_argument("--task", choices=("plug", "drawer"), default=task)
+    p.add_argument("--episodes", type=int, default=episodes)
+    p.add_argument("--batch", type=int, default=256, help="episodes per rollout (all devices)")
+    p.add_argument(
+        "--configs",
+        default=configs,
+        help="seen | unseen | all | comma-separated configuration names",
+    )
+    p.add_argument("--out", default=out, required=out is None, help="dataset directory (replaced)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument(
+        "--steps", type=int, default=None, help="control steps (default: the task limit)"
+    )
+    p.add_argument("--png", default=None, help="draw the path tree to this PNG")
+    p.add_argument("--json", default=None, help="write per-path statistics and timings here")
 
 
 def main(argv=None) -> int:
@@ -60,17 +74,17 @@ def main(argv=None) -> int:
     )
     sub = ap.add_subparsers(dest="command", required=True)
     demo = sub.add_parser(
-        "demo", help="scripted demonstrations and their per-order success statistics"
+        "demo", help="collect a tiny plug dataset (seen/A/2s) and print its statistics"
     )
-    demo.add_argument("--config", default="seen/A/2s", help="plug configuration name")
-    demo.add_argument("--episodes", type=int, default=4)
-    demo.add_argument("--seed", type=int, default=0)
+    _add_collect_args(demo, episodes=4, configs="seen/A/2s", out="runs/demo/plug")
+    collect = sub.add_parser("collect", help="collect a demonstration dataset balanced over paths")
+    _add_collect_args(collect)
     args = ap.parse_args(argv)
 
     from vinejax import runtime
 
     runtime.configure()
-    return {"demo": _demo}[args.command](args)
+    return _collect(args)
 
 
 if __name__ == "__main__":

@@ -9,13 +9,18 @@ when the last episode does.
 
 from __future__ import annotations
 
+import dataclasses
 import functools
+import itertools
+import sys
+import time
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from vinejax.data import operators as ops
-from vinejax.envs import base
+from vinejax.envs import base, drawer, plug
 from vinejax.types import pytree_dataclass
 
 
@@ -117,3 +122,199 @@ def simulate(task, params, state, op, n_steps: int, record: bool = False):
 
     _, state, op = jax.lax.while_loop(running, step, (jnp.zeros((), jnp.int32), state, op))
     return _outcome(state, op), None
+
+
+# ----------------------------------------------------------------------------- schedules
+
+DRAWER_STRATEGIES = ("pick", "push", "leave")
+
+
+@dataclasses.dataclass(frozen=True)
+class Path:
+    """A way to do a task: a plug strip size and charger order, or a drawer distractor and
+    strategy; the configurations it applies to and its plan."""
+
+    name: str  # "3s/small>round>rectangular", "box/push"
+    config_ids: tuple[int, ...]
+    plan: np.ndarray  # int32[MAX_EDGES, 3]
+    plan_len: int
+
+
+def task_paths(task, configs=None) -> list[Path]:
+    """Every admissible path of a task over configurations (names; default: the seen ones)."""
+    table = task.config_table()
+    names = [c["name"] for c in table]
+    configs = task.SEEN if configs is None else tuple(configs)
+    for c in configs:
+        if c not in names:
+            raise ValueError(f"unknown {task.NAME} configuration {c!r}; valid: {', '.join(names)}")
+    found: dict[str, tuple[list[int], object]] = {}
+    for c in configs:
+        cid, rec = names.index(c), table[names.index(c)]
+        if task.NAME == plug.NAME:
+            ways = [
+                (f"{rec['n_sockets']}s/{'>'.join(order)}", ops.plug_plan(order, rec["n_sockets"]))
+                for order in itertools.permutations(rec["instructed"])
+            ]
+        elif task.NAME == drawer.NAME:
+            ways = [(f"{rec['distractor']}/{s}", ops.drawer_plan(s)) for s in DRAWER_STRATEGIES]
+        else:
+            raise ValueError(f"no paths for task {task.NAME!r}")
+        for name, plan in ways:
+            found.setdefault(name, ([], plan))[0].append(cid)
+    return [
+        Path(name, tuple(cids), np.asarray(plan[0], np.int32), int(plan[1]))
+        for name, (cids, plan) in found.items()
+    ]
+
+
+@dataclasses.dataclass(frozen=True)
+class Schedule:
+    """Per-episode inputs of `rollout`, balanced over paths, and the path of each episode."""
+
+    config_ids: np.ndarray  # int32[N]
+    profile_ids: np.ndarray  # int32[N]
+    plans: np.ndarray  # int32[N, MAX_EDGES, 3]
+    plan_lens: np.ndarray  # int32[N]
+    path_ids: np.ndarray  # int32[N] into paths
+    paths: tuple[str, ...]
+
+    def __len__(self) -> int:
+        return len(self.path_ids)
+
+    def slice(self, lo: int, hi: int) -> Schedule:
+        cut = lambda a: a[lo:hi]
+        return dataclasses.replace(
+            self,
+            config_ids=cut(self.config_ids),
+            profile_ids=cut(self.profile_ids),
+            plans=cut(self.plans),
+            plan_lens=cut(self.plan_lens),
+            path_ids=cut(self.path_ids),
+        )
+
+
+def balanced_schedule(task, n_episodes: int, configs=None) -> Schedule:
+    """n_episodes spread evenly over the task's paths (`task_paths`); within a path the
+    operator profiles cycle fastest, then the path's configurations."""
+    paths = task_paths(task, configs)
+    if n_episodes < 1:
+        raise ValueError(f"n_episodes must be positive, got {n_episodes}")
+    i = np.arange(n_episodes)
+    path_ids = (i % len(paths)).astype(np.int32)
+    j = i // len(paths)  # the episode's index within its path
+    n_prof = len(ops.PROFILE_NAMES)
+    config_ids = np.array(
+        [
+            paths[p].config_ids[(jj // n_prof) % len(paths[p].config_ids)]
+            for p, jj in zip(path_ids, j)
+        ],
+        np.int32,
+    )
+    return Schedule(
+        config_ids=config_ids,
+        profile_ids=(j % n_prof).astype(np.int32),
+        plans=np.stack([paths[p].plan for p in path_ids]),
+        plan_lens=np.array([paths[p].plan_len for p in path_ids], np.int32),
+        path_ids=path_ids,
+        paths=tuple(p.name for p in paths),
+    )
+
+
+# ----------------------------------------------------------------------------- datasets
+
+
+def _progress(done: int, total: int, start: float, stream) -> None:
+    if stream is None:
+        return
+    frac = done / total
+    rate = done / max(time.perf_counter() - start, 1e-9)
+    bar = "#" * int(30 * frac)
+    stream.write(f"\r[{bar:30}] {done}/{total} episodes  {rate:7.1f} episodes/s")
+    stream.write("\n" if done >= total else "")
+    stream.flush()
+
+
+def collect_dataset(
+    task,
+    schedule: Schedule,
+    out,
+    key: jax.Array,
+    batch_size: int = 256,
+    params: base.EnvParams | None = None,
+    n_steps: int | None = None,
+    mesh=None,
+    cfg=None,
+    progress=sys.stderr,
+    info: dict | None = None,
+) -> dict:
+    """Runs a schedule batch by batch (rollout -> segment -> nodes/edges) into a dataset
+    directory `out` (`datasets.DatasetWriter`, one shard per batch). Returns timings and the
+    batch layout. mesh: split each batch over its "data" axis (`parallel.sharded_rollout`).
+
+    Every batch has the same shape (the last is padded with repeats that are not kept), so
+    everything compiles once; the first batch's time includes that compile.
+    """
+    from vinejax import parallel
+    from vinejax.data import datasets
+
+    params = task.make_params() if params is None else params
+    n_steps = params.max_steps if n_steps is None else n_steps
+    cfg = datasets.DatasetConfig() if cfg is None else cfg
+    n = len(schedule)
+    batch_size = min(batch_size, n) if mesh is None else batch_size
+    layout = None
+    if mesh is not None:
+        layout = parallel.batch_layout(mesh, global_batch=batch_size)
+        params = parallel.replicate(params, mesh)
+    info = dict(info or {})
+    info.update(
+        paths=list(schedule.paths),
+        configs=list(task.CONFIG_NAMES),
+        profiles=list(ops.PROFILE_NAMES),
+        n_steps=n_steps,
+        batch_size=batch_size,
+    )
+    times, start = [], time.perf_counter()
+    with datasets.DatasetWriter(out, task.NAME, info, overwrite=True) as writer:
+        for b, lo in enumerate(range(0, n, batch_size)):
+            t0 = time.perf_counter()
+            hi = min(lo + batch_size, n)
+            idx = np.arange(lo, lo + batch_size) % n  # pad the last batch with repeats
+            args = (
+                jax.random.split(jax.random.fold_in(key, b), batch_size),
+                jnp.asarray(schedule.config_ids[idx]),
+                jnp.asarray(schedule.profile_ids[idx]),
+                jnp.asarray(schedule.plans[idx]),
+                jnp.asarray(schedule.plan_lens[idx]),
+            )
+            if mesh is None:
+                outcome, traj = rollout(task, params, *args, n_steps=n_steps, record=True)
+            else:
+                outcome, traj = parallel.sharded_rollout(
+                    task, params, *args, n_steps=n_steps, record=True, mesh=mesh
+                )
+            meta = {
+                "config_id": schedule.config_ids[idx],
+                "profile_id": schedule.profile_ids[idx],
+                "path_id": schedule.path_ids[idx],
+                "plan": schedule.plans[idx],
+                "plan_len": schedule.plan_lens[idx],
+            }
+            record = datasets.episodes_from_rollout(task, traj, outcome, meta, cfg)
+            record = datasets.take_episodes(record, np.arange(hi - lo))
+            writer.add(record)
+            times.append(time.perf_counter() - t0)
+            _progress(hi, n, start, progress)
+    steady = times[1:] or times
+    steady_episodes = batch_size * len(steady)
+    return {
+        "episodes": n,
+        "batches": len(times),
+        "batch_size": batch_size,
+        "per_device": layout.per_device if layout else batch_size,
+        "devices": layout.n_devices if layout else 1,
+        "wall_s": float(sum(times)),
+        "first_batch_s": float(times[0]),
+        "episodes_per_s": float(steady_episodes / sum(steady)),
+    }

@@ -57,6 +57,7 @@ FLOOR = 0.01  # floor top
 TILT_DEG = 2.5
 OPEN = 0.11  # how far the drawer is pulled out (m): its exposed length
 CLOSED_TOL = 0.005  # drawer position within this of closed = closed
+IN_DRAWER_HEIGHT = 0.03  # m: an object bottom at most this above the tray floor is in it
 CABINET_DEPTH = 0.32
 PLATE_GAP = 0.078  # cabinet top plate underside above the tray origin
 SPECK = 1e-4  # size of an unused geom
@@ -492,7 +493,7 @@ def evaluate(params, data, info):
         **info,
         "blocked_count": blocked_count,
         "failure_cause": jnp.stack([jnp.any(off_table), blocked, shut_out]),
-        "in_drawer": inside & (above_floor < 0.03),
+        "in_drawer": inside & (above_floor < IN_DRAWER_HEIGHT),
     }
     return observe(params, data, info), success, failure, info
 

@@ -86,8 +86,9 @@ _BASE = f'contype="{BIT_BASE}" conaffinity="{BIT_FIXTURE | BIT_BODY}"'
 _FIXTURE = f'contype="{BIT_FIXTURE}" conaffinity="{BIT_BODY | BIT_BASE}"'
 
 
-def socket_y(n_sockets) -> jax.Array:
-    """Strip-frame y of sockets 0..MAX_SOCKETS-1 (socket 0 is the rightmost, y < 0)."""
+def socket_y() -> jax.Array:
+    """Strip-frame y of sockets 0..MAX_SOCKETS-1 (socket 0 is the rightmost, y < 0); a
+    2-socket strip uses sockets 0 and 1."""
     return (jnp.arange(MAX_SOCKETS) - 1) * SOCKET_PITCH
 
 
@@ -428,6 +429,9 @@ def held(data: mjx.Data, info: dict) -> jax.Array:
     return between & squeezing & closing
 
 
+SEAT_ANGLE_TOL = 0.2  # rad: largest tilt and keying yaw error of a seated plug
+
+
 def seated_sockets(params: base.EnvParams, data: mjx.Data, info: dict) -> jax.Array:
     """bool[3 chargers, 3 sockets]: the charger's plug is in that pocket, upright and keyed."""
     lay = layout()
@@ -436,18 +440,19 @@ def seated_sockets(params: base.EnvParams, data: mjx.Data, info: dict) -> jax.Ar
     rot = data.xmat[jnp.array(lay.charger_body)].reshape(3, 3, 3)
     yaw_s = strip_yaw(data)
     rel = (pos - strip_pose3(data)) @ spatial.yaw_matrix(yaw_s)  # strip frame
-    dy = rel[:, None, 1] - socket_y(MAX_SOCKETS)[None, :]
+    dy = rel[:, None, 1] - socket_y()[None, :]
     in_xy = (jnp.abs(rel[:, None, 0]) < SEAT_XY_TOL) & (jnp.abs(dy) < SEAT_XY_TOL)
     in_z = jnp.abs(rel[:, 2] - POCKET_FLOOR) < SEAT_Z_TOL
     dyaw = spatial.wrap_angle(spatial.matrix_yaw(rot) - yaw_s)
     keyed = jnp.stack(
         [
-            jnp.abs(spatial.wrap_angle(4 * dyaw[0])) < 4 * 0.2,  # square: any quarter turn
+            jnp.abs(spatial.wrap_angle(4 * dyaw[0]))
+            < 4 * SEAT_ANGLE_TOL,  # square: any quarter turn
             jnp.ones((), bool),  # round
-            jnp.abs(dyaw[2]) < 0.2,  # the rectangular plug is keyed: body extends to +y
+            jnp.abs(dyaw[2]) < SEAT_ANGLE_TOL,  # the rectangular plug is keyed: body extends to +y
         ]
     )
-    upright = spatial.tilt(rot) < 0.2
+    upright = spatial.tilt(rot) < SEAT_ANGLE_TOL
     ok = (in_z & upright & keyed)[:, None] & in_xy
     return ok & (jnp.arange(MAX_SOCKETS) < n_sockets)[None, :]
 
@@ -574,7 +579,7 @@ def operator_scene(view: dict, verb, obj, target) -> dict:
     obj_yaw = spatial.matrix_yaw(view["xmat"][body].reshape(3, 3))
     strip_xy = view["qpos"][jnp.array(lay.strip_qpos[:2])]
     strip_yaw = view["qpos"][lay.strip_qpos[2]]
-    local = jnp.array([0.0, 0.0, POCKET_FLOOR]).at[1].set(socket_y(MAX_SOCKETS)[target])
+    local = jnp.array([0.0, 0.0, POCKET_FLOOR]).at[1].set(socket_y()[target])
     slot = jnp.concatenate([strip_xy, jnp.zeros(1)]) + spatial.yaw_matrix(strip_yaw) @ local
     quarter = jnp.pi / 2
     goal_yaw = jnp.stack(

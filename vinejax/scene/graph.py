@@ -101,10 +101,9 @@ TASK_CLASSES = {
 TABLE_X, TABLE_Y = plug.TABLE_X, plug.TABLE_Y
 if (drawer.TABLE_X, drawer.TABLE_Y) != (TABLE_X, TABLE_Y):
     raise RuntimeError("plug and drawer table extents differ; phi assumes one table")
-# drawer.evaluate's info["in_drawer"]: bottom centre at most this far above the tray floor
-IN_DRAWER_HEIGHT = 0.03
-# plug.seated_sockets: largest tilt and keying yaw error (rad) of a seated plug
-SEAT_ANGLE_TOL = 0.2
+# the environments' own thresholds, so relations agree with success and failure
+IN_DRAWER_HEIGHT = drawer.IN_DRAWER_HEIGHT
+SEAT_ANGLE_TOL = plug.SEAT_ANGLE_TOL
 
 
 @dataclasses.dataclass(frozen=True)
@@ -304,7 +303,7 @@ def _plug_objects(u: dict) -> dict:
     pocket_local = jnp.stack(
         [
             jnp.zeros(plug.MAX_SOCKETS),
-            plug.socket_y(plug.MAX_SOCKETS),
+            plug.socket_y(),
             jnp.full(plug.MAX_SOCKETS, plug.POCKET_FLOOR + wall),
         ],
         axis=1,
@@ -332,7 +331,7 @@ def _plug_relations(u: dict, objs: dict) -> list:
     rot = spatial.quat_matrix(u["quat"][:n])
     strip_pos, strip_rot = u["pos"][n], spatial.quat_matrix(u["quat"][n])
     strip_yaw = spatial.matrix_yaw(strip_rot)
-    sy = plug.socket_y(plug.MAX_SOCKETS)
+    sy = plug.socket_y()
     rel = (u["pos"][:n] - strip_pos) @ strip_rot  # plug bottoms in the strip frame
     in_xy = (jnp.abs(rel[:, None, 0]) < plug.SEAT_XY_TOL) & (
         jnp.abs(rel[:, None, 1] - sy[None, :]) < plug.SEAT_XY_TOL
@@ -381,8 +380,8 @@ def _drawer_objects(u: dict) -> dict:
     }
 
 
-def _drawer_relations(u: dict, objs: dict) -> list:
-    """in_drawer (as drawer.evaluate), blocks (a distractor in the exposed tray), open/closed."""
+def drawer_contents(u: dict) -> jax.Array:
+    """bool[2]: target, distractor lie in the drawer (as drawer.evaluate), from unpack_obs."""
     tray_pos, tray_rot = u["pos"][2], spatial.quat_matrix(u["quat"][2])
     local = (u["pos"][:2] - tray_pos) @ tray_rot
     inside = (
@@ -390,7 +389,13 @@ def _drawer_relations(u: dict, objs: dict) -> list:
         & (local[:, 0] < drawer.TRAY_DEPTH - drawer.WALL)
         & (jnp.abs(local[:, 1]) < drawer.TRAY_HALF_WIDTH - drawer.WALL)
     )
-    in_drawer = inside & (local[:, 2] - drawer.FLOOR < IN_DRAWER_HEIGHT) & u["present"][:2]
+    return inside & (local[:, 2] - drawer.FLOOR < IN_DRAWER_HEIGHT) & u["present"][:2]
+
+
+def _drawer_relations(u: dict, objs: dict) -> list:
+    """in_drawer (as drawer.evaluate), blocks (a distractor in the exposed tray), open/closed."""
+    tray_pos, tray_rot = u["pos"][2], spatial.quat_matrix(u["quat"][2])
+    in_drawer = drawer_contents(u)
     # exposed part of the tray: in front of the cabinet edge, at tray x = opening
     rel_rot = jnp.einsum("ji,njk->nik", tray_rot, objs["rot"][:2])  # object -> tray frame
     reach_x = jnp.sum(jnp.abs(rel_rot[:, 0, :]) * objs["half"][:2], axis=-1)

@@ -1,0 +1,298 @@
+"""Demonstrations -> datasets: schedules, segmentation, D_sys2 / D_sys1, storage, LeRobot export.
+
+One tiny collection per task (a few MJX episodes on CPU, shared by the module) feeds the
+tests that need physics; storage and batching tests also run on it.
+"""
+
+from __future__ import annotations
+
+import json
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from vinejax.data import collect, datasets, lerobot, report, segment
+from vinejax.data import operators as ops
+from vinejax.envs import drawer, plug
+from vinejax.scene import graph, text
+
+pytestmark = pytest.mark.timeout(1500)
+
+# the smallest schedules that still cover every edge verb and both outcomes
+TINY = {
+    plug.NAME: (plug, 4, ("seen/A/2s",)),
+    drawer.NAME: (drawer, 3, ("seen/A/box/spam",)),
+}
+
+
+@pytest.fixture(scope="module", params=sorted(TINY))
+def collected(request, tmp_path_factory):
+    task, n, configs = TINY[request.param]
+    schedule = collect.balanced_schedule(task, n, configs)
+    root = tmp_path_factory.mktemp(task.NAME)
+    timing = collect.collect_dataset(
+        task, schedule, root / "data", jax.random.key(0), batch_size=n, progress=None
+    )
+    return task, schedule, datasets.load(root / "data"), timing
+
+
+# ----------------------------------------------------------------------------- schedules
+
+
+def test_schedules_are_balanced_over_every_path():
+    s = collect.balanced_schedule(plug, 450)
+    assert len(s.paths) == 10  # 6 orders on 3 sockets, 2 x 2 on the 2-socket strips
+    counts = np.bincount(s.path_ids, minlength=len(s.paths))
+    assert counts.min() == counts.max() == 45
+    for p in range(len(s.paths)):  # each path sees all its configurations and profiles
+        path = collect.task_paths(plug)[p]
+        assert set(s.config_ids[s.path_ids == p]) == set(path.config_ids)
+        assert set(s.profile_ids[s.path_ids == p]) == set(range(len(ops.PROFILE_NAMES)))
+    d = collect.balanced_schedule(drawer, 240)
+    assert sorted(d.paths) == sorted(
+        f"{x}/{y}" for x in ("box", "can") for y in collect.DRAWER_STRATEGIES
+    )
+    assert np.bincount(d.path_ids).tolist() == [40] * 6
+
+
+def test_schedule_names_an_unknown_configuration():
+    with pytest.raises(ValueError, match="seen/Z/2s"):
+        collect.balanced_schedule(plug, 4, ["seen/Z/2s"])
+
+
+# ----------------------------------------------------------------------------- segmentation
+
+
+def test_segmentation_recovers_the_commanded_edges(collected):
+    task, schedule, ds, _ = collected
+    ep = ds.episodes
+    ok = ep["success"]
+    assert ok.any(), f"no successful {task.NAME} episode in the tiny set"
+    assert ep["plan_recovered"][ok].mean() >= 0.99
+    # keyframes are increasing and inside the episode
+    for e in range(len(ds)):
+        n = ep["n_edges"][e]
+        keys = ep["keyframe"][e, : n + 1]
+        assert np.all(np.diff(keys) > 0), keys
+        assert keys[-1] <= ep["length"][e]
+
+
+def test_segment_rejects_a_batch_without_vmap():
+    obs = jnp.zeros((2, 5, plug.OBS_DIM))
+    with pytest.raises(ValueError, match="one episode"):
+        segment.segment(plug, obs, jnp.zeros((2, 5, 7)), jnp.zeros((2, 5), bool), jnp.zeros(2, bool))
+
+
+def test_frames_carry_their_segment_and_done_labels(collected):
+    _, _, ds, _ = collected
+    ep, fr = ds.episodes, ds.frames
+    starts = datasets.frame_start(ds.record)
+    for e in range(len(ds)):
+        rows = slice(starts[e], starts[e] + ep["length"][e])
+        segs, done = fr["segment"][rows], fr["done_label"][rows]
+        for k in range(ep["n_edges"][e]):
+            lo, hi = ep["keyframe"][e, k], ep["keyframe"][e, k + 1]
+            assert np.all(segs[lo:hi] == k)
+            assert done[hi - 1] and not done[lo]
+
+
+# ----------------------------------------------------------------------------- nodes and tuples
+
+
+def test_every_node_round_trips_through_text(collected):
+    task, _, ds, _ = collected
+    ep = ds.episodes
+    for e in range(len(ds)):
+        for k in range(ep["n_nodes"][e]):
+            tokens = ep["node_tokens"][e, k]
+            node = text.parse_node(tokens)
+            np.testing.assert_array_equal(np.asarray(text.serialise_node(node)), tokens)
+        for k in range(ep["n_tuples"][e]):
+            node = text.parse_node(ep["node_tokens"][e, k])
+            edge = text.parse_edge(ep["edge_tokens"][e, k], task, node)
+            np.testing.assert_array_equal(edge, ep["edge"][e, k])
+
+
+@settings(max_examples=20, deadline=None)
+@given(st.data())
+def test_equal_states_give_equal_tokens(collected, data):
+    task, _, ds, _ = collected
+    f = data.draw(st.integers(0, len(ds.frames["obs"]) - 1))
+    obs = jnp.asarray(ds.frames["obs"][f])
+    one = text.serialise_node(graph.phi(task, obs))
+    batch = jax.vmap(lambda o: text.serialise_node(graph.phi(task, o)))(jnp.stack([obs, obs * 1.0]))
+    np.testing.assert_array_equal(np.asarray(batch[0]), np.asarray(one))
+    np.testing.assert_array_equal(np.asarray(batch[1]), np.asarray(one))
+
+
+def test_tuples_end_in_done_or_failure(collected):
+    _, _, ds, _ = collected
+    ep = ds.episodes
+    for e in range(len(ds)):
+        n = ep["n_tuples"][e]
+        term, reward = ep["terminal"][e, :n], ep["reward"][e, :n]
+        assert not term[:-1].any() and not reward[:-1].any()
+        if ep["success"][e]:
+            assert term[-1] and reward[-1] == 1 and ep["edge"][e, n - 1, 0] == text.DONE
+            assert ep["next_node"][e, n - 1] == n - 1  # <done> stays at n_K
+        elif ep["failure"][e]:
+            assert term[-1] and reward[-1] == 0
+        assert np.all(ep["edge"][e, n:] == -1)
+
+
+def test_sys2_and_sys1_batches_have_fixed_shapes(collected):
+    _, _, ds, _ = collected
+    t2 = datasets.sys2_table(ds)
+    n2 = len(t2["episode"])
+    assert n2 == int(ds.episodes["n_tuples"].sum())
+    rows = next(datasets.batches(n2, min(4, n2), jax.random.key(0)))
+    b = datasets.sys2_batch(t2, rows)
+    assert b["node"].shape == (len(rows), text.NODE_LEN)
+    assert b["edge"].shape == (len(rows), text.EDGE_LEN)
+    assert b["nodes"].shape == (len(rows), datasets.MAX_NODES, text.NODE_LEN)
+    e, k = np.asarray(t2["episode"])[rows], np.asarray(t2["k"])[rows]
+    np.testing.assert_array_equal(np.asarray(b["reward"]), ds.episodes["reward"][e, k])
+    np.testing.assert_array_equal(
+        np.asarray(b["s0"]), ds.frames["obs"][datasets.frame_start(ds.record)[e]]
+    )
+
+    t1 = datasets.sys1_table(ds, successful_only=False)
+    n1 = len(t1["frame"])
+    rows = np.asarray(next(datasets.batches(n1, 8, jax.random.key(1))))
+    b = datasets.sys1_batch(t1, jnp.asarray(rows))
+    assert b["actions"].shape == (8, datasets.DatasetConfig().chunk, 7)
+    f = np.asarray(t1["frame"])[rows]
+    np.testing.assert_array_equal(np.asarray(b["state"]), ds.frames["obs"][f])
+    # a chunk never crosses its segment's end: padding repeats the segment's last action
+    end = np.asarray(t1["segment_end"])[f]
+    for i in range(8):
+        n_valid = int(np.asarray(b["action_valid"][i]).sum())
+        assert n_valid == min(datasets.DatasetConfig().chunk, end[i] - f[i])
+        np.testing.assert_array_equal(
+            np.asarray(b["actions"][i, :n_valid]), ds.frames["action"][f[i] : f[i] + n_valid]
+        )
+        assert np.all(np.asarray(b["actions"][i, n_valid:]) == ds.frames["action"][end[i] - 1])
+
+
+def test_split_is_by_episode_and_covers_all():
+    train, val = datasets.split(40, 0.2, jax.random.key(0))
+    assert len(val) == 8 and len(train) == 32
+    assert sorted(np.concatenate([train, val]).tolist()) == list(range(40))
+    with pytest.raises(ValueError, match="val_fraction"):
+        datasets.split(40, 1.5, jax.random.key(0))
+
+
+def test_batches_are_full_and_shuffled():
+    got = list(datasets.batches(10, 3, jax.random.key(0), epochs=2))
+    assert len(got) == 6 and all(b.shape == (3,) for b in got)
+    assert len(set(np.concatenate([np.asarray(b) for b in got[:3]]).tolist())) == 9
+
+
+# ----------------------------------------------------------------------------- storage
+
+
+def test_round_trip_is_exact(collected, tmp_path):
+    task, _, ds, _ = collected
+    datasets.write(tmp_path / "copy", task.NAME, ds.record, ds.manifest["info"], shard_episodes=2)
+    back = datasets.load(tmp_path / "copy")
+    assert len(back.manifest["shards"]) == -(-len(ds) // 2)
+    for part in ("episodes", "frames"):
+        for k, v in ds.record[part].items():
+            np.testing.assert_array_equal(back.record[part][k], v, err_msg=k)
+
+
+def test_corrupt_shard_wrong_schema_and_missing_files_are_named(collected, tmp_path):
+    task, _, ds, _ = collected
+    root = tmp_path / "d"
+    datasets.write(root, task.NAME, ds.record, ds.manifest["info"])
+    shard = root / "shard-00000.npz"
+    data = bytearray(shard.read_bytes())
+    data[len(data) // 2] ^= 0xFF
+    shard.write_bytes(bytes(data))
+    with pytest.raises(datasets.DatasetError, match="shard-00000.npz: corrupt"):
+        datasets.load(root)
+    shard.unlink()
+    with pytest.raises(
+        datasets.DatasetError, match="shard-00000.npz: shard listed in the manifest is missing"
+    ):
+        datasets.load(root)
+    manifest = json.loads((root / "manifest.json").read_text())
+    manifest["schema_version"] = 99
+    (root / "manifest.json").write_text(json.dumps(manifest))
+    with pytest.raises(datasets.DatasetError, match="schema version 99"):
+        datasets.load(root)
+    (root / "manifest.json").unlink()
+    with pytest.raises(datasets.DatasetError, match="no manifest.json"):
+        datasets.load(root)
+
+
+def test_an_interrupted_collection_leaves_only_whole_shards(collected, tmp_path, monkeypatch):
+    task, _, ds, _ = collected
+    root = tmp_path / "d"
+    one = datasets.take_episodes(ds.record, [0])
+    writer = datasets.DatasetWriter(root, task.NAME)
+    writer.add(one)
+
+    def torn(chunks):  # the process dies half way through writing the second shard
+        yield chunks[: len(chunks) // 2]
+        raise KeyboardInterrupt
+
+    from vinejax import io
+
+    real = io.atomic_write_bytes
+    monkeypatch.setattr(io, "atomic_write_bytes", lambda path, chunks: real(path, torn(chunks)))
+    with pytest.raises(KeyboardInterrupt):
+        writer.add(one)
+    monkeypatch.undo()
+    assert sorted(p.name for p in root.iterdir()) == ["manifest.json", "shard-00000.npz"]
+    with pytest.raises(datasets.DatasetError, match="did not finish"):
+        datasets.load(root)
+    part = datasets.load(root, allow_incomplete=True)
+    assert len(part) == 1
+
+
+# ----------------------------------------------------------------------------- export and report
+
+
+def test_lerobot_export_reads_back_with_its_schema(collected, tmp_path):
+    import pyarrow.parquet as pq
+
+    _, _, ds, _ = collected
+    info = lerobot.export(ds, tmp_path / "lr")
+    table = pq.read_table(tmp_path / "lr/data/chunk-000/file-000.parquet")
+    state_dim = ds.frames["obs"].shape[1]
+    assert table.schema.equals(lerobot.frame_schema(state_dim, 7))
+    assert table.num_rows == info["total_frames"] == len(ds.frames["obs"])
+    episodes = pq.read_table(tmp_path / "lr/meta/episodes/chunk-000/file-000.parquet")
+    assert episodes.num_rows == info["total_episodes"] == len(ds)
+    assert episodes.column("length").to_numpy().sum() == table.num_rows
+    stats = json.loads((tmp_path / "lr/meta/stats.json").read_text())
+    state = np.stack(table.column("observation.state").to_numpy(zero_copy_only=False))
+    np.testing.assert_allclose(
+        stats["observation.state"]["mean"],
+        ds.frames["obs"].astype(np.float64).mean(0),
+        rtol=1e-6,
+        atol=1e-9,
+    )
+    np.testing.assert_allclose(
+        stats["action"]["std"], ds.frames["action"].astype(np.float64).std(0), rtol=1e-6, atol=1e-9
+    )
+    np.testing.assert_array_equal(state, ds.frames["obs"])
+    meta = json.loads((tmp_path / "lr/meta/info.json").read_text())
+    assert meta["codebase_version"] == "v3.0" and set(meta["features"]) == set(table.schema.names)
+
+
+def test_path_tree_counts_and_figure(collected, tmp_path):
+    _, schedule, ds, _ = collected
+    rows = report.dataset_rows(ds)
+    tree = report.tree(rows)
+    assert tree[()] == (len(ds), int(ds.episodes["success"].sum()))
+    for r in rows:
+        assert tree[report.steps(r["path"])] == (r["n"], r["successes"])
+    report.plot_tree(rows, tmp_path / "tree.png")
+    assert (tmp_path / "tree.png").read_bytes()[:4] == b"\x89PNG"
+    assert "all" in report.summary(ds)

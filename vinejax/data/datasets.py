@@ -1,0 +1,536 @@
+"""Demonstrations as data: episodes -> nodes and edges -> D_sys2 tuples and D_sys1 samples.
+
+Storage is episode-major. `episodes_from_rollout` turns a recorded rollout into an
+*episode record*: frame arrays (obs, action, segment, done label) cut to each
+episode's length and concatenated, and per-episode arrays (outcome, plan, keyframes,
+node and edge tokens). D_sys2 and D_sys1 are index tables over these records
+(`sys2_table`, `sys1_table`) gathered into fixed-shape batches (`sys2_batch`,
+`sys1_batch`, jit-friendly), so nothing is stored twice.
+
+The chain of an episode (`segment.py` gives the edges):
+    n_0 --e_0--> n_1 --e_1--> ... n_K
+- success: one more tuple (n_K, <done>, n_K), reward 1, terminal;
+- failure: if frames follow the last keyframe, the edge the operator was executing
+  when it failed leads to the failure node phi(final state), terminal, reward 0;
+  otherwise the last tuple is terminal (its next node is the failure state);
+- neither (cut by the rollout horizon): no terminal tuple.
+
+On disk (`DatasetWriter`, `load`): shards `shard-NNNNN.npz` and a `manifest.json`
+(schema version, vocabulary digest, counts, sha256 and size per shard) rewritten
+atomically after every shard, so an interrupted collection leaves a loadable dataset
+of whole shards (`complete: false`), never a half-written shard under its final name.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import datetime
+import functools
+import io as _io
+import json
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from vinejax import io
+from vinejax.data import segment as seg
+from vinejax.envs import drawer, plug
+from vinejax.scene import graph, text
+
+SCHEMA_VERSION = 1
+MANIFEST = "manifest.json"
+MAX_NODES = seg.MAX_SEGMENTS + 2  # n_0, a node per event, a failure node
+MAX_TUPLES = seg.MAX_SEGMENTS + 1  # edges, then <done> or the failed edge
+TASKS = {plug.NAME: plug, drawer.NAME: drawer}
+
+
+class DatasetError(ValueError):
+    """A dataset directory that is missing, corrupt, or of another schema."""
+
+
+@dataclasses.dataclass(frozen=True)
+class DatasetConfig:
+    chunk: int = 10  # H: actions per D_sys1 sample (0.5 s at 20 Hz)
+    done_window: int = 3  # frames at the end of a segment labelled done
+    segment: seg.SegmentConfig = seg.SegmentConfig()
+
+
+def task_module(name: str):
+    if name not in TASKS:
+        raise DatasetError(f"unknown task {name!r}; known: {', '.join(TASKS)}")
+    return TASKS[name]
+
+
+# ----------------------------------------------------------------------------- building
+
+
+@functools.partial(jax.jit, static_argnames=("task", "cfg"))
+def _chains(task, obs, action, done, success, failure, op_edge, plans, plan_lens, cfg):
+    """Per-episode chain arrays (device side) for a recorded batch [B, T, ...]."""
+    b, t_len = done.shape
+    rows = jnp.arange(b)
+    length = seg.episode_length(done)
+    succ = success[rows, length - 1]
+    fail = failure[rows, length - 1]
+    s = seg.segment_batch(task, obs, action, done, succ, cfg.segment)
+    n = s.n_edges
+    last_key = s.keyframe[rows, n]
+    trailing_edge = plans[rows, jnp.minimum(op_edge[rows, length - 1], plans.shape[1] - 1)]
+    trailing = fail & (last_key < s.end) & (op_edge[rows, length - 1] < plan_lens)
+    # node frames: keyframes, then the final state for a trailing failed edge
+    idx = jnp.arange(MAX_NODES)
+    node_frame = jnp.concatenate([s.keyframe, s.end[:, None]], axis=1)
+    node_frame = jnp.where(idx[None] == n[:, None] + 1, s.end[:, None], node_frame)
+    n_nodes = n + 1 + trailing
+    node_frame = jnp.where(idx[None] < n_nodes[:, None], node_frame, s.end[:, None])
+    nodes = jax.vmap(jax.vmap(lambda o: graph.phi(task, o)))(obs[rows[:, None], node_frame])
+    node_tokens = jax.vmap(jax.vmap(text.serialise_node))(nodes)
+    # edges: segmented ones, then <done> (success) or the failed one
+    k = jnp.arange(MAX_TUPLES)
+    seg_edge = jnp.pad(s.edge, ((0, 0), (0, 1), (0, 0)), constant_values=-1)
+    done_edge = jnp.array([text.DONE, 0, 0], jnp.int32)
+    extra = jnp.where(succ[:, None], done_edge, trailing_edge)
+    edge = jnp.where((k[None] == n[:, None])[..., None], extra[:, None], seg_edge)
+    n_tuples = n + (succ | trailing)
+    valid = (k[None] < n_tuples[:, None]) & (edge[..., 0] >= 0)
+    edge = jnp.where(valid[..., None], edge, -1)
+    safe = jnp.where(valid[..., None], edge, done_edge)
+    take = lambda a, i: jax.tree.map(lambda x: x[jnp.arange(b)[:, None], i], a)
+    edge_tokens = jax.vmap(jax.vmap(lambda e, g: text.serialise_edge(e, task, g)))(
+        safe, take(nodes, jnp.minimum(k[None], n_nodes[:, None] - 1))
+    )
+    edge_tokens = jnp.where(valid[..., None], edge_tokens, text.PAD)
+    next_node = jnp.where(edge[..., 0] == text.DONE, k[None], k[None] + 1)
+    terminal = valid & (k[None] == n_tuples[:, None] - 1) & (succ | fail)[:, None]
+    reward = terminal & succ[:, None]
+    # per-frame segment index (-1 after the last segment) and done labels
+    f = jnp.arange(t_len)
+    in_seg = (f[None, :, None] >= s.keyframe[:, None, :-1]) & (
+        f[None, :, None] < s.keyframe[:, None, 1:]
+    )
+    in_seg = in_seg & (jnp.arange(seg.MAX_SEGMENTS)[None, None] < n[:, None, None])
+    frame_segment = jnp.where(jnp.any(in_seg, -1), jnp.argmax(in_seg, -1), -1)
+    trail = trailing[:, None] & (f[None] >= last_key[:, None]) & (f[None] < length[:, None])
+    frame_segment = jnp.where(trail, n[:, None], frame_segment)
+    seg_end = jnp.take_along_axis(
+        jnp.concatenate([s.keyframe[:, 1:], s.end[:, None]], 1), jnp.maximum(frame_segment, 0), 1
+    )
+    seg_end = jnp.where(trail, length[:, None], seg_end)
+    done_label = (frame_segment >= 0) & ~trail & (f[None] >= seg_end - cfg.done_window)
+    return {
+        "length": length,
+        "success": succ,
+        "failure": fail,
+        "n_edges": n,
+        "segment_overflow": s.overflow,
+        "plan_recovered": seg.recovers_plan(s, plans, plan_lens),
+        "keyframe": s.keyframe,
+        "node_frame": node_frame,
+        "n_nodes": n_nodes,
+        "node_tokens": node_tokens,
+        "n_tuples": n_tuples,
+        "edge": edge,
+        "edge_tokens": edge_tokens,
+        "next_node": next_node,
+        "terminal": terminal,
+        "reward": reward,
+        "frame_segment": frame_segment,
+        "frame_done": done_label,
+    }
+
+
+def episodes_from_rollout(task, traj, outcome, meta: dict, cfg: DatasetConfig = DatasetConfig()):
+    """An episode record (dict of numpy arrays) from `collect.rollout(..., record=True)`.
+
+    meta: per-episode int arrays [B] config_id, profile_id, path_id and plan [B, K, 3],
+    plan_len [B] (what the rollout was given). Frames are cut to each episode's length.
+    """
+    for key in ("config_id", "profile_id", "path_id", "plan", "plan_len"):
+        if key not in meta:
+            raise ValueError(f"episode meta lacks {key!r}")
+    c = _chains(
+        task,
+        traj.obs,
+        traj.action,
+        traj.done,
+        traj.success,
+        traj.failure,
+        traj.edge,
+        jnp.asarray(meta["plan"]),
+        jnp.asarray(meta["plan_len"]),
+        cfg,
+    )
+    c = jax.tree.map(np.asarray, c)
+    length = c["length"]
+    keep = np.arange(traj.obs.shape[1])[None, :] < length[:, None]
+    frames = {
+        "obs": np.asarray(traj.obs)[keep],
+        "action": np.asarray(traj.action)[keep],
+        "segment": c.pop("frame_segment")[keep].astype(np.int16),
+        "done_label": c.pop("frame_done")[keep],
+    }
+    episodes = {k: v for k, v in c.items()}
+    episodes["failure_cause"] = np.asarray(outcome.failure_cause)
+    episodes["instruction"] = text.instructions(task)[np.asarray(meta["config_id"])]
+    episodes["node_tokens"] = episodes["node_tokens"].astype(np.int16)
+    episodes["edge_tokens"] = episodes["edge_tokens"].astype(np.int16)
+    for key in ("config_id", "profile_id", "path_id", "plan_len"):
+        episodes[key] = np.asarray(meta[key], np.int32)
+    episodes["plan"] = np.asarray(meta["plan"], np.int32)
+    return {"episodes": episodes, "frames": frames}
+
+
+def concatenate(records: list[dict]) -> dict:
+    """One record of several (episodes in order)."""
+    if not records:
+        raise ValueError("no records to concatenate")
+    return {
+        part: {k: np.concatenate([r[part][k] for r in records]) for k in records[0][part]}
+        for part in ("episodes", "frames")
+    }
+
+
+def take_episodes(record: dict, episodes) -> dict:
+    """The record of some of its episodes (indices, in the given order)."""
+    episodes = np.asarray(episodes, np.int64)
+    starts, length = frame_start(record), record["episodes"]["length"]
+    rows = np.concatenate(
+        [np.arange(starts[e], starts[e] + length[e]) for e in episodes] or [np.zeros(0, np.int64)]
+    )
+    return {
+        "episodes": {k: v[episodes] for k, v in record["episodes"].items()},
+        "frames": {k: v[rows] for k, v in record["frames"].items()},
+    }
+
+
+def frame_start(record: dict) -> np.ndarray:
+    """int64[E]: each episode's first row in the frame arrays."""
+    length = record["episodes"]["length"].astype(np.int64)
+    return np.concatenate([[0], np.cumsum(length)[:-1]])
+
+
+# ----------------------------------------------------------------------------- storage
+
+
+def _shard_bytes(record: dict) -> bytes:
+    buf = _io.BytesIO()
+    flat = {f"{part}/{k}": v for part in ("episodes", "frames") for k, v in record[part].items()}
+    np.savez(buf, **flat)
+    return buf.getvalue()
+
+
+class DatasetWriter:
+    """Writes a dataset directory shard by shard; the manifest follows every shard.
+
+    info: JSON-able facts kept in the manifest (task configuration names, path names,
+    how it was collected). Use as a context manager or call `close()` to mark it complete.
+    """
+
+    def __init__(self, root, task: str, info: dict | None = None, overwrite: bool = False):
+        task_module(task)
+        self.root = Path(root)
+        if (self.root / MANIFEST).exists() and not overwrite:
+            raise FileExistsError(
+                f"{self.root} already holds a dataset (overwrite=True replaces it)"
+            )
+        self.root.mkdir(parents=True, exist_ok=True)
+        self.manifest = {
+            "schema_version": SCHEMA_VERSION,
+            "task": task,
+            "vocabulary": text.vocabulary_digest(),
+            "created": datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds"),
+            "complete": False,
+            "episodes": 0,
+            "frames": 0,
+            "shards": [],
+            "info": info or {},
+        }
+
+    def add(self, record: dict) -> None:
+        name = f"shard-{len(self.manifest['shards']):05d}.npz"
+        data = _shard_bytes(record)
+        io.atomic_write_bytes(self.root / name, data)
+        e, f = len(record["episodes"]["length"]), len(record["frames"]["obs"])
+        self.manifest["shards"].append(
+            {
+                "file": name,
+                "episodes": e,
+                "frames": f,
+                "bytes": len(data),
+                "sha256": io.sha256(data),
+            }
+        )
+        self.manifest["episodes"] += e
+        self.manifest["frames"] += f
+        io.atomic_write_json(self.root / MANIFEST, self.manifest)
+
+    def close(self) -> None:
+        self.manifest["complete"] = True
+        io.atomic_write_json(self.root / MANIFEST, self.manifest)
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, exc_type, *_):
+        if exc_type is None:
+            self.close()
+
+
+def write(root, task: str, record: dict, info: dict | None = None, shard_episodes: int = 4096):
+    """Writes a whole record as a complete dataset (shards of shard_episodes episodes)."""
+    with DatasetWriter(root, task, info, overwrite=True) as w:
+        starts = frame_start(record)
+        n = len(starts)
+        for lo in range(0, n, shard_episodes):
+            hi = min(lo + shard_episodes, n)
+            f_lo = starts[lo]
+            f_hi = starts[hi] if hi < n else len(record["frames"]["obs"])
+            w.add(
+                {
+                    "episodes": {k: v[lo:hi] for k, v in record["episodes"].items()},
+                    "frames": {k: v[f_lo:f_hi] for k, v in record["frames"].items()},
+                }
+            )
+
+
+@dataclasses.dataclass(frozen=True)
+class Dataset:
+    root: Path
+    manifest: dict
+    record: dict  # {"episodes": {...}, "frames": {...}} numpy arrays
+
+    @property
+    def task(self):
+        return task_module(self.manifest["task"])
+
+    @property
+    def episodes(self) -> dict:
+        return self.record["episodes"]
+
+    @property
+    def frames(self) -> dict:
+        return self.record["frames"]
+
+    def __len__(self) -> int:
+        return len(self.episodes["length"])
+
+
+def read_manifest(root) -> dict:
+    path = Path(root) / MANIFEST
+    if not path.exists():
+        raise DatasetError(f"{root}: no {MANIFEST} (not a dataset, or nothing finished writing)")
+    try:
+        manifest = json.loads(path.read_text())
+    except json.JSONDecodeError as e:
+        raise DatasetError(f"{path}: not valid JSON ({e})") from e
+    version = manifest.get("schema_version")
+    if version != SCHEMA_VERSION:
+        raise DatasetError(
+            f"{path}: schema version {version!r}; this vinejax reads version {SCHEMA_VERSION}"
+        )
+    if manifest.get("vocabulary") != text.vocabulary_digest():
+        raise DatasetError(
+            f"{path}: tokens were written with another vocabulary "
+            f"({manifest.get('vocabulary')!r}, this vinejax: {text.vocabulary_digest()!r})"
+        )
+    task_module(manifest.get("task"))
+    return manifest
+
+
+def _read_shard(root: Path, entry: dict) -> dict:
+    path = root / entry["file"]
+    if not path.exists():
+        raise DatasetError(f"{path}: shard listed in the manifest is missing")
+    data = path.read_bytes()
+    if len(data) != entry["bytes"] or io.sha256(data) != entry["sha256"]:
+        raise DatasetError(
+            f"{path}: corrupt (sha256 or size differs from the manifest: "
+            f"{len(data)} bytes, expected {entry['bytes']})"
+        )
+    with np.load(_io.BytesIO(data)) as z:
+        flat = {k: z[k] for k in z.files}
+    record = {"episodes": {}, "frames": {}}
+    for key, value in flat.items():
+        part, name = key.split("/", 1)
+        record[part][name] = value
+    e, f = len(record["episodes"].get("length", [])), len(record["frames"].get("obs", []))
+    if (e, f) != (entry["episodes"], entry["frames"]):
+        raise DatasetError(
+            f"{path}: {e} episodes / {f} frames, manifest says {entry['episodes']} / {entry['frames']}"
+        )
+    return record
+
+
+def load(root, allow_incomplete: bool = False) -> Dataset:
+    """Reads and verifies a dataset directory (schema, vocabulary, shard hashes and counts)."""
+    root = Path(root)
+    manifest = read_manifest(root)
+    if not manifest["complete"] and not allow_incomplete:
+        raise DatasetError(
+            f"{root}: collection did not finish ({manifest['episodes']} episodes in "
+            f"{len(manifest['shards'])} whole shards; allow_incomplete=True loads them)"
+        )
+    if not manifest["shards"]:
+        raise DatasetError(f"{root}: no shards")
+    record = concatenate([_read_shard(root, s) for s in manifest["shards"]])
+    return Dataset(root=root, manifest=manifest, record=record)
+
+
+# ----------------------------------------------------------------------------- splits
+
+
+def split(n_episodes: int, val_fraction: float, key: jax.Array) -> tuple[np.ndarray, np.ndarray]:
+    """(train, validation) episode indices: a random split by episode, at least one of each."""
+    if not 0.0 < val_fraction < 1.0:
+        raise ValueError(f"val_fraction {val_fraction} must lie in (0, 1)")
+    if n_episodes < 2:
+        raise ValueError(f"cannot split {n_episodes} episode(s)")
+    perm = np.asarray(jax.random.permutation(key, n_episodes))
+    n_val = min(max(1, round(val_fraction * n_episodes)), n_episodes - 1)
+    return np.sort(perm[n_val:]), np.sort(perm[:n_val])
+
+
+# ----------------------------------------------------------------------------- D_sys2
+
+
+def sys2_table(ds: Dataset, episodes: np.ndarray | None = None) -> dict:
+    """Device arrays for D_sys2 batches: one row per (episode, k) tuple of the episodes."""
+    ep = ds.episodes
+    idx = np.arange(len(ds)) if episodes is None else np.asarray(episodes)
+    k = np.arange(MAX_TUPLES)
+    ok = k[None] < ep["n_tuples"][idx, None]
+    rows_e, rows_k = np.nonzero(ok)
+    starts = frame_start(ds.record)
+    return {
+        "episode": jnp.asarray(idx[rows_e], jnp.int32),
+        "k": jnp.asarray(rows_k, jnp.int32),
+        "node_tokens": jnp.asarray(ep["node_tokens"], jnp.int32),
+        "edge_tokens": jnp.asarray(ep["edge_tokens"], jnp.int32),
+        "next_node": jnp.asarray(ep["next_node"], jnp.int32),
+        "terminal": jnp.asarray(ep["terminal"]),
+        "reward": jnp.asarray(ep["reward"], jnp.float32),
+        "instruction": jnp.asarray(ep["instruction"], jnp.int32),
+        "s0": jnp.asarray(ds.frames["obs"][starts]),
+    }
+
+
+@jax.jit
+def sys2_batch(table: dict, rows: jax.Array) -> dict:
+    """A D_sys2 batch for row indices [B] of `sys2_table`: (n_k, e_k, n_k+1, history, l, s0,
+    r_k, terminal). History: the episode's nodes [B, MAX_NODES, L] and edges
+    [B, MAX_TUPLES, EDGE_LEN] with k (only nodes 0..k and edges 0..k-1 precede n_k)."""
+    e, k = table["episode"][rows], table["k"][rows]
+    nxt = table["next_node"][e, k]
+    return {
+        "node": table["node_tokens"][e, k],
+        "edge": table["edge_tokens"][e, k],
+        "next_node": table["node_tokens"][e, nxt],
+        "nodes": table["node_tokens"][e],
+        "edges": table["edge_tokens"][e],
+        "k": k,
+        "instruction": table["instruction"][e],
+        "s0": table["s0"][e],
+        "reward": table["reward"][e, k],
+        "terminal": table["terminal"][e, k],
+    }
+
+
+# ----------------------------------------------------------------------------- D_sys1
+
+
+def sys1_table(
+    ds: Dataset,
+    episodes: np.ndarray | None = None,
+    successful_only: bool = True,
+    cfg: DatasetConfig = DatasetConfig(),
+) -> dict:
+    """Device arrays for D_sys1 batches: one row per frame of a completed segment (of the
+    successful episodes by default, as the paper trains System 1)."""
+    ep, fr = ds.episodes, ds.frames
+    idx = np.arange(len(ds)) if episodes is None else np.asarray(episodes)
+    chosen = np.zeros(len(ds), bool)
+    chosen[idx] = True
+    if successful_only:
+        chosen &= ep["success"]
+    episode_of = np.repeat(np.arange(len(ds)), ep["length"])
+    segment = fr["segment"].astype(np.int64)
+    completed = (segment >= 0) & (segment < ep["n_edges"][episode_of])
+    rows = np.nonzero(chosen[episode_of] & completed)[0]
+    starts = frame_start(ds.record)
+    # segment end (exclusive) per frame, for chunks that stop at the segment
+    key = ep["keyframe"][episode_of, np.maximum(segment, 0) + 1] + starts[episode_of]
+    return {
+        "frame": jnp.asarray(rows, jnp.int32),
+        "episode": jnp.asarray(episode_of, jnp.int32),
+        "segment": jnp.asarray(segment, jnp.int32),
+        "segment_end": jnp.asarray(key, jnp.int32),
+        "obs": jnp.asarray(fr["obs"]),
+        "action": jnp.asarray(fr["action"]),
+        "done_label": jnp.asarray(fr["done_label"]),
+        "instruction": jnp.asarray(ep["instruction"], jnp.int32),
+        "edge_tokens": jnp.asarray(ep["edge_tokens"], jnp.int32),
+        "node_tokens": jnp.asarray(ep["node_tokens"], jnp.int32),
+        "chunk": cfg.chunk,
+    }
+
+
+@functools.partial(jax.jit, static_argnames=("chunk",))
+def _sys1_gather(table, rows, chunk: int):
+    f = table["frame"][rows]
+    e, k = table["episode"][f], table["segment"][f]
+    t = f[:, None] + jnp.arange(chunk)[None]
+    valid = t < table["segment_end"][f][:, None]
+    t = jnp.minimum(t, table["segment_end"][f][:, None] - 1)  # pad with the segment's last action
+    return {
+        "state": table["obs"][f],
+        "actions": table["action"][t],
+        "action_valid": valid,
+        "instruction": table["instruction"][e],
+        "edge": table["edge_tokens"][e, k],
+        "next_node": table["node_tokens"][e, k + 1],
+        "done": table["done_label"][f],
+    }
+
+
+def sys1_batch(table: dict, rows: jax.Array) -> dict:
+    """A D_sys1 batch for row indices [B] of `sys1_table`: state s_t, action chunk A_t [B, H, 7]
+    (padded past the segment end with its last action; action_valid marks real ones),
+    instruction, e_k, n_k+1 tokens and the done label."""
+    arrays = {k: v for k, v in table.items() if k != "chunk"}
+    return _sys1_gather(arrays, rows, table["chunk"])
+
+
+# ----------------------------------------------------------------------------- batching
+
+
+def batches(n_rows: int, batch_size: int, key: jax.Array, epochs: int = 1):
+    """Shuffled fixed-size row-index batches int32[batch_size] (the last partial one of
+    each epoch is dropped, so every batch has the same shape: one compile)."""
+    if batch_size > n_rows:
+        raise ValueError(f"batch size {batch_size} exceeds the {n_rows} rows")
+    for epoch in range(epochs):
+        perm = jax.random.permutation(jax.random.fold_in(key, epoch), n_rows)
+        for lo in range(0, n_rows - batch_size + 1, batch_size):
+            yield perm[lo : lo + batch_size]
+
+
+def normalisation_stats(ds: Dataset) -> dict:
+    """Mean, std (floored), min, max of states and actions over all frames."""
+    out = {}
+    for name in ("obs", "action"):
+        x = ds.frames[name].astype(np.float64)
+        out[name] = {
+            "mean": x.mean(0).astype(np.float32),
+            "std": np.maximum(x.std(0), 1e-6).astype(np.float32),
+            "min": x.min(0).astype(np.float32),
+            "max": x.max(0).astype(np.float32),
+        }
+    return out
+
+
+def edge_text(task, record: dict, e: int, k: int) -> str:
+    """Words of edge k of episode e (empty for no edge)."""
+    tokens = record["episodes"]["edge_tokens"][e, k]
+    return text.to_words(tokens[tokens != text.PAD]) if np.any(tokens != text.PAD) else ""
