@@ -6,7 +6,9 @@ tests that need physics; storage and batching tests also run on it.
 
 from __future__ import annotations
 
+import functools
 import json
+from pathlib import Path
 
 import jax
 import jax.numpy as jnp
@@ -24,7 +26,7 @@ pytestmark = pytest.mark.timeout(1500)
 
 # the smallest schedules that still cover every edge verb and both outcomes
 TINY = {
-    plug.NAME: (plug, 4, ("seen/A/2s",)),
+    plug.NAME: (plug, 2, ("seen/A/2s",)),
     drawer.NAME: (drawer, 3, ("seen/A/box/spam",)),
 }
 
@@ -84,7 +86,9 @@ def test_segmentation_recovers_the_commanded_edges(collected):
 def test_segment_rejects_a_batch_without_vmap():
     obs = jnp.zeros((2, 5, plug.OBS_DIM))
     with pytest.raises(ValueError, match="one episode"):
-        segment.segment(plug, obs, jnp.zeros((2, 5, 7)), jnp.zeros((2, 5), bool), jnp.zeros(2, bool))
+        segment.segment(
+            plug, obs, jnp.zeros((2, 5, 7)), jnp.zeros((2, 5), bool), jnp.zeros(2, bool)
+        )
 
 
 def test_frames_carry_their_segment_and_done_labels(collected):
@@ -103,30 +107,59 @@ def test_frames_carry_their_segment_and_done_labels(collected):
 # ----------------------------------------------------------------------------- nodes and tuples
 
 
+_phi = jax.jit(graph.phi, static_argnums=0)
+
+
 def test_every_node_round_trips_through_text(collected):
+    """phi -> serialise -> parse is the identity on every node of the dataset."""
     task, _, ds, _ = collected
     ep = ds.episodes
+    starts = datasets.frame_start(ds.record)
     for e in range(len(ds)):
         for k in range(ep["n_nodes"][e]):
             tokens = ep["node_tokens"][e, k]
             node = text.parse_node(tokens)
             np.testing.assert_array_equal(np.asarray(text.serialise_node(node)), tokens)
+            frame = ep["node_frame"][e, k]
+            if frame < ep["length"][e]:  # (the final state after the last action is not stored)
+                assert graph.equal(
+                    node, _phi(task, jnp.asarray(ds.frames["obs"][starts[e] + frame]))
+                )
         for k in range(ep["n_tuples"][e]):
             node = text.parse_node(ep["node_tokens"][e, k])
             edge = text.parse_edge(ep["edge_tokens"][e, k], task, node)
             np.testing.assert_array_equal(edge, ep["edge"][e, k])
 
 
-@settings(max_examples=20, deadline=None)
+@functools.partial(jax.jit, static_argnames="task")
+def _node_tokens(task, obs):
+    return jax.vmap(lambda o: text.serialise_node(graph.phi(task, o)))(obs)
+
+
+@settings(max_examples=25, deadline=None)
 @given(st.data())
 def test_equal_states_give_equal_tokens(collected, data):
     task, _, ds, _ = collected
-    f = data.draw(st.integers(0, len(ds.frames["obs"]) - 1))
-    obs = jnp.asarray(ds.frames["obs"][f])
-    one = text.serialise_node(graph.phi(task, obs))
-    batch = jax.vmap(lambda o: text.serialise_node(graph.phi(task, o)))(jnp.stack([obs, obs * 1.0]))
-    np.testing.assert_array_equal(np.asarray(batch[0]), np.asarray(one))
-    np.testing.assert_array_equal(np.asarray(batch[1]), np.asarray(one))
+    frames = ds.frames["obs"]
+    f, g = (data.draw(st.integers(0, len(frames) - 1)) for _ in range(2))
+    a = _node_tokens(task, jnp.asarray(frames[[f, g]]))
+    b = _node_tokens(task, jnp.asarray(frames[[g, f]]))  # batch mates do not matter
+    np.testing.assert_array_equal(np.asarray(a), np.asarray(b)[::-1])
+    if np.array_equal(frames[f], frames[g]):
+        np.testing.assert_array_equal(np.asarray(a[0]), np.asarray(a[1]))
+
+
+def test_stored_nodes_are_phi_of_their_keyframes(collected):
+    task, _, ds, _ = collected
+    ep = ds.episodes
+    starts = datasets.frame_start(ds.record)
+    for e in range(len(ds)):
+        n = ep["n_nodes"][e]
+        # node frames index the episode's frames; the last may be the state after the last action
+        rows = np.minimum(starts[e] + ep["node_frame"][e, :n], starts[e] + ep["length"][e] - 1)
+        inside = ep["node_frame"][e, :n] < ep["length"][e]
+        tokens = np.asarray(_node_tokens(task, jnp.asarray(ds.frames["obs"][rows])))
+        np.testing.assert_array_equal(tokens[inside], ep["node_tokens"][e, :n][inside])
 
 
 def test_tuples_end_in_done_or_failure(collected):
@@ -296,3 +329,26 @@ def test_path_tree_counts_and_figure(collected, tmp_path):
     report.plot_tree(rows, tmp_path / "tree.png")
     assert (tmp_path / "tree.png").read_bytes()[:4] == b"\x89PNG"
     assert "all" in report.summary(ds)
+
+
+def test_the_data_statistics_notebook_runs_on_collected_data(collected, tmp_path, monkeypatch):
+    import nbformat
+    from nbclient import NotebookClient
+
+    from vinejax import io
+
+    _, _, ds, timing = collected
+    results = {
+        "device": "cpu",
+        "date": "today",
+        "families": [report.dataset_row(ds, timing, "tiny")],
+    }
+    io.atomic_write_json(tmp_path / "datasets.json", results)
+    monkeypatch.setenv("DATASETS_JSON", str(tmp_path / "datasets.json"))
+    root = Path(__file__).resolve().parents[1] / "notebooks"
+    nb = nbformat.read(root / "data_statistics.ipynb", as_version=4)
+    NotebookClient(nb, timeout=300, resources={"metadata": {"path": str(root)}}).execute()
+    printed = "".join(
+        o.get("text", "") for c in nb.cells if c.cell_type == "code" for o in c.get("outputs", [])
+    )
+    assert ds.manifest["task"] in printed and "multi-modal" in printed

@@ -341,9 +341,8 @@ def sharded_rollout(
     `replicate`d to skip copying them on every call.
 
     Without `record`, `rollout` stops once every episode of its batch is done, so each
-    device stops when its own slice is; done environments are absorbing, so outcomes
-    agree with one batch, except (collect.py as of this writing) `edges_done` of a
-    finished episode, which keeps counting while the operator's timers run on.
+    device stops when its own slice is; done environments and their operators are
+    absorbing, so outcomes agree with one batch.
     """
     mesh = _check_mesh(make_mesh() if mesh is None else mesh)
     episodes = shard_batch((keys, config_ids, profile_ids, plans, plan_lens), mesh)

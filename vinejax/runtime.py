@@ -15,11 +15,18 @@ def _has_gpu() -> bool:
 
 
 def configure(pin_cpu: bool | None = None, cache_dir: str | None = None) -> None:
-    """Pins to one core on CPU-only machines (VINEJAX_PIN=0 disables) and enables the cache."""
+    """Pins to one core on CPU-only machines (VINEJAX_PIN=0 disables) and enables the cache.
+
+    Under `pytest -n N` each worker pins to its own core, so test files run in parallel
+    without any process using two XLA threads."""
     if pin_cpu is None:
         pin_cpu = os.environ.get("VINEJAX_PIN", "1") != "0" and not _has_gpu()
     if pin_cpu and hasattr(os, "sched_setaffinity"):
-        os.sched_setaffinity(0, {min(os.sched_getaffinity(0))})
+        # one core per process; pytest-xdist workers (gw0, gw1, ...) take different cores
+        cores = sorted(os.sched_getaffinity(0))
+        worker = os.environ.get("PYTEST_XDIST_WORKER", "")
+        index = int(worker[2:]) if worker[2:].isdigit() else 0
+        os.sched_setaffinity(0, {cores[index % len(cores)]})
     import jax  # after pinning: XLA sizes its thread pool from the affinity mask
 
     cache = cache_dir or os.environ.get(

@@ -1,10 +1,10 @@
 """Vectorised collection: operators drive environments, physics decides the outcome.
 
 `rollout` is one jitted program: a loop over control steps of a vmapped
-(operator act -> env step) over episodes. With `record=True` it returns the whole
-trajectory (what datasets are cut from); without, only the outcome (what success
-statistics need): memory stays flat for very large batches and the loop ends
-when the last episode does.
+(operator act -> env step) over episodes that ends when the last episode does. With
+`record=True` it also fills [B, T, ...] trajectory buffers (what datasets are cut
+from); without, it keeps only the outcome (what success statistics need), so memory
+stays flat for very large batches.
 """
 
 from __future__ import annotations
@@ -99,29 +99,52 @@ def simulate(task, params, state, op, n_steps: int, record: bool = False):
     Returns (Outcome, Trajectory or None).
     """
     tick = jax.vmap(functools.partial(_tick, task, params))
-    if record:
-
-        def body(carry, _):
-            state, op = carry
-            nxt, new_op, action = tick(state, op)
-            return (nxt, new_op), Trajectory(
-                state.obs, action, op.edge, nxt.done, nxt.success, nxt.failure
-            )
-
-        (state, op), traj = jax.lax.scan(body, (state, op), None, length=n_steps)
-        return _outcome(state, op), jax.tree.map(lambda x: jnp.swapaxes(x, 0, 1), traj)
 
     def running(carry):
-        t, state, _ = carry
+        t, state = carry[0], carry[1]
         return (t < n_steps) & ~jnp.all(state.done)
 
-    def step(carry):
-        t, state, op = carry
-        state, op, _ = tick(state, op)
-        return t + 1, state, op
+    if not record:
 
-    _, state, op = jax.lax.while_loop(running, step, (jnp.zeros((), jnp.int32), state, op))
-    return _outcome(state, op), None
+        def step(carry):
+            t, state, op = carry
+            state, op, _ = tick(state, op)
+            return t + 1, state, op
+
+        _, state, op = jax.lax.while_loop(running, step, (jnp.zeros((), jnp.int32), state, op))
+        return _outcome(state, op), None
+
+    # record into [B, T, ...] buffers; the loop still ends when every episode has
+    b = state.done.shape[0]
+    frame = lambda state, op, action, nxt: Trajectory(
+        state.obs, action, op.edge, nxt.done, nxt.success, nxt.failure
+    )
+    empty = jax.eval_shape(lambda: frame(state, op, jnp.zeros((b, 7)), state))
+    bufs = jax.tree.map(lambda x: jnp.zeros((b, n_steps) + x.shape[1:], x.dtype), empty)
+
+    def step(carry):
+        t, state, op, bufs = carry
+        nxt, new_op, action = tick(state, op)
+        bufs = jax.tree.map(lambda buf, x: buf.at[:, t].set(x), bufs, frame(state, op, action, nxt))
+        return t + 1, nxt, new_op, bufs
+
+    t, state, op, bufs = jax.lax.while_loop(
+        running, step, (jnp.zeros((), jnp.int32), state, op, bufs)
+    )
+    # frames after the loop ended (every episode done) hold the final, absorbing state
+    last = jnp.maximum(t - 1, 0)
+    after = (jnp.arange(n_steps) >= t)[None, :]
+    final = Trajectory(
+        state.obs, bufs.action[:, last], op.edge, state.done, state.success, state.failure
+    )
+    traj = jax.tree.map(
+        lambda buf, x: jnp.where(
+            after.reshape(after.shape + (1,) * (buf.ndim - 2)), x[:, None], buf
+        ),
+        bufs,
+        final,
+    )
+    return _outcome(state, op), traj
 
 
 # ----------------------------------------------------------------------------- schedules

@@ -131,3 +131,31 @@ def summary(ds, timing: dict | None = None) -> str:
             f"{timing['devices']} device(s) x {timing['per_device']}"
         )
     return "\n".join(lines)
+
+
+def dataset_row(ds, timing: dict, scale: str) -> dict:
+    """One `families[]` row of bench/results/datasets.json for a collected dataset."""
+    ep = ds.episodes
+    ok = ep["success"]
+    return {
+        "family": ds.manifest["task"],
+        "scale": scale,
+        "episodes": len(ds),
+        "frames": int(len(ds.frames["obs"])),
+        "sys2_tuples": int(ep["n_tuples"].sum()),
+        "success_rate": float(ok.mean()),
+        "segmentation_recovered": float(ep["plan_recovered"][ok].mean()) if ok.any() else None,
+        "paths": [
+            {
+                "path": r["path"],
+                "n": r["n"],
+                "successes": r["successes"],
+                "success_rate": r["success_rate"],
+            }
+            for r in dataset_rows(ds)
+        ],
+        "episodes_per_s": timing["episodes_per_s"],
+        "batch_size": timing["batch_size"],
+        "first_batch_s": timing["first_batch_s"],
+        "wall_s": timing["wall_s"],
+    }

@@ -11,9 +11,9 @@ the end of a subgoal (as the paper's annotators did):
 An episode that ends (success or failure) with an event still pending gets that event
 at its final frame. Each event is labelled from the observations alone, never from the
 operator's plan: the object nearest the tool when the gripper command changes, the
-socket nearest the released charger, whether the distractor still lies in the drawer
-(a put beside it) or the tool went nearer the distractor or the drawer handle (push
-or close). So `segment` is what one would run on teleoperation logs, and comparing
+socket nearest the released charger, whether a can was released beside a distractor
+left in the drawer or in the tray's middle, and whether a pass went down inside the
+tray (a push of what lies in it) or in front of it (a close). So `segment` is what one would run on teleoperation logs, and comparing
 its edges with the commanded plan measures it.
 
 Pure JAX (a `lax.scan` over time); vmap over episodes.
@@ -85,7 +85,7 @@ def _nearest(tool: jax.Array, centres: jax.Array, valid: jax.Array) -> jax.Array
 
 
 def _plug_labels(obs: jax.Array) -> dict:
-    """Edges a close / open event at this frame would execute, and the pass distances."""
+    """Edges a close / open event at this frame would execute, and what a pass would move."""
     geo = graph.object_geometry(plug, obs)
     n = plug.N_CHARGERS
     tool = tool_position(obs)
@@ -95,7 +95,7 @@ def _plug_labels(obs: jax.Array) -> dict:
     return {
         "close": jnp.stack([jnp.int32(ops.GRASP), charger, jnp.int32(0)]),
         "open": jnp.stack([jnp.int32(ops.INSERT), charger, socket]),
-        "near": jnp.full(2, jnp.inf),  # plug has no open -> open edges
+        "tool_x": jnp.zeros(()),  # plug has no open -> open edges
     }
 
 
@@ -105,26 +105,36 @@ def _drawer_labels(obs: jax.Array) -> dict:
     tool = tool_position(obs)
     t, d = drawer.OBJECTS.index("target"), drawer.OBJECTS.index("distractor")
     held = _nearest(tool, geo["centre"][:2], geo["valid"][:2])
-    beside = graph.drawer_contents(u)[d]  # the distractor was left in the drawer
+    # put: released nearer the tray's middle or the spot beside a distractor in the drawer
     tray_pos, tray_rot = u["pos"][2], spatial.quat_matrix(u["quat"][2])
-    handle = tray_pos + tray_rot @ jnp.array(HANDLE_LOCAL)
+    local = (u["pos"][:2] - tray_pos) @ tray_rot  # target, distractor in the tray frame
+    yaw = spatial.matrix_yaw(spatial.quat_matrix(u["quat"][:2])) - spatial.matrix_yaw(tray_rot)
+    half_y = jnp.abs(jnp.cos(yaw)) * u["size"][:2, 1] + jnp.abs(jnp.sin(yaw)) * u["size"][:2, 0]
+    inner = drawer.TRAY_HALF_WIDTH - drawer.WALL
+    room_left = inner - (local[d, 1] + half_y[d])
+    room_right = (local[d, 1] - half_y[d]) + inner
+    side = jnp.where(room_left >= room_right, 1.0, -1.0)
+    beside_y = jnp.clip(
+        local[d, 1] + side * (half_y[d] + half_y[t]), -inner + half_y[t], inner - half_y[t]
+    )
+    beside = graph.drawer_contents(u)[d] & (jnp.abs(local[t, 1] - beside_y) < jnp.abs(local[t, 1]))
     put = jnp.stack([jnp.int32(ops.PUT), jnp.int32(t), beside.astype(jnp.int32)])
     place = jnp.array([ops.PLACE, d, 0], jnp.int32)
     return {
         "close": jnp.stack([jnp.int32(ops.PICK), held, jnp.int32(0)]),
         "open": jnp.where(held == t, put, place),
-        "near": jnp.stack(
-            [jnp.linalg.norm(geo["centre"][d] - tool), jnp.linalg.norm(handle - tool)]
-        ),
+        # a pass that goes down inside the tray pushes what is in it; in front, the drawer
+        "tool_x": ((tool - tray_pos) @ tray_rot)[0],
     }
 
 
-def _pass_edge(task, near_min: jax.Array) -> jax.Array:
+def _pass_edge(task, tool_x: jax.Array) -> jax.Array:
+    """The open -> open edge from where the tool went down (tray-frame x; 0 is its front)."""
     if task.NAME != drawer.NAME:
         return jnp.array([UNLABELLED, 0, 0], jnp.int32)
     push = jnp.array([ops.PUSH, drawer.OBJECTS.index("distractor"), 0], jnp.int32)
     close = jnp.array([ops.CLOSE, drawer.OBJECTS.index("drawer"), 0], jnp.int32)
-    return jnp.where(near_min[0] < near_min[1], push, close)
+    return jnp.where(tool_x > 0.0, push, close)
 
 
 _LABELS = {plug.NAME: _plug_labels, drawer.NAME: _drawer_labels}
@@ -145,7 +155,7 @@ def _events(task, obs, action, length, succeeded, cfg: SegmentConfig):
     no_edge = jnp.full(3, UNLABELLED, jnp.int32)
 
     def step(c, x):
-        t, g, zt, speed, close_edge, open_edge, near = x
+        t, g, zt, speed, close_edge, open_edge, tool_x = x
         live, last = t < length, t == length - 1
         # gripper: a command change starts a pending event; it fires once the fingers stop
         change = live & (g != c["g"]) & (t > 0)
@@ -173,14 +183,14 @@ def _events(task, obs, action, length, succeeded, cfg: SegmentConfig):
         down = ~change & (c["down"] | (zt < peak - cfg.drop))
         start_down = down & ~c["down"]
         zmin = jnp.where(start_down, zt, jnp.minimum(c["zmin"], zt))
-        near_min = jnp.where(start_down, near, jnp.minimum(c["near"], near))
+        down_x = jnp.where(start_down, tool_x, c["down_x"])
         up = down & (zt > zmin + cfg.rise)
         p_fire = live & clean & down & (up | last)
         p_event = (
             p_fire,
             jnp.where(up, t, final),
             jnp.int32(PASS_EVENT),
-            _pass_edge(task, near_min),
+            _pass_edge(task, down_x),
         )
         ended = up | p_fire
         c = {
@@ -193,7 +203,7 @@ def _events(task, obs, action, length, succeeded, cfg: SegmentConfig):
             "peak": jnp.where(ended, zt, peak),
             "down": down & ~ended,
             "zmin": zmin,
-            "near": near_min,
+            "down_x": down_x,
         }
         return c, tuple(jnp.stack(e) for e in zip(g_event, end_event, p_event))
 
@@ -207,7 +217,7 @@ def _events(task, obs, action, length, succeeded, cfg: SegmentConfig):
         "peak": z[0],
         "down": jnp.zeros((), bool),
         "zmin": z[0],
-        "near": jnp.full(2, jnp.inf),
+        "down_x": jnp.zeros(()),
     }
     xs = (
         jnp.arange(n_frames, dtype=jnp.int32),
@@ -216,16 +226,14 @@ def _events(task, obs, action, length, succeeded, cfg: SegmentConfig):
         finger_speed,
         labels["close"],
         labels["open"],
-        labels["near"],
+        labels["tool_x"],
     )
     _, (flag, key, kind, edge) = jax.lax.scan(step, init, xs)
     return flag, key, kind, edge, final
 
 
 @functools.partial(jax.jit, static_argnames=("task", "cfg"))
-def segment(
-    task, obs, action, done, success, cfg: SegmentConfig = SegmentConfig()
-) -> Segmentation:
+def segment(task, obs, action, done, success, cfg: SegmentConfig = SegmentConfig()) -> Segmentation:
     """Segmentation of one episode: obs [T, OBS_DIM] (before each action), action [T, 7],
     done bool[T] (episode over after action t), success bool[] (how it ended). vmap for a
     batch."""
