@@ -85,7 +85,7 @@ def _nearest(tool: jax.Array, centres: jax.Array, valid: jax.Array) -> jax.Array
 
 
 def _plug_labels(obs: jax.Array) -> dict:
-    """Edges a close / open event at this frame would execute, and what a pass would move."""
+    """Edges a close / open event at this frame would label, and where a pass goes down."""
     geo = graph.object_geometry(plug, obs)
     n = plug.N_CHARGERS
     tool = tool_position(obs)
@@ -100,6 +100,7 @@ def _plug_labels(obs: jax.Array) -> dict:
 
 
 def _drawer_labels(obs: jax.Array) -> dict:
+    """As `_plug_labels`: pick / put or place, and the tool's tray-frame x for a pass."""
     u = drawer.unpack_obs(obs)
     geo = graph.object_geometry(drawer, obs)
     tool = tool_position(obs)
