@@ -22,8 +22,12 @@ def configure(pin_cpu: bool | None = None, cache_dir: str | None = None) -> None
     if pin_cpu is None:
         pin_cpu = os.environ.get("VINEJAX_PIN", "1") != "0" and not _has_gpu()
     if pin_cpu and hasattr(os, "sched_setaffinity"):
-        # one core per process; pytest-xdist workers (gw0, gw1, ...) take different cores
-        cores = sorted(os.sched_getaffinity(0))
+        # one core per process; pytest-xdist workers (gw0, gw1, ...) take different cores of
+        # the set the first configured process had (children inherit its pinning)
+        allowed = os.environ.setdefault(
+            "VINEJAX_CPUS", ",".join(map(str, sorted(os.sched_getaffinity(0))))
+        )
+        cores = [int(c) for c in allowed.split(",")]
         worker = os.environ.get("PYTEST_XDIST_WORKER", "")
         index = int(worker[2:]) if worker[2:].isdigit() else 0
         os.sched_setaffinity(0, {cores[index % len(cores)]})
