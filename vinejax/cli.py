@@ -76,7 +76,7 @@ def main(argv=None) -> int:
     demo = sub.add_parser(
         "demo", help="collect a tiny plug dataset (seen/A/2s) and print its statistics"
     )
-    _add_collect_args(demo, episodes=4, configs="seen/A/2s", out="runs/demo/plug")
+    _add_collect_args(demo, episodes=2, configs="seen/A/2s", out="runs/demo/plug")
     collect = sub.add_parser("collect", help="collect a demonstration dataset balanced over paths")
     _add_collect_args(collect)
     args = ap.parse_args(argv)
