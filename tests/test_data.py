@@ -31,7 +31,12 @@ TINY = {
 }
 
 
-@pytest.fixture(scope="module", params=sorted(TINY))
+# The drawer set costs ~10 CPU minutes (three 900-step MJX episodes and their compile), too
+# much for CI next to the other MJX suites: it runs with `pytest -m slow`.
+@pytest.fixture(
+    scope="module",
+    params=[plug.NAME, pytest.param(drawer.NAME, marks=pytest.mark.slow)],
+)
 def collected(request, tmp_path_factory):
     task, n, configs = TINY[request.param]
     schedule = collect.balanced_schedule(task, n, configs)
