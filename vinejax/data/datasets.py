@@ -79,12 +79,10 @@ def _chains(task, obs, action, done, success, failure, op_edge, plans, plan_lens
     last_key = s.keyframe[rows, n]
     trailing_edge = plans[rows, jnp.minimum(op_edge[rows, length - 1], plans.shape[1] - 1)]
     trailing = fail & (last_key < s.end) & (op_edge[rows, length - 1] < plan_lens)
-    # node frames: keyframes, then the final state for a trailing failed edge
-    idx = jnp.arange(MAX_NODES)
+    # node frames: keyframes, then the final state for a trailing failed edge (keyframes
+    # are padded with the final frame, so the padding is that state too)
     node_frame = jnp.concatenate([s.keyframe, s.end[:, None]], axis=1)
-    node_frame = jnp.where(idx[None] == n[:, None] + 1, s.end[:, None], node_frame)
     n_nodes = n + 1 + trailing
-    node_frame = jnp.where(idx[None] < n_nodes[:, None], node_frame, s.end[:, None])
     nodes = jax.vmap(jax.vmap(lambda o: graph.phi(task, o)))(obs[rows[:, None], node_frame])
     node_tokens = jax.vmap(jax.vmap(text.serialise_node))(nodes)
     # edges: segmented ones, then <done> (success) or the failed one
@@ -97,7 +95,7 @@ def _chains(task, obs, action, done, success, failure, op_edge, plans, plan_lens
     valid = (k[None] < n_tuples[:, None]) & (edge[..., 0] >= 0)
     edge = jnp.where(valid[..., None], edge, -1)
     safe = jnp.where(valid[..., None], edge, done_edge)
-    take = lambda a, i: jax.tree.map(lambda x: x[jnp.arange(b)[:, None], i], a)
+    take = lambda a, i: jax.tree.map(lambda x: x[rows[:, None], i], a)
     edge_tokens = jax.vmap(jax.vmap(lambda e, g: text.serialise_edge(e, task, g)))(
         safe, take(nodes, jnp.minimum(k[None], n_nodes[:, None] - 1))
     )
@@ -171,7 +169,7 @@ def episodes_from_rollout(task, traj, outcome, meta: dict, cfg: DatasetConfig = 
         "segment": c.pop("frame_segment")[keep].astype(np.int16),
         "done_label": c.pop("frame_done")[keep],
     }
-    episodes = {k: v for k, v in c.items()}
+    episodes = dict(c)
     episodes["failure_cause"] = np.asarray(outcome.failure_cause)
     episodes["instruction"] = text.instructions(task)[np.asarray(meta["config_id"])]
     episodes["node_tokens"] = episodes["node_tokens"].astype(np.int16)
@@ -530,7 +528,7 @@ def normalisation_stats(ds: Dataset) -> dict:
     return out
 
 
-def edge_text(task, record: dict, e: int, k: int) -> str:
+def edge_text(record: dict, e: int, k: int) -> str:
     """Words of edge k of episode e (empty for no edge)."""
     tokens = record["episodes"]["edge_tokens"][e, k]
     return text.to_words(tokens[tokens != text.PAD]) if np.any(tokens != text.PAD) else ""

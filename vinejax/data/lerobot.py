@@ -80,7 +80,6 @@ def export(ds: datasets.Dataset, out, robot_type: str = "vinejax_arm6") -> dict:
     pa, pq = _pyarrow()
     out = Path(out)
     ep, fr = ds.episodes, ds.frames
-    task = ds.task
     n_ep, n_fr = len(ds), len(fr["obs"])
     starts = datasets.frame_start(ds.record)
     length = ep["length"].astype(np.int64)
@@ -97,7 +96,7 @@ def export(ds: datasets.Dataset, out, robot_type: str = "vinejax_arm6") -> dict:
     subtask_edge = []
     for e, k in zip(episode_index, segment):
         if (e, k) not in edge_words:
-            edge_words[(e, k)] = datasets.edge_text(task, ds.record, e, k) if k >= 0 else ""
+            edge_words[(e, k)] = datasets.edge_text(ds.record, e, k) if k >= 0 else ""
         subtask_edge.append(edge_words[(e, k)])
 
     state_dim, action_dim = fr["obs"].shape[1], fr["action"].shape[1]
@@ -154,10 +153,7 @@ def export(ds: datasets.Dataset, out, robot_type: str = "vinejax_arm6") -> dict:
             "failure": pa.array(ep["failure"].astype(bool)),
             "edges": pa.array(
                 [
-                    [
-                        datasets.edge_text(task, ds.record, e, k)
-                        for k in range(int(ep["n_tuples"][e]))
-                    ]
+                    [datasets.edge_text(ds.record, e, k) for k in range(int(ep["n_tuples"][e]))]
                     for e in range(n_ep)
                 ],
                 pa.list_(pa.string()),
