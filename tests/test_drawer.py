@@ -159,7 +159,7 @@ def test_mjx_matches_mujoco_c_on_a_scripted_push(params, close_runs):
     """The close push of the empty drawer replayed open loop in C: drawer within 3 mm."""
     batch, _, traj = close_runs
     mj, _, lay = drawer.make_model()
-    for field in base.GEOMETRY_FIELDS:
+    for field in base.MODEL_FIELDS:
         getattr(mj, field)[:] = np.asarray(batch.info[field][0])
     c = mujoco.MjData(mj)
     c.qpos[:] = np.asarray(batch.data.qpos[0])

@@ -2,9 +2,12 @@
 
 A task module (`plug`, `drawer`) provides
 
-    make_params(...)              -> EnvParams        (host side, once: builds and compiles nothing)
+    make_params(..., engine)      -> EnvParams        (host side, once: builds and compiles nothing)
     reset(params, key, config_id) -> EnvState         (pure, single environment)
     step(params, state, action)   -> EnvState         (pure, single environment)
+
+The physics engine (`mjx` or MuJoCo C, `envs/engine.py`) is a static part of
+`EnvParams`; tasks reach it only through `make_data`, `forward` and `advance` here.
 
 and vectorises with `jax.vmap` over (key, config_id) and (state, action). One
 control step (20 Hz) runs `substeps` physics steps of `sim_dt` inside `step`.
@@ -16,8 +19,8 @@ episode statistics accumulate.
 Geometry that differs between configurations (a resized charger, a capped
 socket, an object variant switched off) is a per-environment copy of
 `geom_size` / `geom_pos` / `geom_margin` carried in `state.info`; `env_model`
-substitutes it into the shared MJX model, so every configuration runs in one
-batch with one compile.
+substitutes it into the shared MJX model (the C engine writes it into its thread's
+MjModel), so every configuration runs in one batch with one compile.
 
 Contact groups (contype / conaffinity bits, `robot.BIT_*`): the table touches object
 bodies; fixtures (the strip, the cabinet) touch bodies and bases; finger pads touch
@@ -34,6 +37,7 @@ import jax.numpy as jnp
 import mujoco
 from mujoco import mjx
 
+from vinejax.envs import engine as engines
 from vinejax.envs import robot
 from vinejax.types import pytree_dataclass, static_field
 
@@ -74,11 +78,17 @@ class EnvParams:
     config_names: tuple[str, ...] = static_field()
     sim: SimConfig = static_field()
     max_steps: int = static_field()
+    # None: MJX inside the jitted program; a CEngine: MuJoCo C on host threads
+    c_engine: engines.CEngine | None = static_field(default=None)
+
+    @property
+    def engine(self) -> str:
+        return engines.MJX if self.c_engine is None else engines.C
 
 
 @pytree_dataclass
 class EnvState:
-    data: mjx.Data
+    data: mjx.Data | engines.KinematicData  # by engine; the task code reads the same fields
     obs: jax.Array  # [obs_dim] float32
     step: jax.Array  # int32[]: control steps since reset
     success: jax.Array  # bool[]
@@ -158,6 +168,12 @@ def compile_model(xml: str) -> tuple[mujoco.MjModel, mjx.Model]:
     return mj, mjx.put_model(mj)
 
 
+def make_engine(mj: mujoco.MjModel, engine: str, threads: int | None = None):
+    """The `c_engine` field of EnvParams for an engine name (None for MJX)."""
+    engines.check_engine(engine)
+    return engines.CEngine(mj, threads) if engine == engines.C else None
+
+
 def contact_slots(mj: mujoco.MjModel) -> int:
     """Contact slots MJX allocates for this model (drives step and compile time)."""
     return int(mjx.make_data(mj)._impl.contact.dist.shape[0])
@@ -169,18 +185,45 @@ def contact_slots(mj: mujoco.MjModel) -> int:
 # Model fields a configuration may set per environment (carried in EnvState.info). A
 # geom_margin of -1 switches a geom's contacts off: MJX and MuJoCo C keep a contact only
 # where its distance is below the margin.
-GEOMETRY_FIELDS = ("geom_size", "geom_pos", "geom_margin")
+MODEL_FIELDS = ("geom_size", "geom_pos", "geom_margin")
+
+
+def model_fields(info: dict) -> dict:
+    return {k: info[k] for k in MODEL_FIELDS if k in info}
 
 
 def env_model(model: mjx.Model, info: dict) -> mjx.Model:
-    """The shared model with this environment's geometry substituted."""
-    return model.tree_replace({k: info[k] for k in GEOMETRY_FIELDS if k in info})
+    """The shared MJX model with this environment's model fields substituted."""
+    return model.tree_replace(model_fields(info))
 
 
-def physics(model: mjx.Model, data: mjx.Data, ctrl: jax.Array, substeps: int) -> mjx.Data:
-    """Holds ctrl for `substeps` physics steps (one control period)."""
+def make_data(params: EnvParams, qpos: jax.Array, ctrl: jax.Array):
+    """A fresh data record of the params' engine with this qpos and ctrl (velocities zero)."""
+    if params.c_engine is not None:
+        return params.c_engine.make_data(qpos, ctrl)
+    return mjx.make_data(params.model).replace(qpos=qpos, ctrl=ctrl)
+
+
+def forward(params: EnvParams, data, info: dict):
+    """Kinematics (and for MJX the whole forward pass) of a constructed state."""
+    if params.c_engine is not None:
+        return params.c_engine.advance(data, model_fields(info), 0)[0]
+    return mjx.forward(env_model(params.model, info), data)
+
+
+def physics(
+    params: EnvParams, data, info: dict, ctrl: jax.Array, frozen=False
+) -> tuple[object, jax.Array]:
+    """Holds ctrl for one control period (`substeps` physics steps).
+
+    frozen: a finished episode, whose result the caller discards (the C engine skips it).
+    Returns (data, unstable bool[]: the engine gave up on the state, see engine.py)."""
     data = data.replace(ctrl=ctrl)
-    return jax.lax.fori_loop(0, substeps, lambda _, d: mjx.step(model, d), data)
+    if params.c_engine is not None:
+        return params.c_engine.advance(data, model_fields(info), params.sim.substeps, frozen)
+    model = env_model(params.model, info)
+    data = jax.lax.fori_loop(0, params.sim.substeps, lambda _, d: mjx.step(model, d), data)
+    return data, jnp.zeros((), bool)
 
 
 def diverged(data: mjx.Data, max_speed: float) -> jax.Array:
@@ -202,9 +245,9 @@ def advance(
     one is marked failed and its physics state kept finite (the last good one) so that
     nothing downstream sees NaN before it is reset.
     """
-    model = env_model(params.model, state.info)
-    data = physics(model, state.data, robot.action_to_ctrl(action), params.sim.substeps)
-    bad = diverged(data, params.sim.max_speed)
+    ctrl = robot.action_to_ctrl(action)
+    data, unstable = physics(params, state.data, state.info, ctrl, frozen=state.done)
+    bad = unstable | diverged(data, params.sim.max_speed)
     data = jax.tree.map(lambda new, old: jnp.where(bad, old, new), data, state.data)
     obs, success, failure, info = evaluate(params, data, state.info)
     step = state.step + 1

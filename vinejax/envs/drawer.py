@@ -37,7 +37,6 @@ import jax
 import jax.numpy as jnp
 import mujoco
 import numpy as np
-from mujoco import mjx
 
 from vinejax.envs import base, camera, robot, spatial
 from vinejax.envs.robot import BIT_BODY, BIT_FINGER, BIT_FIXTURE, BIT_TABLE
@@ -331,7 +330,13 @@ def _variant_geometry(mj, lay, cfg):
     return size, pos, margin
 
 
-def make_params(sim: base.SimConfig = base.SimConfig(), max_steps: int = 900) -> base.EnvParams:
+def make_params(
+    sim: base.SimConfig = base.SimConfig(),
+    max_steps: int = 900,
+    engine: str = "mjx",
+    threads: int | None = None,
+) -> base.EnvParams:
+    """Model and configuration table; engine `mjx` | `c` (MuJoCo C on `threads` host threads)."""
     mj, mx, lay = make_model(sim)
     configs = config_table()
     sizes, poss, margins = zip(*(_variant_geometry(mj, lay, c) for c in configs))
@@ -352,6 +357,7 @@ def make_params(sim: base.SimConfig = base.SimConfig(), max_steps: int = 900) ->
         config_names=CONFIG_NAMES,
         sim=sim,
         max_steps=max_steps,
+        c_engine=base.make_engine(mj, engine, threads),
     )
 
 
@@ -515,7 +521,6 @@ def reset(params, key, config_id) -> base.EnvState:
         "in_drawer": jnp.zeros(2, bool),
         "diverged": jnp.zeros((), bool),
     }
-    model = base.env_model(params.model, info)
     qpos = jnp.asarray(params.model.qpos0)
     qpos = qpos.at[jnp.array(lay.arm_qpos)].set(jnp.array(robot.HOME_Q))
     qpos = qpos.at[jnp.array(lay.finger_qpos)].set(robot.FINGER_TRAVEL)
@@ -546,8 +551,8 @@ def reset(params, key, config_id) -> base.EnvState:
         spatial.yaw_quat(d_local[2]),
     )
     qpos = qpos.at[adr_d + 3 : adr_d + 7].set(d_quat)
-    data = mjx.make_data(params.model).replace(qpos=qpos, ctrl=robot.action_to_ctrl(home_action()))
-    data = mjx.forward(model, data)
+    data = base.make_data(params, qpos, robot.action_to_ctrl(home_action()))
+    data = base.forward(params, data, info)
     obs, _, _, info = evaluate(params, data, info)
     false = jnp.zeros((), bool)
     return base.EnvState(

@@ -282,7 +282,13 @@ def make_model(sim: base.SimConfig = base.SimConfig()):
     return mj, mx, Layout(mj)
 
 
-def make_params(sim: base.SimConfig = base.SimConfig(), max_steps: int = 640) -> base.EnvParams:
+def make_params(
+    sim: base.SimConfig = base.SimConfig(),
+    max_steps: int = 640,
+    engine: str = "mjx",
+    threads: int | None = None,
+) -> base.EnvParams:
+    """Model and configuration table; engine `mjx` | `c` (MuJoCo C on `threads` host threads)."""
     mj, mx, layout = make_model(sim)
     configs = config_table()
     geom_size = np.repeat(mj.geom_size[None].astype(np.float32), len(configs), 0)
@@ -307,6 +313,7 @@ def make_params(sim: base.SimConfig = base.SimConfig(), max_steps: int = 640) ->
         config_names=CONFIG_NAMES,
         sim=sim,
         max_steps=max_steps,
+        c_engine=base.make_engine(mj, engine, threads),
     )
 
 
@@ -541,10 +548,8 @@ def reset(params: base.EnvParams, key: jax.Array, config_id: jax.Array) -> base.
         "failure_cause": jnp.zeros(len(FAILURE_CAUSES), bool),
         "diverged": jnp.zeros((), bool),
     }
-    model = base.env_model(params.model, info)
-    ctrl = robot.action_to_ctrl(home_action())
-    data = mjx.make_data(params.model).replace(qpos=qpos, ctrl=ctrl)
-    data = mjx.forward(model, data)
+    data = base.make_data(params, qpos, robot.action_to_ctrl(home_action()))
+    data = base.forward(params, data, info)
     obs, _, _, info = evaluate(params, data, info)
     false = jnp.zeros((), bool)
     return base.EnvState(

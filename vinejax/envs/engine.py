@@ -1,0 +1,257 @@
+"""Physics engines: MJX (one jitted program, for accelerators) and MuJoCo C (host threads, for CPUs).
+
+The task code (reset, observe, evaluate, the operators, segmentation) is jitted JAX
+over a data record and never knows which engine advanced it. Only three things
+differ, and `envs/base.py` routes them here:
+
+    make_data(params, qpos, ctrl)       a fresh data record
+    forward(params, data, info)         kinematics of a constructed state (reset)
+    physics(params, data, info, ctrl)   one control period of physics substeps
+
+With `mjx` these are `mjx.make_data`, `mjx.forward` and a `fori_loop` of `mjx.step`,
+so everything stays inside one XLA program. With `c` the data record is
+`KinematicData`: the physics state (qpos, qvel, act, qacc_warmstart, time, ctrl) and
+the kinematic arrays the task code reads (body, geom and site poses), shaped as MJX
+shapes them. A `jax.pure_callback` hands a batch of them to `CEngine`, which steps
+each environment in MuJoCo C (`mj_step` per substep) on a pool of host threads, one
+MjModel copy and MjData per thread. Per-environment model fields (the geometry a
+configuration or the hidden variation sets, `base.MODEL_FIELDS`) are written into
+the thread's model before each environment's substeps, so one compiled scene serves
+every configuration, exactly as the substituted `mjx.Model` does.
+
+Why mj_step per environment rather than `mujoco.rollout`: the task code needs the
+poses after each control period, which rollout does not return; `mj_step` releases
+the GIL, so threads scale, and reading MjData's poses costs microseconds against the
+~20 us of a physics step. MuJoCo C's poses after `mj_step` are those its last
+substep's forward pass computed, the same convention as `mjx.step`.
+
+Divergence: MuJoCo C resets a state whose accelerations blow up (warning
+mjWARN_BADQACC) instead of returning NaN; the engine reports such an environment as
+unstable and `base.advance` treats it as diverged (failed, last good state kept),
+as it does MJX's non-finite states.
+
+Reproducibility: every call writes the whole physics state and every per-environment
+model field, and each environment runs single-threaded, so the same inputs give
+bit-identical outputs whatever the thread count.
+"""
+
+from __future__ import annotations
+
+import concurrent.futures
+import copy
+import dataclasses
+import os
+import threading
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+
+from vinejax.types import pytree_dataclass
+
+MJX, C = "mjx", "c"
+ENGINES = (MJX, C)
+
+# physics state carried between control steps (all of mj_step's inputs that these scenes use)
+STATE_FIELDS = ("qpos", "qvel", "act", "qacc_warmstart", "time", "ctrl")
+# poses the task code reads, with MJX's shapes: [n, 3] positions, [n, 4] quats, [n, 3, 3] frames
+POSE_FIELDS = (
+    "xpos",
+    "xquat",
+    "xmat",
+    "geom_xpos",
+    "geom_xmat",
+    "site_xpos",
+    "site_xmat",
+)
+_UNSTABLE = tuple(
+    int(w)
+    for w in (
+        mujoco.mjtWarning.mjWARN_BADQPOS,
+        mujoco.mjtWarning.mjWARN_BADQVEL,
+        mujoco.mjtWarning.mjWARN_BADQACC,
+    )
+)
+
+
+def default_engine() -> str:
+    """`mjx` when JAX sees an accelerator, `c` otherwise."""
+    return MJX if jax.default_backend() != "cpu" else C
+
+
+def check_engine(name: str) -> str:
+    if name not in ENGINES:
+        raise ValueError(f"unknown engine {name!r}; valid: {', '.join(ENGINES)}")
+    return name
+
+
+@pytree_dataclass
+class KinematicData:
+    """What the C engine carries per environment: physics state + poses (MJX field names)."""
+
+    time: jax.Array  # float32[]
+    qpos: jax.Array  # [nq]
+    qvel: jax.Array  # [nv]
+    act: jax.Array  # [na]
+    qacc_warmstart: jax.Array  # [nv]
+    ctrl: jax.Array  # [nu]
+    xpos: jax.Array  # [nbody, 3]
+    xquat: jax.Array  # [nbody, 4]
+    xmat: jax.Array  # [nbody, 3, 3]
+    geom_xpos: jax.Array  # [ngeom, 3]
+    geom_xmat: jax.Array  # [ngeom, 3, 3]
+    site_xpos: jax.Array  # [nsite, 3]
+    site_xmat: jax.Array  # [nsite, 3, 3]
+
+    def replace(self, **changes) -> KinematicData:
+        """Like mjx.Data.replace, so task code builds states the same way on both engines."""
+        return dataclasses.replace(self, **changes)
+
+
+def _shapes(mj: mujoco.MjModel) -> dict[str, tuple[int, ...]]:
+    return {
+        "time": (),
+        "qpos": (mj.nq,),
+        "qvel": (mj.nv,),
+        "act": (mj.na,),
+        "qacc_warmstart": (mj.nv,),
+        "ctrl": (mj.nu,),
+        "xpos": (mj.nbody, 3),
+        "xquat": (mj.nbody, 4),
+        "xmat": (mj.nbody, 3, 3),
+        "geom_xpos": (mj.ngeom, 3),
+        "geom_xmat": (mj.ngeom, 3, 3),
+        "site_xpos": (mj.nsite, 3),
+        "site_xmat": (mj.nsite, 3, 3),
+    }
+
+
+class CEngine:
+    """MuJoCo C stepping of environment batches for one compiled scene, on host threads.
+
+    A resource holder (thread pool, scratch MjModel/MjData per thread), hashed by
+    identity so that it can sit in `EnvParams` as a static field: one jit cache entry
+    per engine. threads: worker threads (default: every core this process may use).
+    """
+
+    def __init__(self, mj: mujoco.MjModel, threads: int | None = None):
+        cores = _cores()
+        self.threads = max(1, int(threads or len(cores)))
+        self.model = mj
+        self.shapes = _shapes(mj)
+        self._scratch = [(copy.deepcopy(mj), mujoco.MjData(mj)) for _ in range(self.threads)]
+        self._pool = None
+        if self.threads > 1:
+            self._pool = concurrent.futures.ThreadPoolExecutor(
+                self.threads, thread_name_prefix="mujoco-c", initializer=_widen, initargs=(cores,)
+            )
+        self._lock = threading.Lock()
+
+    def __repr__(self) -> str:
+        return f"CEngine(threads={self.threads}, nq={self.model.nq}, ngeom={self.model.ngeom})"
+
+    # -- host side (numpy in, numpy out) -------------------------------------------
+
+    def run(
+        self, state: dict, fields: dict, substeps: int, frozen: np.ndarray | None = None
+    ) -> tuple[dict, np.ndarray]:
+        """Advances a batch: state {STATE_FIELDS: [n, ...]}, fields {model field: [n, ...]}.
+
+        substeps 0 runs mj_forward only (a constructed state's kinematics). frozen: bool[n]
+        environments to leave out (finished episodes, whose state the caller keeps); their
+        outputs are zeros. Returns (state and poses {name: [n, ...] float32}, unstable bool[n]).
+        """
+        n = state["qpos"].shape[0]
+        out = {k: np.zeros((n,) + s, np.float32) for k, s in self.shapes.items()}
+        unstable = np.zeros(n, bool)
+        live = np.arange(n) if frozen is None else np.flatnonzero(~frozen)
+        chunks = np.array_split(live, self.threads)
+        work = lambda k: self._run_chunk(k, chunks[k], state, fields, substeps, out, unstable)
+        with self._lock:  # the scratch models and datas are per thread, not per call
+            if self._pool is None or len(live) <= 1:
+                for k in range(len(chunks)):
+                    work(k)
+            else:
+                list(self._pool.map(work, range(len(chunks))))
+        return out, unstable
+
+    def _run_chunk(self, k, envs, state, fields, substeps, out, unstable) -> None:
+        m, d = self._scratch[k]
+        for i in envs:
+            for name, value in fields.items():
+                getattr(m, name)[:] = value[i]
+            d.qpos[:] = state["qpos"][i]
+            d.qvel[:] = state["qvel"][i]
+            d.act[:] = state["act"][i]
+            d.qacc_warmstart[:] = state["qacc_warmstart"][i]
+            d.ctrl[:] = state["ctrl"][i]
+            d.time = float(state["time"][i])
+            d.warning.number[:] = 0
+            if substeps == 0:
+                mujoco.mj_forward(m, d)
+            for _ in range(substeps):
+                mujoco.mj_step(m, d)
+                if any(d.warning.number[w] for w in _UNSTABLE):
+                    unstable[i] = True
+                    break
+            out["time"][i] = d.time
+            for name in ("qpos", "qvel", "act", "qacc_warmstart", "ctrl", "xpos", "xquat"):
+                out[name][i] = getattr(d, name)
+            out["geom_xpos"][i] = d.geom_xpos
+            out["site_xpos"][i] = d.site_xpos
+            out["xmat"][i] = d.xmat.reshape(-1, 3, 3)
+            out["geom_xmat"][i] = d.geom_xmat.reshape(-1, 3, 3)
+            out["site_xmat"][i] = d.site_xmat.reshape(-1, 3, 3)
+
+    # -- JAX side -------------------------------------------------------------------
+
+    def make_data(self, qpos: jax.Array, ctrl: jax.Array) -> KinematicData:
+        zeros = {k: jnp.zeros(s, jnp.float32) for k, s in self.shapes.items()}
+        return KinematicData(**{**zeros, "qpos": qpos, "ctrl": ctrl})
+
+    def advance(
+        self, data: KinematicData, fields: dict, substeps: int, frozen=False
+    ) -> tuple[KinematicData, jax.Array]:
+        """(data after `substeps` physics steps, unstable bool[]) for one environment;
+        vmaps into one host call for the whole batch. A frozen environment is not stepped
+        (its outputs are zeros: the caller keeps its state)."""
+        state = {k: getattr(data, k) for k in STATE_FIELDS}
+        frozen = jnp.asarray(frozen, bool)
+        result = (
+            {k: jax.ShapeDtypeStruct(s, jnp.float32) for k, s in self.shapes.items()},
+            jax.ShapeDtypeStruct((), jnp.bool_),
+        )
+
+        def host(state, fields, frozen):
+            lead = state["qpos"].shape[:-1]  # vmapped axes, flattened for the engine
+            n = int(np.prod(lead))
+            flat = lambda tree: {
+                k: np.asarray(v).reshape((n,) + np.shape(v)[len(lead) :]) for k, v in tree.items()
+            }
+            frozen = np.asarray(frozen).reshape(n)
+            out, unstable = self.run(flat(state), flat(fields), substeps, frozen)
+            out = {k: v.reshape(lead + v.shape[1:]) for k, v in out.items()}
+            return out, unstable.reshape(lead)
+
+        out, unstable = jax.pure_callback(
+            host, result, state, fields, frozen, vmap_method="broadcast_all"
+        )
+        return KinematicData(**out), unstable
+
+
+def _cores() -> list[int]:
+    """Cores this program may use: those the first configured process had (vinejax.runtime
+    pins JAX's own threads to one core on CPUs) or this process's affinity."""
+    allowed = os.environ.get("VINEJAX_CPUS")
+    if allowed:
+        return [int(c) for c in allowed.split(",")]
+    if hasattr(os, "sched_getaffinity"):
+        return sorted(os.sched_getaffinity(0))
+    return list(range(os.cpu_count() or 1))
+
+
+def _widen(cores: list[int]) -> None:
+    """A worker thread may run on every allowed core (the XLA threads stay pinned)."""
+    if hasattr(os, "sched_setaffinity"):
+        os.sched_setaffinity(0, set(cores))
