@@ -1,19 +1,30 @@
 """Tree-search latency and plans/s: vinejax.system2.search against mctx.gumbel_muzero_policy.
 
-Both searches get the same three model calls (propose, predict, value) and the same
-number of node expansions per tree: vinejax runs M rounds of B leaves x K children
-(M * B * K expansions); mctx runs M * B * K simulations over K actions, each one
-expansion (predict + value at the new node, propose for its prior).
+The comparison is batched best-first search against sequential MCTS at equal tree size:
+vinejax runs M rounds of B leaves x K children (1 + M B K nodes, one model call per
+round over all B or B K rows of a problem); mctx runs S = M B K simulations over K
+actions, one expansion each (1 + S nodes, one row per call and problem). Equal tree
+size is not equal model work: mctx asks for proposals at every expanded node, vinejax
+once per selected leaf, so every row records model rows per search (and FLOPs for the
+transformer) and the ratios are given raw and per unit of work (`model_rows`):
+
+    vinejax  propose M B,      predict M B K,  value 1 + M B K
+    mctx     propose 1 + S,    predict S,      value 1 + S
+
+Loops: "vinejax" runs its rounds in a lax.fori_loop, "vinejax_unrolled" with
+SearchConfig.unroll=True; "mctx" runs its simulations in mctx's default fori_loop,
+"mctx_unrolled" passes an unrolled one as `loop_fn`; inside a simulation mctx's descent
+and backup are data-dependent lax.while_loops either way (mctx has no option for them).
 
 Models:
   null         hashes of the tokens: the cost of the tree machinery alone.
-  transformer  a small random-weight System 2 stand-in (vinejax.nn, bf16 on GPU) reading
-               the whole path: instruction + s0 + n_0 e_0 ... n_d as a right-aligned
-               sequence of a few hundred tokens. propose: prefill + K first edge tokens
-               continued greedily with a KV cache; predict: prefill + greedy decoding of
-               the node string with a KV cache; value: one forward, sigmoid head.
-Transformer searches run over problem chunks (lax.map) so that one model call sees at
-most --max-rows rows (attention logits of a few hundred tokens are large).
+  transformer  vinejax.system2.standin, a small random-weight System 2 stand-in (bf16 on
+               GPU) reading the whole path as a right-aligned row of a few hundred tokens.
+Transformer searches run over problem chunks (lax.map) of the same size on both sides:
+the most problems whose largest vinejax call (B K rows) fits --max-rows rows.
+
+compile_s is compile only (`common.COMPILE_S`); every timed sample is kept. Each row is
+stamped with its device, date, commit and setup; --append refuses a file from another card.
 
     python bench/search.py            # full sweep on the default device
     python bench/search.py --quick    # tiny shapes, a CPU smoke test
@@ -23,31 +34,37 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import datetime
+import functools
 import json
 from pathlib import Path as FilePath
 
 import jax
 import jax.numpy as jnp
-from common import median_latency, run_info
+from common import measure, run_info, write_result
 
-from vinejax import io, nn, optim
+from vinejax import io, nn
 from vinejax.system2 import Path, SearchConfig, SearchModels, SearchRoot, search_batch
+from vinejax.system2.standin import Shapes, StandIn, flops_per_row, init_stand_in, stand_in_models
 from vinejax.system2.tree import extend_paths
 
-DONE, FAIL = 1, 2  # token ids: an edge starting with DONE is `<done>`; a node with FAIL is in F
-
-
-@dataclasses.dataclass(frozen=True)
-class Shapes:
-    instruction: int  # tokens
-    state: int  # s0 tokens
-    node: int
-    edge: int
-    vocab: int
-
-
+IMPLS = ("vinejax", "vinejax_unrolled", "mctx", "mctx_unrolled")
+SEEDS = {"params": 0, "roots": 1, "search": 2}
 FULL_SHAPES = Shapes(instruction=32, state=16, node=48, edge=6, vocab=512)
 QUICK_SHAPES = Shapes(instruction=6, state=4, node=8, edge=3, vocab=64)
+COMPARISON = (
+    "batched best-first search (vinejax: M rounds x B leaves x K children, one model call "
+    "per round over the batch) against sequential MCTS (mctx gumbel_muzero_policy: "
+    "S = M*B*K simulations, one expansion each) at equal tree size (1 + M*B*K nodes); "
+    "equal tree size is not equal model work, see model_rows and the work-normalised ratios"
+)
+LOOPS = {
+    "vinejax": "lax.fori_loop over the M rounds (SearchConfig.unroll=False)",
+    "vinejax_unrolled": "the M rounds unrolled (SearchConfig.unroll=True)",
+    "mctx": "mctx's lax.fori_loop over simulations; descent and backup are lax.while_loops",
+    "mctx_unrolled": "simulations unrolled via loop_fn; descent and backup stay "
+    "data-dependent lax.while_loops (mctx has no option for them)",
+}
 
 
 def make_roots(key, shapes: Shapes, batch: int) -> SearchRoot:
@@ -90,136 +107,6 @@ def null_models(shapes: Shapes, proposals: int) -> SearchModels:
     return SearchModels(propose, predict, value)
 
 
-# ----------------------------------------------------------------------------- transformer
-
-
-@dataclasses.dataclass(frozen=True)
-class StandIn:
-    lm: nn.TransformerConfig
-    shapes: Shapes
-    depth: int  # D: path slots
-    proposals: int
-    dtype: str = "bfloat16"
-
-    @property
-    def context(self) -> int:
-        """T: prefix + D + 1 (node, edge) slots."""
-        s = self.shapes
-        return s.instruction + s.state + (self.depth + 1) * (s.node + s.edge)
-
-
-def init_stand_in(key, cfg: StandIn):
-    kl, kv = jax.random.split(key)
-    params = {
-        "lm": nn.init_transformer(kl, cfg.lm),
-        "value": nn.init_dense(kv, nn.DenseConfig(cfg.lm.d_model, 1)),
-    }
-    return optim.cast_floating(params, jnp.dtype(cfg.dtype))
-
-
-def _sequence(cfg: StandIn, root: SearchRoot, path: Path, edge=None):
-    """Right-aligned rows [n, T]: instruction, s0, n_0, e_0, ..., n_d (and `edge` after n_d).
-
-    Right alignment puts every row's last token at slot T - 1, so decoding appends at the
-    same cache slots for all rows. Returns (tokens, positions, valid) all [n, T].
-    """
-    s, n, t = cfg.shapes, path.length.shape[0], cfg.context
-    edges = jnp.concatenate([path.edges, jnp.zeros((n, 1, s.edge), path.edges.dtype)], 1)
-    real = s.instruction + s.state + path.length * (s.node + s.edge) + s.node
-    if edge is not None:
-        slot = jnp.arange(cfg.depth + 1)[None, :, None] == path.length[:, None, None]
-        edges = jnp.where(slot, edge[:, None, :], edges)
-        real = real + s.edge
-    body = jnp.concatenate([path.nodes, edges], -1).reshape(n, -1)
-    prefix = jnp.concatenate([root.instruction, root.state])
-    tokens = jnp.concatenate([jnp.broadcast_to(prefix, (n, prefix.shape[0])), body], -1)
-    shift = (t - real)[:, None]
-    slots = jnp.arange(t)[None, :]
-    tokens = jnp.take_along_axis(tokens, (slots - shift) % t, axis=1)
-    return tokens, jnp.maximum(slots - shift, 0), slots >= shift
-
-
-def _prefill(cfg: StandIn, params, tokens, positions, valid, extra: int):
-    """Runs the rows into a KV cache with `extra` free slots; returns (last hidden, cache, valid)."""
-    n, t = tokens.shape
-    dtype = jnp.dtype(cfg.dtype)
-    cache = nn.init_stack_cache(cfg.lm, n, t + extra, dtype)
-    valid = jnp.concatenate([valid, jnp.ones((n, extra), bool)], -1)
-    mask = (jnp.arange(t + extra)[None, :] <= jnp.arange(t)[:, None])[None] & valid[:, None, :]
-    h, cache = nn.apply_transformer(params, cfg.lm, tokens, positions, mask, cache, dtype)
-    return h[:, -1], cache, valid
-
-
-def _decode(cfg: StandIn, params, first, cache, valid, position, steps: int):
-    """Greedy continuation of `first` tokens [n] for steps - 1 more tokens.
-
-    Returns (tokens int[n, steps], mean log-probability of tokens 1.. [n]).
-    """
-    n, dtype = first.shape[0], jnp.dtype(cfg.dtype)
-    start = cache["end"]
-
-    def step(i, carry):
-        cache, tok, out, logp = carry
-        slot = start + i
-        mask = (jnp.arange(valid.shape[1]) <= slot)[None, None, :] & valid[:, None, :]
-        h, cache = nn.apply_transformer(
-            params, cfg.lm, tok[:, None], (position + 1 + i)[:, None], mask, cache, dtype
-        )
-        lp = jax.nn.log_softmax(nn.lm_logits(params, cfg.lm, h[:, 0]))
-        nxt = jnp.argmax(lp, -1).astype(jnp.int32)
-        out = jax.lax.dynamic_update_slice(out, nxt[:, None], (0, i + 1))
-        return cache, nxt, out, logp + jnp.take_along_axis(lp, nxt[:, None], 1)[:, 0]
-
-    out = jnp.zeros((n, steps), jnp.int32).at[:, 0].set(first)
-    init = (cache, first, out, jnp.zeros((n,), jnp.float32))
-    _, _, out, logp = jax.lax.fori_loop(0, steps - 1, step, init)
-    return out, logp / max(steps - 1, 1)
-
-
-def stand_in_models(cfg: StandIn) -> SearchModels:
-    s, p = cfg.shapes, cfg.proposals
-
-    def propose(params, key, root, path):
-        lm = params["lm"]
-        tokens, positions, valid = _sequence(cfg, root, path)
-        h, cache, valid = _prefill(cfg, lm, tokens, positions, valid, s.edge)
-        lp = jax.nn.log_softmax(nn.lm_logits(lm, cfg.lm, h))
-        first_lp, first = jax.lax.top_k(lp, p)  # [n, P]: P distinct first tokens
-        rep = lambda x: jnp.repeat(x, p, axis=0)
-        cache = {
-            "k": jnp.repeat(cache["k"], p, 1),
-            "v": jnp.repeat(cache["v"], p, 1),
-            "end": cache["end"],
-        }
-        edges, rest_lp = _decode(
-            cfg, lm, first.reshape(-1), cache, rep(valid), rep(positions[:, -1]), s.edge
-        )
-        n = path.length.shape[0]
-        logp = (first_lp.reshape(-1) + rest_lp * (s.edge - 1)) / s.edge
-        edges = edges.reshape(n, p, s.edge)
-        return edges, jnp.exp(logp).reshape(n, p), edges[..., 0] == DONE
-
-    def predict(params, root, path, edge):
-        lm = params["lm"]
-        tokens, positions, valid = _sequence(cfg, root, path, edge)
-        h, cache, valid = _prefill(cfg, lm, tokens, positions, valid, s.node)
-        first = jnp.argmax(nn.lm_logits(lm, cfg.lm, h), -1).astype(jnp.int32)
-        node, _ = _decode(cfg, lm, first, cache, valid, positions[:, -1], s.node)
-        return node, node[:, 0] == FAIL
-
-    def value(params, root, path):
-        tokens, positions, valid = _sequence(cfg, root, path)
-        t = tokens.shape[1]
-        mask = (jnp.arange(t)[None, :] <= jnp.arange(t)[:, None])[None] & valid[:, None, :]
-        h, _ = nn.apply_transformer(
-            params["lm"], cfg.lm, tokens, positions, mask, dtype=jnp.dtype(cfg.dtype)
-        )
-        logit = nn.apply_dense(params["value"], h[:, -1], out_dtype=jnp.float32)[:, 0]
-        return jax.nn.sigmoid(logit)
-
-    return SearchModels(propose, predict, value)
-
-
 # ----------------------------------------------------------------------------- searches
 
 
@@ -235,6 +122,9 @@ def vinejax_search(models: SearchModels, cfg: SearchConfig):
 
 def mctx_search(models: SearchModels, cfg: SearchConfig):
     """(params, roots [P], key) -> PolicyOutput: gumbel MuZero with the same model calls.
+
+    cfg.unroll unrolls mctx's loop over simulations (its `loop_fn`); the descent and the
+    backup inside a simulation stay data-dependent `lax.while_loop`s.
 
     A node's embedding is its path (so history-conditioned models see what they see in
     vinejax) plus its K proposals; an action picks one proposal. Terminal edges and
@@ -297,6 +187,9 @@ def mctx_search(models: SearchModels, cfg: SearchConfig):
             num_simulations=sims,
             max_depth=d,
             max_num_considered_actions=k,
+            loop_fn=functools.partial(jax.lax.fori_loop, unroll=True)
+            if cfg.unroll
+            else jax.lax.fori_loop,
         )
 
     return run
@@ -317,46 +210,135 @@ def chunked(run, batch: int, chunk: int):
     return go
 
 
-# ----------------------------------------------------------------------------- timing
+# ----------------------------------------------------------------------------- work and timing
 
 
-def bench_row(impl, model, k, batch, args, shapes) -> dict:
+def model_rows(impl: str, cfg: SearchConfig) -> dict[str, int]:
+    """Rows each model call runs per problem and search, as executed (static shapes)."""
+    b, k, m = cfg.frontier, cfg.width, cfg.iterations
+    if impl.startswith("vinejax"):
+        rows = {"propose": m * b, "predict": m * b * k, "value": 1 + m * b * k}
+    else:
+        sims = m * b * k
+        rows = {"propose": 1 + sims, "predict": sims, "value": 1 + sims}
+    return {**rows, "total": sum(rows.values())}
+
+
+def search_chunk(model: str, batch: int, cfg: SearchConfig, max_rows: int) -> int:
+    """Problems per lax.map step, the same for every impl: all of them for the null model."""
+    if model == "null":
+        return batch
+    chunk = max(1, min(batch, max_rows // cfg.children_per_round))
+    while batch % chunk:
+        chunk -= 1
+    return chunk
+
+
+def bench_row(impl: str, model: str, k: int, batch: int, args, shapes: Shapes) -> dict:
     cfg = SearchConfig(
         iterations=args.iterations,
         frontier=args.frontier,
         width=k,
         node_len=shapes.node,
         edge_len=shapes.edge,
-        unroll=True,
+        unroll=impl.endswith("_unrolled"),
     )
+    rows = model_rows(impl, cfg)
     if model == "null":
-        models, params, chunk = null_models(shapes, k), None, batch
+        models, params, flops = null_models(shapes, k), None, None
     else:
         stand_in = StandIn(args.lm, shapes, cfg.depth, k, args.dtype)
         models = stand_in_models(stand_in)
-        params = jax.jit(init_stand_in, static_argnums=1)(jax.random.key(0), stand_in)
-        rows = cfg.children_per_round if impl == "vinejax" else 1
-        chunk = max(1, min(batch, args.max_rows // rows))
-        while batch % chunk:
-            chunk -= 1
-    run = (vinejax_search if impl == "vinejax" else mctx_search)(models, cfg)
+        params = jax.jit(init_stand_in, static_argnums=1)(jax.random.key(SEEDS["params"]), stand_in)
+        per_row = flops_per_row(stand_in)
+        flops = sum(rows[c] * per_row[c] for c in per_row)
+    chunk = search_chunk(model, batch, cfg, args.max_rows)
+    run = (vinejax_search if impl.startswith("vinejax") else mctx_search)(models, cfg)
     fn = jax.jit(chunked(run, batch, chunk))
-    roots = make_roots(jax.random.key(1), shapes, batch)
-    compile_s, latency, runs = median_latency(
-        fn, params, roots, jax.random.key(2), repeats=args.repeats, budget_s=args.budget_s
+    roots = make_roots(jax.random.key(SEEDS["roots"]), shapes, batch)
+    timing = measure(
+        fn,
+        params,
+        roots,
+        jax.random.key(SEEDS["search"]),
+        repeats=args.repeats,
+        budget_s=args.budget_s,
     )
+    latency = timing.median_s
     return {
         "impl": impl,
         "model": model,
         "k": k,
         "batch": batch,
         "expansions": cfg.iterations * cfg.frontier * k,
+        "tree_nodes": cfg.capacity,
+        "model_rows": rows,
+        "model_flops": flops,
         "latency_ms": 1e3 * latency,
         "plans_per_s": batch / latency,
-        "compile_s": compile_s,
-        "runs": runs,
+        "compile_s": timing.compile_s,
+        "runs": len(timing.samples_s),
         "chunk": chunk,
+        "timing": timing.to_json(),
     }
+
+
+def ratios(rows: list[dict]) -> list[dict]:
+    """mctx over vinejax at equal (model, K, batch), raw and per unit of model work.
+
+    per_row: (mctx latency / mctx rows) / (vinejax latency / vinejax rows) per problem;
+    per_flop likewise with FLOPs (transformer only). Above 1: vinejax is faster.
+    """
+    timed = {(r["impl"], r["model"], r["k"], r["batch"]): r for r in rows if "latency_ms" in r}
+    out = []
+    for (impl, model, k, batch), v in sorted(timed.items()):
+        if not impl.startswith("vinejax"):
+            continue
+        loop = impl.removeprefix("vinejax")
+        for other in dict.fromkeys(("mctx" + loop, "mctx")):
+            m = timed.get((other, model, k, batch))
+            if m is None:
+                continue
+            raw = m["latency_ms"] / v["latency_ms"]
+            row_work = m["model_rows"]["total"] / v["model_rows"]["total"]
+            flop_work = m["model_flops"] / v["model_flops"] if v["model_flops"] else None
+            out.append(
+                {
+                    "vinejax": impl,
+                    "mctx": other,
+                    "model": model,
+                    "k": k,
+                    "batch": batch,
+                    "latency": raw,
+                    "work_rows": row_work,
+                    "per_row": raw / row_work,
+                    "work_flops": flop_work,
+                    "per_flop": None if flop_work is None else raw / flop_work,
+                }
+            )
+    return out
+
+
+# ----------------------------------------------------------------------------- main
+
+
+def load_for_append(out: FilePath, device: str) -> tuple[list[dict], list[dict]]:
+    """(rows, earlier runs' provenance) of an existing result; refuses another card's file."""
+    if not out.exists():
+        return [], []
+    old = json.loads(out.read_text())
+    legacy = {"device": old.get("device"), "date": old.get("date")}
+    rows = [r if "run" in r else {**r, "run": legacy} for r in old.get("rows", [])]
+    cards = sorted({r["run"].get("device") for r in rows} | {old.get("device")} - {None})
+    if any(card != device for card in cards):
+        raise SystemExit(
+            f"--append: {out} holds rows measured on {', '.join(map(repr, cards))}; this run is "
+            f"on {device!r}. Write to another --out, or drop --append to start the file afresh."
+        )
+    earlier = old.get("earlier_runs", []) + [
+        {k: v for k, v in old.items() if k not in ("rows", "ratios", "earlier_runs")}
+    ]
+    return rows, earlier
 
 
 def main():
@@ -365,17 +347,18 @@ def main():
     ap.add_argument("--batches", default=None, help="problem batches (default 1,64,1024,8192)")
     ap.add_argument("--ks", default=None, help="expansion widths K (default 1,2,3,4,5)")
     ap.add_argument("--models", default="null,transformer")
-    ap.add_argument("--impls", default="vinejax,mctx")
+    ap.add_argument("--impls", default=",".join(IMPLS), help=f"any of {', '.join(IMPLS)}")
     ap.add_argument("--iterations", type=int, default=4, help="M rounds (vinejax)")
     ap.add_argument("--frontier", type=int, default=2, help="B leaves per round (vinejax)")
-    ap.add_argument("--repeats", type=int, default=None, help="timed runs per row (median)")
-    ap.add_argument(
-        "--budget-s", type=float, default=20.0, help="timing seconds per row (>= 3 runs)"
-    )
+    ap.add_argument("--repeats", type=int, default=10, help="timed runs per row (>= 10 kept)")
+    ap.add_argument("--budget-s", type=float, default=20.0, help="timing seconds per row")
     ap.add_argument("--max-rows", type=int, default=4096, help="rows per transformer call")
     ap.add_argument("--out", default=None, help="default bench/results/search[_quick].json")
     ap.add_argument("--append", action="store_true", help="merge rows into an existing --out")
     args = ap.parse_args()
+    impls = args.impls.split(",")
+    if unknown := sorted(set(impls) - set(IMPLS)):
+        ap.error(f"unknown impls {unknown}; known: {', '.join(IMPLS)}")
 
     shapes = QUICK_SHAPES if args.quick else FULL_SHAPES
     if args.quick:
@@ -383,74 +366,98 @@ def main():
     else:
         args.lm = nn.TransformerConfig(shapes.vocab, 128, 2, 4, 1, 512)
     args.dtype = "float32" if jax.default_backend() == "cpu" else "bfloat16"
-    batches = [
-        int(b) for b in (args.batches or ("1,4" if args.quick else "1,64,1024,8192")).split(",")
-    ]
+    default_batches = "1,4" if args.quick else "1,64,1024,8192"
+    batches = [int(b) for b in (args.batches or default_batches).split(",")]
     ks = [int(k) for k in (args.ks or ("1,3" if args.quick else "1,2,3,4,5")).split(",")]
-    repeats = args.repeats or (3 if args.quick else 10)
-    args.repeats = repeats
     out = FilePath(args.out or f"bench/results/search{'_quick' if args.quick else ''}.json")
 
-    result = {
-        **run_info("mctx"),
-        "setup": {
-            "iterations": args.iterations,
-            "frontier": args.frontier,
-            "shapes": dataclasses.asdict(shapes),
-            "transformer": io.config_to_json(args.lm),
-            "dtype": args.dtype,
-            "max_rows": args.max_rows,
-            "repeats": repeats,
-            "mctx_policy": "gumbel_muzero_policy, num_actions=K, num_simulations=M*B*K",
-        },
-        "rows": [],
+    info = run_info("mctx", seeds=SEEDS)
+    setup = {
+        "iterations": args.iterations,
+        "frontier": args.frontier,
+        "shapes": dataclasses.asdict(shapes),
+        "transformer": io.config_to_json(args.lm),
+        "dtype": args.dtype,
+        "max_rows": args.max_rows,
+        "repeats": args.repeats,
+        "budget_s": args.budget_s,
+        "mctx_policy": "gumbel_muzero_policy, num_actions=K, num_simulations=M*B*K, "
+        "max_num_considered_actions=K",
     }
-    if args.append and out.exists():
-        result["rows"] = json.loads(out.read_text())["rows"]
+    rows, earlier = load_for_append(out, info["device"]) if args.append else ([], [])
+    result = {
+        **info,
+        "setup": setup,
+        "comparison": COMPARISON,
+        "loops": LOOPS,
+        "model_rows_per_search": {
+            "vinejax": "propose M*B, predict M*B*K, value 1 + M*B*K",
+            "mctx": "propose 1 + S, predict S, value 1 + S (S = M*B*K)",
+        },
+        "model_flops": "transformer only, per problem and search: vinejax.system2.standin."
+        "flops_per_row (matmul FLOPs as executed) times model_rows",
+        "chunking": "transformer: the same problems per lax.map step on every impl (the most "
+        "whose B*K-row vinejax calls fit max_rows); null: no chunking",
+        "earlier_runs": earlier,
+        "rows": rows,
+    }
+    stamp = {
+        "device": info["device"],
+        "backend": info["backend"],
+        "commit": info["git"]["commit"],
+        "dirty": info["git"]["dirty"],
+    }
     key = lambda r: (r["impl"], r["model"], r["k"], r["batch"])
 
     print(
-        f"device {result['device']} ({result['backend']}), {args.iterations} rounds x {args.frontier} leaves"
+        f"device {info['device']} ({info['backend']}), {args.iterations} rounds x "
+        f"{args.frontier} leaves"
     )
     print(
-        f"{'impl':8} {'model':11} {'K':>2} {'batch':>5} {'exp':>4} {'latency ms':>11} {'plans/s':>11} {'compile s':>9}"
+        f"{'impl':16} {'model':11} {'K':>2} {'batch':>5} {'rows':>5} {'latency ms':>11} "
+        f"{'plans/s':>11} {'compile s':>9}"
     )
     for model in args.models.split(","):
         for k in ks:
             for batch in batches:
-                for impl in args.impls.split(","):
+                for impl in impls:
                     try:
                         row = bench_row(impl, model, k, batch, args, shapes)
                     except Exception as e:  # e.g. out of memory: record it, go on
-                        row = {
-                            "impl": impl,
-                            "model": model,
-                            "k": k,
-                            "batch": batch,
-                            "error": repr(e)[:500],
-                        }
+                        row = {"impl": impl, "model": model, "k": k, "batch": batch}
+                        row["error"] = repr(e)[:500]
                         print(
-                            f"{impl:8} {model:11} {k:2d} {batch:5d}  failed: {row['error'][:120]}"
+                            f"{impl:16} {model:11} {k:2d} {batch:5d}  failed: {row['error'][:120]}"
                         )
                     else:
                         print(
-                            f"{impl:8} {model:11} {k:2d} {batch:5d} {row['expansions']:4d} "
-                            f"{row['latency_ms']:11.3f} {row['plans_per_s']:11.1f} {row['compile_s']:9.1f}"
+                            f"{impl:16} {model:11} {k:2d} {batch:5d} {row['model_rows']['total']:5d} "
+                            f"{row['latency_ms']:11.3f} {row['plans_per_s']:11.1f} "
+                            f"{row['compile_s']:9.1f}"
                         )
+                    row["run"] = {**stamp, "date": _now()}
+                    row["setup"] = setup
                     result["rows"] = [r for r in result["rows"] if key(r) != key(row)] + [row]
-                    io.atomic_write_json(out, result)  # after every row: a timeout keeps what ran
-    _print_ratios(result["rows"])
+                    result["ratios"] = ratios(result["rows"])
+                    write_result(out, result)  # after every row: a timeout keeps what ran
+    _print_ratios(result["ratios"])
+    write_result(out, result, complete=True)
     print(f"wrote {out}")
 
 
-def _print_ratios(rows):
-    timed = {(r["impl"], r["model"], r["k"], r["batch"]): r for r in rows if "latency_ms" in r}
-    pairs = [(k, v, timed.get(("mctx", *k[1:]))) for k, v in timed.items() if k[0] == "vinejax"]
-    pairs = [(k, v, m) for k, v, m in pairs if m is not None]
-    if pairs:
-        print("\nmctx latency / vinejax latency (equal expansions):")
-        for (_, model, k, batch), v, m in sorted(pairs):
-            print(f"  {model:11} K={k} batch={batch:5d}: {m['latency_ms'] / v['latency_ms']:7.2f}x")
+def _now() -> str:
+    return datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds")
+
+
+def _print_ratios(ratios: list[dict]):
+    if ratios:
+        print("\nmctx latency / vinejax latency at equal tree size: raw, per model row, per FLOP")
+        for r in ratios:
+            flop = "" if r["per_flop"] is None else f" {r['per_flop']:7.2f}x"
+            print(
+                f"  {r['mctx']:13} / {r['vinejax']:16} {r['model']:11} K={r['k']} "
+                f"batch={r['batch']:5d}: {r['latency']:7.2f}x {r['per_row']:7.2f}x{flop}"
+            )
 
 
 if __name__ == "__main__":
