@@ -117,10 +117,12 @@ def _run(*cmd: str, cwd=None) -> str | None:
 
 
 def _git() -> dict:
-    """Commit and dirty flag of the checkout; on a copy without .git, $VINEJAX_COMMIT."""
+    """Commit and dirty flag of the checkout; on a copy without .git (the GPU machine's),
+    $VINEJAX_COMMIT and $VINEJAX_DIRTY ("0" / "1") where the caller set them, else null."""
     commit = _run("git", "rev-parse", "HEAD", cwd=REPO)
     if commit is None:
-        return {"commit": os.environ.get("VINEJAX_COMMIT"), "dirty": None, "source": "env"}
+        dirty = {"0": False, "1": True}.get(os.environ.get("VINEJAX_DIRTY", ""))
+        return {"commit": os.environ.get("VINEJAX_COMMIT"), "dirty": dirty, "source": "env"}
     status = _run("git", "status", "--porcelain", cwd=REPO) or ""
     changed = [line[3:] for line in status.splitlines()]
     return {"commit": commit.strip(), "dirty": bool(changed), "changed": changed, "source": "git"}
