@@ -1,119 +1,285 @@
-"""Environment throughput: ctrl-steps/s (one 20 Hz step with its physics substeps).
+"""Environment throughput with the scripted operator in the loop, per engine.
 
-Random smooth actions (per-environment sinusoids around the home pose, the
-gripper opening and closing) over a batch that cycles through every
-configuration of the task. Reports compile time and peak device memory too.
+What is timed is the real collection path: `collect.simulate` (operator act -> env step,
+vmapped, one while loop) continued from mid-episode states. A batch is a balanced
+schedule over every path and configuration of the task; it is first advanced
+`--warmup-steps` control steps (reach, grasp, carry: contacts on), then the same
+`--steps`-step continuation from those states is timed `--repeats` times (every sample
+kept). Params are arguments of the jitted program, as in collection, not constants.
 
-    python bench/envs.py --task plug                 # batches 1024, 4096, 16384
-    python bench/envs.py --task plug --quick         # a CPU smoke test
+Rates count live control steps only: an episode that finishes inside the window stops
+counting (finished episodes are frozen), and the fractions of episodes done, failed and
+diverged by the end of the window are reported. Memory is the compiled program's own
+(`memory_analysis`: arguments + outputs + temporaries), not a process high-water mark.
+
+Side by side in one run:
+- `--engine c` (CPUs): the C engine at 1 thread and at every core, raw MuJoCo C physics on
+  the same states (`mujoco.rollout`, the same substeps with the control held: what the
+  C engine could at best reach), and MJX on the same CPU at `--mjx-batches` with the
+  same protocol. Writes bench/results/env_c.json.
+- `--engine mjx` (accelerators): MJX at `--batches`, and a C-engine reference row on the
+  host's cores in the same run. Writes bench/results/env_{task}.json.
+
+    python bench/envs.py --engine c --task all        # CPU: C vs raw C vs MJX-on-CPU
+    python bench/envs.py --engine mjx --task plug     # GPU: batches 1024 ... 16384
+    python bench/envs.py --engine c --quick           # a smoke test
 """
 
 from __future__ import annotations
 
 import argparse
-import dataclasses
-import importlib
+import copy
+import os
 import time
 
 import jax
 import jax.numpy as jnp
-from common import median_latency, peak_memory_bytes, run_info
+import mujoco
+import mujoco.rollout
+import numpy as np
+from common import measure, run_info, write_result
 
-from vinejax import io
-from vinejax.envs import base, robot
+from vinejax import runtime
+from vinejax.data import collect
+from vinejax.envs import base, drawer, engine, plug
 
-
-def smooth_actions(key, batch: int, steps: int, ctrl_dt: float) -> jax.Array:
-    """[steps, batch, 7]: each joint a sinusoid of 0.3-1.0 Hz, 0.15-0.35 rad around home."""
-    kf, kp, ka = jax.random.split(key, 3)
-    freq = jax.random.uniform(kf, (batch, 7), minval=0.3, maxval=1.0)
-    phase = jax.random.uniform(kp, (batch, 7), maxval=2 * jnp.pi)
-    amp = jax.random.uniform(ka, (batch, 7), minval=0.15, maxval=0.35)
-    t = jnp.arange(steps)[:, None, None] * ctrl_dt
-    wave = jnp.sin(2 * jnp.pi * freq * t + phase)
-    home = jnp.concatenate([jnp.array(robot.HOME_Q), jnp.zeros(1)])
-    arm = home[:6] + amp[None, :, :6] * wave[..., :6]
-    grip = (wave[..., 6:] > 0).astype(jnp.float32)
-    return jnp.concatenate([arm, grip], axis=-1)
+TASKS = {"plug": plug, "drawer": drawer}
 
 
-def bench_batch(task, params, batch: int, steps: int, repeats: int) -> dict:
-    ids = jnp.arange(batch, dtype=jnp.int32) % len(params.config_names)
-    states = jax.jit(jax.vmap(task.reset, in_axes=(None, 0, 0)))(
-        params, jax.random.split(jax.random.key(0), batch), ids
+def _loop(task, params, state, op, n_steps):
+    """`collect.simulate`'s loop (operator act -> env step until n_steps or all done),
+    returning the states, which the outcome alone drops."""
+    tick = jax.vmap(lambda s, o: collect._tick(task, params, s, o)[:2])
+
+    def body(carry):
+        t, s, o = carry
+        s, o = tick(s, o)
+        return t + 1, s, o
+
+    def running(carry):
+        return (carry[0] < n_steps) & ~jnp.all(carry[1].done)
+
+    _, state, op = jax.lax.while_loop(running, body, (jnp.zeros((), jnp.int32), state, op))
+    return state, op
+
+
+simulate = jax.jit(_loop, static_argnums=(0, 4))
+
+
+def start_batch(task, params, batch: int, warmup_steps: int, seed: int = 0):
+    """(state [B], operator [B]) of a balanced batch, `warmup_steps` into its episodes."""
+    sched = collect.balanced_schedule(task, batch)
+    idx = np.arange(batch) % len(sched)
+    start = jax.jit(jax.vmap(lambda *a: collect._start(task, params, *a)))
+    state, op = start(
+        jax.random.split(jax.random.key(seed), batch),
+        jnp.asarray(sched.config_ids[idx]),
+        collect.ops.profile_batch(jnp.asarray(sched.profile_ids[idx])),
+        jnp.asarray(sched.plans[idx]),
+        jnp.asarray(sched.plan_lens[idx]),
     )
-    actions = smooth_actions(jax.random.key(1), batch, steps, params.sim.ctrl_dt)
-    step = jax.vmap(task.step, in_axes=(None, 0, 0))
+    return simulate(task, params, state, op, warmup_steps) if warmup_steps else (state, op)
 
-    @jax.jit
-    def run(states, actions):
-        final, _ = jax.lax.scan(lambda s, a: (step(params, s, a), None), states, actions)
-        return final.obs
 
-    compile_s, dt, runs = median_latency(run, states, actions, repeats=repeats, budget_s=60.0)
-    obs = run(states, actions)
+def time_engine(task, params, batch: int, steps: int, warmup_steps: int, repeats: int) -> dict:
+    """One row: the operator-in-the-loop continuation of a mid-episode batch."""
+    state, op = start_batch(task, params, batch, warmup_steps)
+    fn = lambda s, o: simulate(task, params, s, o, steps)
+    compiled = simulate.lower(task, params, state, op, steps).compile()
+    timing = measure(fn, state, op, repeats=repeats, budget_s=120.0)
+    final, _ = fn(state, op)
+    live = int(np.sum(np.asarray(final.step) - np.asarray(state.step)))
+    mem = compiled.memory_analysis()
+    done = np.asarray(final.done)
     return {
         "batch": batch,
         "steps": steps,
-        "ctrl_steps_per_s": batch * steps / dt,
-        "physics_steps_per_s": batch * steps * params.sim.substeps / dt,
-        "compile_s": compile_s - dt,  # the first call's compile, without its run
-        "runs": runs,
-        "peak_memory_bytes": peak_memory_bytes(),
-        "finite": bool(jnp.all(jnp.isfinite(obs))),
+        "warmup_steps": warmup_steps,
+        "live_ctrl_steps": live,
+        "ctrl_steps_per_s": live / timing.median_s,
+        "physics_steps_per_s": live * params.sim.substeps / timing.median_s,
+        "done_at_start": float(np.mean(np.asarray(state.done))),
+        "done": float(np.mean(done)),
+        "failed": float(np.mean(np.asarray(final.failure))),
+        "diverged": float(np.mean(np.asarray(final.info["diverged"]))),
+        "program_bytes": None
+        if mem is None
+        else int(mem.argument_size_in_bytes + mem.output_size_in_bytes + mem.temp_size_in_bytes),
+        **timing.to_json(),
+    }, (state, op)
+
+
+def raw_c_physics(task, params, state, steps: int, threads: int, repeats: int) -> dict:
+    """MuJoCo C alone on the same states: `mujoco.rollout` of steps x substeps with each
+    environment's control held, one MjModel per environment (its geometry), `threads`
+    threads. The ceiling of what the C engine (plus operator and task code) could reach."""
+    mj = task.make_model(params.sim)[0]
+    info = jax.tree.map(np.asarray, state.info)
+    data = jax.tree.map(np.asarray, state.data)
+    live = np.flatnonzero(~np.asarray(state.done))
+    models = []
+    for i in live:
+        m = copy.deepcopy(mj)
+        for name, value in base.model_fields(info).items():
+            getattr(m, name)[:] = value[i]
+        models.append(m)
+    spec = mujoco.mjtState.mjSTATE_FULLPHYSICS
+    d = mujoco.MjData(mj)
+    x0 = np.zeros((len(live), mujoco.mj_stateSize(mj, spec)))
+    for j, i in enumerate(live):
+        d.qpos[:], d.qvel[:], d.time = data.qpos[i], data.qvel[i], float(data.time[i])
+        mujoco.mj_getState(mj, d, x0[j], spec)
+    ctrl = np.repeat(data.ctrl[live][:, None, :], steps * params.sim.substeps, axis=1)
+    datas = [mujoco.MjData(mj) for _ in range(threads)]
+    warm = data.qacc_warmstart[live].astype(np.float64)
+
+    def go():
+        mujoco.rollout.rollout(models, datas, x0, ctrl, initial_warmstart=warm)
+
+    go()
+    samples = []
+    for _ in range(repeats):
+        t = time.perf_counter()
+        go()
+        samples.append(time.perf_counter() - t)
+    median = float(np.median(samples))
+    n = len(live)
+    return {
+        "batch": n,
+        "threads": threads,
+        "physics_steps_per_s": n * steps * params.sim.substeps / median,
+        "ctrl_steps_per_s": n * steps / median,
+        "median_s": median,
+        "samples_s": samples,
     }
+
+
+def print_row(label: str, row: dict) -> None:
+    mem = row.get("program_bytes")
+    print(
+        f"{label:34} {row['batch']:6d} {row['ctrl_steps_per_s']:12.0f} "
+        f"{row.get('physics_steps_per_s', 0):12.0f} {row.get('compile_s', 0):8.1f} "
+        f"{(mem or 0) / 2**20:9.1f}  done {row.get('done', 0):.2f} "
+        f"failed {row.get('failed', 0):.2f} diverged {row.get('diverged', 0):.2f}",
+        flush=True,
+    )
+
+
+def bench_c(args, tasks) -> None:
+    out = args.out or f"bench/results/env_c{'_quick' if args.quick else ''}.json"
+    cores = engine._cores()
+    threads_list = sorted({1, len(cores)})
+    result = {
+        **run_info("mujoco", "mujoco-mjx", seeds={"schedule": 0}),
+        "engine": "c",
+        "cores": len(cores),
+        "protocol": __doc__.split("\n\n")[1].replace("\n", " "),
+        "goal": {"per_core_ctrl_steps_per_s": 1500, "fraction_of_raw": 0.75, "vs_mjx_cpu": 75},
+        "rows": [],
+    }
+    print(
+        f"{'row':34} {'batch':>6} {'ctrl/s':>12} {'physics/s':>12} {'compile':>8} {'prog MiB':>9}"
+    )
+    for name in tasks:
+        task = TASKS[name]
+        mjx_rows = []
+        for b in args.mjx_batches:
+            params = task.make_params(engine="mjx")
+            row, _ = time_engine(task, params, b, args.mjx_steps, args.warmup_steps, 3)
+            mjx_rows.append({"task": name, "engine": "mjx", "threads": 1, **row})
+            print_row(f"{name} mjx-on-cpu", mjx_rows[-1])
+            result["rows"].append(mjx_rows[-1])
+            write_result(out, result)
+        best_mjx = max(mjx_rows, key=lambda r: r["ctrl_steps_per_s"]) if mjx_rows else None
+        for threads in threads_list:
+            params = task.make_params(engine="c", threads=threads)
+            row, (state, _) = time_engine(
+                task, params, args.batch, args.steps, args.warmup_steps, args.repeats
+            )
+            raw = raw_c_physics(task, params, state, args.steps, threads, args.repeats)
+            row = {
+                "task": name,
+                "engine": "c",
+                "threads": threads,
+                **row,
+                "per_core_ctrl_steps_per_s": row["ctrl_steps_per_s"] / threads,
+                "raw_c": raw,
+                "fraction_of_raw": row["ctrl_steps_per_s"] / raw["ctrl_steps_per_s"],
+            }
+            if best_mjx:
+                row["mjx_cpu_best"] = {
+                    k: best_mjx[k] for k in ("batch", "ctrl_steps_per_s", "compile_s")
+                }
+                row["vs_mjx_cpu_best"] = row["ctrl_steps_per_s"] / best_mjx["ctrl_steps_per_s"]
+            print_row(f"{name} c x{threads}", row)
+            print_row(f"{name} raw C x{threads}", raw)
+            extra = f"  vs MJX-on-CPU best {row['vs_mjx_cpu_best']:.0f}x" if best_mjx else ""
+            print(f"   fraction of raw C {row['fraction_of_raw']:.2f}{extra}", flush=True)
+            result["rows"].append(row)
+            write_result(out, result)
+    write_result(out, result, complete=True)
+    print(f"wrote {out}")
+
+
+def bench_mjx(args, tasks) -> None:
+    for name in tasks:
+        task = TASKS[name]
+        out = args.out or f"bench/results/env_{name}{'_quick' if args.quick else ''}.json"
+        result = {
+            **run_info("mujoco", "mujoco-mjx", seeds={"schedule": 0}),
+            "engine": "mjx",
+            "task": name,
+            "protocol": __doc__.split("\n\n")[1].replace("\n", " "),
+            "goal": {"ctrl_steps_per_s": 150_000},
+            "rows": [],
+        }
+        print(
+            f"{'row':34} {'batch':>6} {'ctrl/s':>12} {'physics/s':>12} {'compile':>8} {'prog MiB':>9}"
+        )
+        params = task.make_params(engine="mjx")
+        for b in args.batches:
+            t = time.perf_counter()
+            row, _ = time_engine(task, params, b, args.steps, args.warmup_steps, args.repeats)
+            row = {"task": name, "engine": "mjx", **row, "wall_s": time.perf_counter() - t}
+            print_row(f"{name} mjx", row)
+            result["rows"].append(row)
+            write_result(out, result)
+        threads = len(engine._cores())
+        cparams = task.make_params(engine="c", threads=threads)
+        row, _ = time_engine(
+            task, cparams, args.c_batch, args.steps, args.warmup_steps, min(args.repeats, 3)
+        )
+        result["c_reference"] = {"task": name, "engine": "c", "threads": threads, **row}
+        print_row(f"{name} c x{threads} (reference)", row)
+        write_result(out, result, complete=True)
+        print(f"wrote {out}")
 
 
 def main():
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
-    ap.add_argument("--task", default="plug", choices=("plug", "drawer"))
+    ap.add_argument("--engine", default="c", choices=engine.ENGINES)
+    ap.add_argument("--task", default="all", choices=("plug", "drawer", "all"))
     ap.add_argument("--quick", action="store_true")
-    ap.add_argument("--batches", default="1024,4096,16384")
-    ap.add_argument("--steps", type=int, default=20, help="control steps per timed call")
-    ap.add_argument("--repeats", type=int, default=3)
-    ap.add_argument(
-        "--variants",
-        default="",
-        help="extra SimConfig overrides, e.g. 'max_contact_points=32;solver_iterations=3'",
-    )
+    ap.add_argument("--batches", default="1024,4096,16384", help="MJX batches (--engine mjx)")
+    ap.add_argument("--batch", type=int, default=64, help="C engine batch (--engine c)")
+    ap.add_argument("--c-batch", type=int, default=256, help="C reference batch (--engine mjx)")
+    ap.add_argument("--mjx-batches", default="16,64", help="MJX-on-CPU batches (--engine c)")
+    ap.add_argument("--steps", type=int, default=40, help="timed control steps per call")
+    ap.add_argument("--mjx-steps", type=int, default=5, help="timed steps of MJX on a CPU")
+    ap.add_argument("--warmup-steps", type=int, default=100, help="steps into the episodes")
+    ap.add_argument("--repeats", type=int, default=10)
     ap.add_argument("--out", default=None)
     args = ap.parse_args()
-    task = importlib.import_module(f"vinejax.envs.{args.task}")
-    batches = [2] if args.quick else [int(b) for b in args.batches.split(",")]
-    steps = 3 if args.quick else args.steps
-    out = args.out or f"bench/results/env_{args.task}{'_quick' if args.quick else ''}.json"
-
-    sims = [("default", base.SimConfig())]
-    for spec in filter(None, args.variants.split(";")):
-        changes = {
-            k: type(getattr(base.SimConfig(), k))(v)
-            for k, v in (kv.split("=") for kv in spec.split(","))
-        }
-        sims.append((spec, dataclasses.replace(base.SimConfig(), **changes)))
-
-    result = {**run_info("mujoco", "mujoco-mjx"), "task": args.task, "rows": [], "variants": []}
-    print(
-        f"{'sim':34} {'batch':>6} {'ctrl steps/s':>13} {'physics/s':>11} {'compile s':>9} {'peak GiB':>8}"
-    )
-    for name, sim in sims:
-        params = task.make_params(sim)
-        for batch in batches:
-            t = time.perf_counter()
-            row = {
-                **bench_batch(task, params, batch, steps, args.repeats),
-                "sim": io.config_to_json(sim),
-            }
-            mem = (row["peak_memory_bytes"] or 0) / 2**30
-            print(
-                f"{name:34} {batch:6d} {row['ctrl_steps_per_s']:13.0f} {row['physics_steps_per_s']:11.0f} "
-                f"{row['compile_s']:9.1f} {mem:8.2f}   ({time.perf_counter() - t:.0f} s)"
-            )
-            (result["rows"] if name == "default" else result["variants"]).append(
-                {"variant": name, **row}
-            )
-            io.atomic_write_json(out, result)
-    print(f"wrote {out}")
+    runtime.configure()
+    tasks = ("plug", "drawer") if args.task == "all" else (args.task,)
+    parse = lambda s: [int(b) for b in s.split(",") if b]
+    args.batches, args.mjx_batches = parse(args.batches), parse(args.mjx_batches)
+    if args.quick:
+        args.batches, args.batch, args.c_batch = [4], 8, 8
+        args.mjx_batches, args.steps, args.warmup_steps, args.repeats = [], 5, 5, 3
+    (bench_c if args.engine == "c" else bench_mjx)(args, tasks)
 
 
 if __name__ == "__main__":
+    os.environ.setdefault("VINEJAX_PIN", "1")
     main()

@@ -20,7 +20,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from vinejax.data import operators as ops
-from vinejax.envs import base, drawer, plug
+from vinejax.envs import base, drawer, engine, plug
 from vinejax.types import pytree_dataclass
 
 
@@ -273,7 +273,8 @@ def collect_dataset(
 ) -> dict:
     """Runs a schedule batch by batch (rollout -> segment -> nodes/edges) into a dataset
     directory `out` (`datasets.DatasetWriter`, one shard per batch). Returns timings and the
-    batch layout. mesh: split each batch over its "data" axis (`parallel.sharded_rollout`).
+    batch layout. params: default `task.make_params(engine=engine.default_engine())`.
+    mesh: split each batch over its "data" axis (`parallel.sharded_rollout`).
 
     Every batch has the same shape (the last is padded with repeats that are not kept), so
     everything compiles once; the first batch's time includes that compile.
@@ -281,7 +282,7 @@ def collect_dataset(
     from vinejax import parallel
     from vinejax.data import datasets
 
-    params = task.make_params() if params is None else params
+    params = task.make_params(engine=engine.default_engine()) if params is None else params
     n_steps = params.max_steps if n_steps is None else n_steps
     cfg = datasets.DatasetConfig() if cfg is None else cfg
     n = len(schedule)
@@ -297,6 +298,7 @@ def collect_dataset(
         profiles=list(ops.PROFILE_NAMES),
         n_steps=n_steps,
         batch_size=batch_size,
+        engine=params.engine,
     )
     times, start = [], time.perf_counter()
     with datasets.DatasetWriter(out, task.NAME, info, overwrite=True) as writer:
@@ -333,6 +335,7 @@ def collect_dataset(
     steady_episodes = batch_size * len(steady)
     return {
         "episodes": n,
+        "engine": params.engine,
         "batches": len(times),
         "batch_size": batch_size,
         "per_device": layout.per_device if layout else batch_size,

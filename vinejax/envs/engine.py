@@ -65,13 +65,15 @@ POSE_FIELDS = (
     "site_xpos",
     "site_xmat",
 )
-_UNSTABLE = tuple(
-    int(w)
-    for w in (
+_ARRAY_STATE = ("qpos", "qvel", "act", "qacc_warmstart", "ctrl")  # STATE_FIELDS less time
+_READ = _ARRAY_STATE + POSE_FIELDS  # what a call returns besides time
+_UNSTABLE = np.array(
+    [
         mujoco.mjtWarning.mjWARN_BADQPOS,
         mujoco.mjtWarning.mjWARN_BADQVEL,
         mujoco.mjtWarning.mjWARN_BADQACC,
-    )
+    ],
+    int,
 )
 
 
@@ -140,7 +142,7 @@ class CEngine:
         self.threads = max(1, int(threads or len(cores)))
         self.model = mj
         self.shapes = _shapes(mj)
-        self._scratch = [(copy.deepcopy(mj), mujoco.MjData(mj)) for _ in range(self.threads)]
+        self._scratch = [_scratch(copy.deepcopy(mj)) for _ in range(self.threads)]
         self._pool = None
         if self.threads > 1:
             self._pool = concurrent.futures.ThreadPoolExecutor(
@@ -163,7 +165,7 @@ class CEngine:
         outputs are zeros. Returns (state and poses {name: [n, ...] float32}, unstable bool[n]).
         """
         n = state["qpos"].shape[0]
-        out = {k: np.zeros((n,) + s, np.float32) for k, s in self.shapes.items()}
+        out = {k: np.zeros((n,) + _flat_shape(s), np.float32) for k, s in self.shapes.items()}
         unstable = np.zeros(n, bool)
         live = np.arange(n) if frozen is None else np.flatnonzero(~frozen)
         chunks = np.array_split(live, self.threads)
@@ -174,35 +176,31 @@ class CEngine:
                     work(k)
             else:
                 list(self._pool.map(work, range(len(chunks))))
+        out = {k: v.reshape((n,) + self.shapes[k]) for k, v in out.items()}
         return out, unstable
 
     def _run_chunk(self, k, envs, state, fields, substeps, out, unstable) -> None:
-        m, d = self._scratch[k]
+        m, d, views = self._scratch[k]
+        model_views = [(views[name], value) for name, value in fields.items()]
+        state_views = [(views[name], state[name]) for name in _ARRAY_STATE]
+        out_views = [(views[name], out[name]) for name in _READ]
+        warnings, times = views["warning"], state["time"]
         for i in envs:
-            for name, value in fields.items():
-                getattr(m, name)[:] = value[i]
-            d.qpos[:] = state["qpos"][i]
-            d.qvel[:] = state["qvel"][i]
-            d.act[:] = state["act"][i]
-            d.qacc_warmstart[:] = state["qacc_warmstart"][i]
-            d.ctrl[:] = state["ctrl"][i]
-            d.time = float(state["time"][i])
-            d.warning.number[:] = 0
+            for view, value in model_views:
+                view[:] = value[i]
+            for view, value in state_views:
+                view[:] = value[i]
+            d.time = float(times[i])
+            warnings[:] = 0
             if substeps == 0:
                 mujoco.mj_forward(m, d)
             for _ in range(substeps):
                 mujoco.mj_step(m, d)
-                if any(d.warning.number[w] for w in _UNSTABLE):
-                    unstable[i] = True
-                    break
+            # an unstable state is reset by MuJoCo and stepped on; its result is discarded
+            unstable[i] = warnings[_UNSTABLE].any()
             out["time"][i] = d.time
-            for name in ("qpos", "qvel", "act", "qacc_warmstart", "ctrl", "xpos", "xquat"):
-                out[name][i] = getattr(d, name)
-            out["geom_xpos"][i] = d.geom_xpos
-            out["site_xpos"][i] = d.site_xpos
-            out["xmat"][i] = d.xmat.reshape(-1, 3, 3)
-            out["geom_xmat"][i] = d.geom_xmat.reshape(-1, 3, 3)
-            out["site_xmat"][i] = d.site_xmat.reshape(-1, 3, 3)
+            for view, buf in out_views:
+                buf[i] = view
 
     # -- JAX side -------------------------------------------------------------------
 
@@ -238,6 +236,20 @@ class CEngine:
             host, result, state, fields, frozen, vmap_method="broadcast_all"
         )
         return KinematicData(**out), unstable
+
+
+def _flat_shape(shape: tuple[int, ...]) -> tuple[int, ...]:
+    """MuJoCo C's layout of a field: frames as rows of 9."""
+    return shape[:-2] + (9,) if shape[-2:] == (3, 3) else shape
+
+
+def _scratch(m: mujoco.MjModel):
+    """(model, data, views): numpy views of their arrays, taken once (they stay valid)."""
+    d = mujoco.MjData(m)
+    views = {name: getattr(m, name) for name in dir(m) if name.startswith("geom_")}
+    views |= {name: getattr(d, name) for name in _READ}
+    views["warning"] = d.warning.number
+    return m, d, views
 
 
 def _cores() -> list[int]:
