@@ -48,7 +48,8 @@ TASKS = {"plug": plug, "drawer": drawer}
 
 def _loop(task, params, state, op, n_steps):
     """`collect.simulate`'s loop (operator act -> env step until n_steps or all done),
-    returning the states, which the outcome alone drops."""
+    returning the states, which the outcome alone drops. n_steps is traced, so warm-up
+    and timed calls share one program."""
     tick = jax.vmap(lambda s, o: collect._tick(task, params, s, o)[:2])
 
     def body(carry):
@@ -63,7 +64,7 @@ def _loop(task, params, state, op, n_steps):
     return state, op
 
 
-simulate = jax.jit(_loop, static_argnums=(0, 4))
+simulate = jax.jit(_loop, static_argnums=0)
 
 
 def start_batch(task, params, batch: int, warmup_steps: int, seed: int = 0):
@@ -78,14 +79,16 @@ def start_batch(task, params, batch: int, warmup_steps: int, seed: int = 0):
         jnp.asarray(sched.plans[idx]),
         jnp.asarray(sched.plan_lens[idx]),
     )
-    return simulate(task, params, state, op, warmup_steps) if warmup_steps else (state, op)
+    return simulate(task, params, state, op, jnp.int32(warmup_steps))
 
 
 def time_engine(task, params, batch: int, steps: int, warmup_steps: int, repeats: int) -> dict:
     """One row: the operator-in-the-loop continuation of a mid-episode batch."""
     state, op = start_batch(task, params, batch, warmup_steps)
-    fn = lambda s, o: simulate(task, params, s, o, steps)
-    compiled = simulate.lower(task, params, state, op, steps).compile()
+    t = time.perf_counter()
+    compiled = simulate.lower(task, params, state, op, jnp.int32(steps)).compile()
+    compile_s = time.perf_counter() - t
+    fn = lambda s, o: compiled(params, s, o, jnp.int32(steps))
     timing = measure(fn, state, op, repeats=repeats, budget_s=120.0)
     final, _ = fn(state, op)
     live = int(np.sum(np.asarray(final.step) - np.asarray(state.step)))
@@ -106,6 +109,7 @@ def time_engine(task, params, batch: int, steps: int, warmup_steps: int, repeats
         if mem is None
         else int(mem.argument_size_in_bytes + mem.output_size_in_bytes + mem.temp_size_in_bytes),
         **timing.to_json(),
+        "compile_s": compile_s,  # lower + compile of the timed program (warm-up reused it)
     }, (state, op)
 
 
@@ -244,11 +248,13 @@ def bench_mjx(args, tasks) -> None:
             print_row(f"{name} mjx", row)
             result["rows"].append(row)
             write_result(out, result)
+        # the C engine's JAX side belongs on the host CPU, next to its physics threads
         threads = len(engine._cores())
-        cparams = task.make_params(engine="c", threads=threads)
-        row, _ = time_engine(
-            task, cparams, args.c_batch, args.steps, args.warmup_steps, min(args.repeats, 3)
-        )
+        with jax.default_device(jax.devices("cpu")[0]):
+            cparams = task.make_params(engine="c", threads=threads)
+            row, _ = time_engine(
+                task, cparams, args.c_batch, args.steps, args.warmup_steps, min(args.repeats, 3)
+            )
         result["c_reference"] = {"task": name, "engine": "c", "threads": threads, **row}
         print_row(f"{name} c x{threads} (reference)", row)
         write_result(out, result, complete=True)

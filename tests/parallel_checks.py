@@ -73,7 +73,9 @@ def check_rollout():
     from vinejax.data import operators as ops
     from vinejax.envs import plug
 
-    params = plug.make_params()
+    # the C engine: what is checked is the sharding of the rollout (engine-independent), and
+    # MJX's compile would cost minutes of CI; one thread keeps each process on its core
+    params = plug.make_params(engine="c", threads=1)
     table = plug.config_table()
     config_ids = [0, 2, 4, 5, 7, 8, 10, 11]  # seen and unseen, 2- and 3-socket strips
     plans, plan_lens = zip(

@@ -1,7 +1,8 @@
 """Demonstrations -> datasets: schedules, segmentation, D_sys2 / D_sys1, storage, LeRobot export.
 
-One tiny collection per task (a few MJX episodes on CPU, shared by the module) feeds the
-tests that need physics; storage and batching tests also run on it.
+One tiny collection per task (a few episodes on the C engine, shared by the module) feeds
+the tests that need physics; storage and batching tests also run on it. That the engines
+agree on these sets is tests/test_engines_*.py's business.
 """
 
 from __future__ import annotations
@@ -31,18 +32,19 @@ TINY = {
 }
 
 
-# The drawer set costs ~10 CPU minutes (three 900-step MJX episodes and their compile), too
-# much for CI next to the other MJX suites: it runs with `pytest -m slow`.
-@pytest.fixture(
-    scope="module",
-    params=[plug.NAME, pytest.param(drawer.NAME, marks=pytest.mark.slow)],
-)
+@pytest.fixture(scope="module", params=[plug.NAME, drawer.NAME])
 def collected(request, tmp_path_factory):
     task, n, configs = TINY[request.param]
     schedule = collect.balanced_schedule(task, n, configs)
     root = tmp_path_factory.mktemp(task.NAME)
     timing = collect.collect_dataset(
-        task, schedule, root / "data", jax.random.key(0), batch_size=n, progress=None
+        task,
+        schedule,
+        root / "data",
+        jax.random.key(0),
+        batch_size=n,
+        params=task.make_params(engine="c", threads=1),
+        progress=None,
     )
     return task, schedule, datasets.load(root / "data"), timing
 

@@ -688,7 +688,7 @@ def test_phi_sees_a_closed_drawer_and_a_held_target():
 
 
 def _reset_obs(task):
-    params = task.make_params()
+    params = task.make_params(engine="c", threads=1)
     ids = base.config_ids(params, task.CONFIG_NAMES)
     keys = jax.random.split(jax.random.key(0), len(task.CONFIG_NAMES))
     states = jax.jit(jax.vmap(task.reset, in_axes=(None, 0, 0)))(params, keys, ids)
@@ -697,7 +697,7 @@ def _reset_obs(task):
 
 @pytest.fixture(scope="module")
 def resets():
-    """Reset states of every configuration of both tasks (one MJX compile per task)."""
+    """Reset states of every configuration of both tasks (C engine: no MJX compile)."""
     return {task.NAME: _reset_obs(task) for task in (plug, drawer)}
 
 

@@ -1,0 +1,75 @@
+"""Paired MJX / MuJoCo C rollouts of one schedule (same seeds, configurations, operator noise).
+
+Shared by tests/test_engines_plug.py and tests/test_engines_drawer.py: each compiles one
+MJX rollout (minutes on a CPU) and the same rollout on the C engine (seconds).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from vinejax.data import collect, datasets, segment
+
+
+@dataclasses.dataclass(frozen=True)
+class Run:
+    outcome: collect.Outcome
+    traj: collect.Trajectory
+    record: dict  # datasets.episodes_from_rollout
+    seg: segment.Segmentation
+
+
+@dataclasses.dataclass(frozen=True)
+class Pair:
+    schedule: collect.Schedule
+    mjx: Run
+    c: Run
+
+
+def run(task, params, schedule: collect.Schedule, key) -> Run:
+    n = len(schedule)
+    args = (
+        jax.random.split(key, n),
+        jnp.asarray(schedule.config_ids),
+        jnp.asarray(schedule.profile_ids),
+        jnp.asarray(schedule.plans),
+        jnp.asarray(schedule.plan_lens),
+    )
+    outcome, traj = collect.rollout(task, params, *args, n_steps=params.max_steps, record=True)
+    meta = {
+        "config_id": schedule.config_ids,
+        "profile_id": schedule.profile_ids,
+        "path_id": schedule.path_ids,
+        "plan": schedule.plans,
+        "plan_len": schedule.plan_lens,
+    }
+    record = datasets.episodes_from_rollout(task, traj, outcome, meta)
+    seg = segment.segment_batch(task, traj.obs, traj.action, traj.done, outcome.success)
+    return Run(jax.tree.map(np.asarray, outcome), jax.tree.map(np.asarray, traj), record, seg)
+
+
+def pair(task, n: int, configs, key=jax.random.key(0)) -> Pair:
+    schedule = collect.balanced_schedule(task, n, configs)
+    c = run(task, task.make_params(engine="c", threads=1), schedule, key)
+    mjx = run(task, task.make_params(engine="mjx"), schedule, key)
+    return Pair(schedule, mjx, c)
+
+
+def layout(record: dict) -> dict:
+    """{group/key: (dtype, shape without the episode or frame axis)}."""
+    return {
+        f"{group}/{k}": (str(v.dtype), v.shape[1:])
+        for group, fields in record.items()
+        for k, v in fields.items()
+    }
+
+
+def max_position_gap(unpack, a_obs, b_obs, frames: int, objects) -> float:
+    """Largest |p_mjx - p_c| (m) of the objects' positions over the first `frames` frames."""
+    pa = np.asarray(unpack(a_obs[:frames])["pos"])[:, objects]
+    pb = np.asarray(unpack(b_obs[:frames])["pos"])[:, objects]
+    return float(np.max(np.linalg.norm(pa - pb, axis=-1)))

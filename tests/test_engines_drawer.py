@@ -1,0 +1,53 @@
+"""MJX and MuJoCo C run the same drawer episodes: poses, outcomes, edges, record layout.
+
+The tiny drawer set of the data tests (seen/A/box/spam: pick, push and leave) on both
+engines with the same seeds. Over the first pick (the distractor box, or the target for
+Leave) every object stays within 5 mm between engines, and the drawer within 3 mm.
+"""
+
+from __future__ import annotations
+
+import jax
+import numpy as np
+import pytest
+from engine_pairs import layout, max_position_gap, pair
+
+from vinejax.envs import drawer
+
+pytestmark = pytest.mark.timeout(1500)
+GRASP_TOL, DRAWER_TOL = 0.005, 0.003  # m
+
+
+@pytest.fixture(scope="module")
+def drawer_pair():
+    return pair(drawer, 3, ("seen/A/box/spam",))
+
+
+def test_c_tracks_mjx_over_the_first_pick(drawer_pair):
+    for e in range(len(drawer_pair.schedule)):
+        lift_end = int(drawer_pair.c.seg.keyframe[e][1]) + 16
+        m, c = drawer_pair.mjx.traj.obs[e], drawer_pair.c.traj.obs[e]
+        gap = max_position_gap(drawer.unpack_obs, m, c, lift_end, [0, 1])
+        opening = np.abs(
+            drawer.unpack_obs(m[:lift_end])["opening"] - drawer.unpack_obs(c[:lift_end])["opening"]
+        )
+        assert gap < GRASP_TOL and opening.max() < DRAWER_TOL, (e, gap, opening.max())
+
+
+def test_every_episode_has_the_same_outcome_on_both_engines(drawer_pair):
+    m, c = drawer_pair.mjx.outcome, drawer_pair.c.outcome
+    np.testing.assert_array_equal(m.success, c.success)
+    np.testing.assert_array_equal(m.failure, c.failure)
+    np.testing.assert_array_equal(m.failure_cause, c.failure_cause)
+
+
+def test_every_segmented_edge_agrees_between_engines(drawer_pair):
+    m, c = drawer_pair.mjx.seg, drawer_pair.c.seg
+    np.testing.assert_array_equal(np.asarray(m.n_edges), np.asarray(c.n_edges))
+    np.testing.assert_array_equal(np.asarray(m.edge), np.asarray(c.edge))
+
+
+def test_records_have_identical_keys_dtypes_and_shapes(drawer_pair):
+    assert layout(drawer_pair.mjx.record) == layout(drawer_pair.c.record)
+    for a, b in zip(jax.tree.leaves(drawer_pair.mjx.traj), jax.tree.leaves(drawer_pair.c.traj)):
+        assert a.dtype == b.dtype and a.shape == b.shape
