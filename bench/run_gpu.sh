@@ -53,8 +53,8 @@ for stage in "$@"; do
   if [[ "$stage" == *@* ]]; then limit="${stage##*@}"; stage="${stage%@*}"; fi
   case "$stage" in
     transformer) cmd="bench/transformer.py" ;;
-    envs) cmd="bench/envs.py --task plug" ;;
-    envs_drawer) cmd="bench/envs.py --task drawer" ;;
+    envs) cmd="bench/envs.py --engine mjx --task plug" ;;
+    envs_drawer) cmd="bench/envs.py --engine mjx --task drawer" ;;
     envs_c) cmd="bench/envs.py --engine c" ;;
     path_rates) cmd="bench/path_rates.py" ;;
     drawer_strategies) cmd="bench/drawer_strategies.py --unseen" ;;
