@@ -1,18 +1,18 @@
-"""Drawer packing: configurations, the drawer's slide physics, MJX vs MuJoCo C.
+"""Drawer packing: configurations and the drawer's slide physics.
 
-The MJX tests share one compiled reset over all 16 configurations and one compiled
-operator-driven simulation of the close-drawer skill.
+The physics tests share one compiled reset over all 16 configurations and one compiled
+operator-driven simulation of the close-drawer skill, on the C engine (MJX against C on
+whole drawer episodes: tests/test_engines_drawer.py).
 """
 
 import jax
 import jax.numpy as jnp
-import mujoco
 import numpy as np
 import pytest
 
 from vinejax.data import collect
 from vinejax.data import operators as ops
-from vinejax.envs import base, drawer, robot, spatial
+from vinejax.envs import base, drawer, spatial
 from vinejax.types import replace
 
 N = len(drawer.CONFIG_NAMES)
@@ -40,7 +40,7 @@ def test_scene_keeps_contact_slots_small():
 
 @pytest.fixture(scope="module")
 def params():
-    return drawer.make_params()
+    return drawer.make_params(engine="c", threads=1)
 
 
 @pytest.fixture(scope="module")
@@ -153,24 +153,3 @@ def test_the_drawer_never_shuts_over_a_protruding_object(close_runs):
     shut = opening < drawer.CLOSED_TOL
     assert not np.any(shut & (tops > drawer.PLATE_GAP - drawer.FLOOR))
     assert bool(outcome.failure[2])  # blocked, or shut with the target not packed
-
-
-def test_mjx_matches_mujoco_c_on_a_scripted_push(params, close_runs):
-    """The close push of the empty drawer replayed open loop in C: drawer within 3 mm."""
-    batch, _, traj = close_runs
-    mj, _, lay = drawer.make_model()
-    for field in base.MODEL_FIELDS:
-        getattr(mj, field)[:] = np.asarray(batch.info[field][0])
-    c = mujoco.MjData(mj)
-    c.qpos[:] = np.asarray(batch.data.qpos[0])
-    c.ctrl[:] = np.asarray(batch.data.ctrl[0])
-    mujoco.mj_forward(mj, c)
-    opening_c = []
-    for action in np.asarray(traj.action[0]):
-        c.ctrl[:] = np.asarray(robot.action_to_ctrl(jnp.asarray(action)))
-        for _ in range(params.sim.substeps):
-            mujoco.mj_step(mj, c)
-        opening_c.append(c.qpos[lay.drawer_qpos])
-    opening_mjx = np.asarray(drawer.unpack_obs(traj.obs)["opening"][0, 1:])
-    np.testing.assert_allclose(opening_mjx, np.array(opening_c)[:-1], atol=0.003)
-    assert opening_c[-1] < drawer.CLOSED_TOL  # C closes it too

@@ -10,7 +10,6 @@ import mujoco
 import numpy as np
 import pytest
 
-from vinejax.data import operators as ops
 from vinejax.envs import base, camera, plug, robot
 from vinejax.types import replace
 
@@ -153,42 +152,19 @@ def test_a_batch_mixing_all_12_configurations_steps_in_one_jit(params, batch):
     assert heights[plug.CONFIG_NAMES.index("unseen/charger_shape")] > heights[0]
 
 
-def test_mjx_matches_mujoco_c_over_a_2s_scripted_trajectory(params, batch, arm_model):
-    """The operator's reach-and-descend on the round charger, replayed open loop in C.
-
-    Tolerance: 2 mm / 0.02 rad after 40 control steps (400 physics steps of float32
-    MJX vs float64 C; the charger sits in contact with the table throughout).
-    """
-    _, step_auto, states, stats = batch
-    plan, n = ops.plug_plan(["round", "small", "rectangular"])
-    profile = ops.PROFILES["hasty"]  # reaches the charger within 2 s
-    init = jax.jit(jax.vmap(lambda k, d: ops.init(k, profile, plan, n, ops.view_of(d))))
-    act = jax.jit(jax.vmap(lambda o, d: ops.act(plug, o, ops.view_of(d), params.sim.ctrl_dt)))
-    op = init(jax.random.split(jax.random.key(2), N_CONFIGS), states.data)
-
-    model = arm_model
-    c = mujoco.MjData(model)
-    c.qpos[:] = np.asarray(states.data.qpos[0])
-    c.ctrl[:] = np.asarray(states.data.ctrl[0])
-    mujoco.mj_forward(model, c)
-    lay = plug.layout()
-    keys = jax.random.split(jax.random.key(3), N_CONFIGS)
-    for _ in range(40):
-        op, actions = act(op, states.data)
-        states, stats, _, _ = step_auto(params, states, stats, actions, keys)
-        c.ctrl[:] = np.asarray(robot.action_to_ctrl(actions[0]))
-        for _ in range(params.sim.substeps):
-            mujoco.mj_step(model, c)
-    q_mjx = np.asarray(states.data.qpos[0])
-    np.testing.assert_allclose(q_mjx[list(lay.arm_qpos)], c.qpos[list(lay.arm_qpos)], atol=0.02)
-    for adr in lay.charger_qpos:
-        np.testing.assert_allclose(q_mjx[adr : adr + 3], c.qpos[adr : adr + 3], atol=0.002)
-    tool_c = c.site_xpos[lay.tool_site]
-    tool_mjx = np.asarray(states.data.site_xpos[0, lay.tool_site])
-    np.testing.assert_allclose(tool_mjx, tool_c, atol=0.002)
-    # the tool really went down to the round charger
-    round_top = c.xpos[lay.charger_body[1]]
-    assert np.linalg.norm(tool_c[:2] - round_top[:2]) < 0.03
+def test_c_engine_resets_to_the_states_mjx_resets_to(batch):
+    """Same seeds, every configuration: the C engine's mj_forward gives MJX's kinematics
+    (closed-loop episodes on both engines: tests/test_engines_plug.py)."""
+    _, _, states, _ = batch
+    c_params = plug.make_params(engine="c", threads=1)
+    ids = base.config_ids(c_params, plug.CONFIG_NAMES)
+    keys = jax.random.split(jax.random.key(0), N_CONFIGS)
+    c = jax.jit(jax.vmap(plug.reset, in_axes=(None, 0, 0)))(c_params, keys, ids)
+    np.testing.assert_allclose(np.asarray(c.obs), np.asarray(states.obs), atol=1e-5)
+    for field in ("xpos", "geom_xpos", "site_xpos", "xmat"):
+        np.testing.assert_allclose(
+            np.asarray(getattr(c.data, field)), np.asarray(getattr(states.data, field)), atol=1e-5
+        )
 
 
 def test_a_diverged_environment_fails_and_resets_alone(params, batch):
