@@ -22,7 +22,7 @@ import jax
 from common import run_info
 
 from vinejax import io, runtime
-from vinejax.data import collect, datasets, report
+from vinejax.data import collect, datasets, pipeline, report
 from vinejax.envs import drawer, plug
 
 PAPER = {"plug": 450, "drawer": 240}
@@ -52,7 +52,7 @@ def main() -> None:
             n = sizes[scale][family]
             schedule = collect.balanced_schedule(task, n)
             root = scratch / f"{family}_{scale}"
-            timing = collect.collect_dataset(
+            timing = pipeline.collect_dataset(
                 task, schedule, root, jax.random.key(1), min(args.batch, n)
             )
             ds = datasets.load(root)

@@ -92,7 +92,7 @@ def check_rollout():
     n_steps = 3
     mesh = parallel.make_mesh()
     want_out, want_traj = collect.rollout(plug, params, *on_device0(inputs), n_steps, record=True)
-    got_out, got_traj = parallel.sharded_rollout(
+    got_out, got_traj = collect.sharded_rollout(
         plug, params, *inputs, n_steps, record=True, mesh=mesh
     )
     jax.tree.map(np.testing.assert_array_equal, got_out, want_out)
@@ -243,7 +243,7 @@ def _value(params, root, path):
 
 
 def check_search():
-    from vinejax.system2 import SearchConfig, SearchModels, SearchRoot, search_batch
+    from vinejax.system2 import SearchConfig, SearchModels, SearchRoot, search_batch, sharded_search
 
     models = SearchModels(
         _propose, _predict, _value, params={"salt": jnp.int32(5), "scale": jnp.float32(0.9)}
@@ -270,7 +270,7 @@ def check_search():
     out = {"n_devices": len(jax.devices()), "problems": n}
     for dfs in (False, True):
         want_plan, want_tree = single(models, *on_device0((roots, keys)), cfg, dfs=dfs)
-        got_plan, got_tree = parallel.sharded_search(models, roots, keys, cfg, dfs=dfs, mesh=mesh)
+        got_plan, got_tree = sharded_search(models, roots, keys, cfg, dfs=dfs, mesh=mesh)
         jax.tree.map(np.testing.assert_array_equal, (got_plan, got_tree), (want_plan, want_tree))
         out["dfs" if dfs else "search"] = {
             "equal": True,
@@ -280,9 +280,7 @@ def check_search():
             "max_nodes": int(np.max(want_tree.cursor)),
         }
     # The noise in propose makes plans depend on the keys: other keys, other plans.
-    other, _ = parallel.sharded_search(
-        models, roots, jax.random.split(jax.random.key(4), n), cfg, mesh=mesh
-    )
+    other, _ = sharded_search(models, roots, jax.random.split(jax.random.key(4), n), cfg, mesh=mesh)
     out["keys_matter"] = bool(np.any(np.asarray(other.edges) != np.asarray(want_plan.edges)))
     result(**out)
 

@@ -18,7 +18,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from vinejax.data import collect, datasets, lerobot, report, segment
+from vinejax.data import collect, datasets, lerobot, pipeline, report, segment
 from vinejax.data import operators as ops
 from vinejax.envs import drawer, plug
 from vinejax.scene import graph, text
@@ -37,7 +37,7 @@ def collected(request, tmp_path_factory):
     task, n, configs = TINY[request.param]
     schedule = collect.balanced_schedule(task, n, configs)
     root = tmp_path_factory.mktemp(task.NAME)
-    timing = collect.collect_dataset(
+    timing = pipeline.collect_dataset(
         task,
         schedule,
         root / "data",

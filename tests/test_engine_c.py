@@ -78,9 +78,7 @@ def test_a_diverged_environment_fails_alone_and_keeps_its_last_good_state(params
         np.testing.assert_array_equal(np.asarray(a)[others], np.asarray(b)[others])
     # absorbing: a further step does not move the failed environment
     again = step(params, out, actions)
-    np.testing.assert_array_equal(
-        np.asarray(again.data.qpos[bad]), np.asarray(out.data.qpos[bad])
-    )
+    np.testing.assert_array_equal(np.asarray(again.data.qpos[bad]), np.asarray(out.data.qpos[bad]))
 
 
 def test_the_default_engine_follows_the_platform():

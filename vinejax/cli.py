@@ -14,7 +14,7 @@ def _collect(args) -> int:
     import jax
 
     from vinejax import io, parallel
-    from vinejax.data import collect, datasets, report
+    from vinejax.data import collect, datasets, pipeline, report
     from vinejax.envs import drawer, engine, plug
 
     task = {"plug": plug, "drawer": drawer}[args.task]
@@ -40,7 +40,7 @@ def _collect(args) -> int:
         f"{physics} ({where}); the first batch compiles ({compile_note})",
         flush=True,
     )
-    timing = collect.collect_dataset(
+    timing = pipeline.collect_dataset(
         task,
         schedule,
         args.out,

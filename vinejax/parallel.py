@@ -8,8 +8,7 @@ The same program runs on 1 CPU, 1 GPU, all GPUs of a host and several hosts:
     train_step = data_parallel_step(step, mesh)     # step(params, opt_state, batch) as written for one device
     params, opt_state, metrics = train_step(params, opt_state, batch)
 
-    outcome, traj = sharded_rollout(plug, env_params, keys, ..., n_steps, record=True, mesh=mesh)
-    plans, trees = sharded_search(models, roots, keys, cfg, mesh=mesh)
+    run = sharded_jit(local, mesh, replicated=1, sharded=5)   # e.g. collect.sharded_rollout
 
 Why these choices:
 - Arrays with a leading batch axis (environment states and rollout inputs, dataset
@@ -320,72 +319,22 @@ def data_parallel_step(
 # ----------------------------------------------------------------------------- rollouts and search
 
 
-def sharded_rollout(
-    task,
-    params,
-    keys,
-    config_ids,
-    profile_ids,
-    plans,
-    plan_lens,
-    n_steps: int,
-    record: bool = False,
-    *,
-    mesh: Mesh | None = None,
-):
-    """`vinejax.data.collect.rollout` with its episodes split over the "data" axis.
+def sharded_jit(local: Callable, mesh: Mesh, replicated: int, sharded: int):
+    """jit(shard_map(local)): the first `replicated` arguments are replicated, the next
+    `sharded` split along their leading axis over "data"; every output is per-example.
 
-    Same arguments and results as `rollout` (episode arrays [B] lead every input and
-    output); mesh=None means `make_mesh()` over all devices. B must split over the data
-    axis. Each device runs `rollout` on its B / n episodes. Pass env params already
-    `replicate`d to skip copying them on every call.
-
-    Without `record`, `rollout` stops once every episode of its batch is done, so each
-    device stops when its own slice is; done environments and their operators are
-    absorbing, so outcomes agree with one batch.
+    For embarrassingly parallel batch functions (rollouts, searches): each device runs
+    the unchanged single-device `local` on its slice, with no communication. Callers
+    cache the program per static configuration (a new `local` is a new compile).
     """
-    mesh = _check_mesh(make_mesh() if mesh is None else mesh)
-    episodes = shard_batch((keys, config_ids, profile_ids, plans, plan_lens), mesh)
-    run = _rollout_program(task, n_steps, record, mesh)
-    return run(replicate(params, mesh), *episodes)
-
-
-@functools.cache
-def _rollout_program(task, n_steps: int, record: bool, mesh: Mesh):
-    from vinejax.data import collect
-
-    def local(params, *episodes):
-        return collect.rollout(task, params, *episodes, n_steps, record)
-
     # check_vma=False: MJX's internals need not be written for shard_map's replication
-    # checker; outputs are per-episode, so P("data") is right by construction.
+    # checker; outputs are per-example, so P("data") is right by construction.
     mapped = jax.shard_map(
-        local, mesh=mesh, in_specs=(P(),) + (P(DATA),) * 5, out_specs=P(DATA), check_vma=False
-    )
-    return jax.jit(mapped)
-
-
-def sharded_search(models, roots, keys, cfg, *, dfs: bool = False, mesh: Mesh | None = None):
-    """`vinejax.system2.search_batch` with its problems split over the "data" axis.
-
-    Same arguments and results as `search_batch` (roots and keys carry a leading [P]);
-    model params are replicated. mesh=None means `make_mesh()` over all devices. P must
-    split over the data axis. Each device searches its P / n problems.
-    """
-    mesh = _check_mesh(make_mesh() if mesh is None else mesh)
-    roots, keys = shard_batch((roots, keys), mesh)
-    return _search_program(cfg, dfs, mesh)(replicate(models, mesh), roots, keys)
-
-
-@functools.cache
-def _search_program(cfg, dfs: bool, mesh: Mesh):
-    from vinejax.system2 import search_batch
-
-    def local(models, roots, keys):
-        return search_batch(models, roots, keys, cfg, dfs=dfs)
-
-    mapped = jax.shard_map(
-        local, mesh=mesh, in_specs=(P(), P(DATA), P(DATA)), out_specs=P(DATA), check_vma=False
+        local,
+        mesh=_check_mesh(mesh),
+        in_specs=(P(),) * replicated + (P(DATA),) * sharded,
+        out_specs=P(DATA),
+        check_vma=False,
     )
     return jax.jit(mapped)
 

@@ -1,4 +1,4 @@
-"""Vectorised collection: operators drive environments, physics decides the outcome.
+"""Vectorised simulation: operators drive environments, physics decides the outcome.
 
 `rollout` is one jitted program: a loop over control steps of a vmapped
 (operator act -> env step) over episodes that ends when the last episode does. With
@@ -12,15 +12,13 @@ from __future__ import annotations
 import dataclasses
 import functools
 import itertools
-import sys
-import time
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
 from vinejax.data import operators as ops
-from vinejax.envs import base, drawer, engine, plug
+from vinejax.envs import base, drawer, plug
 from vinejax.types import pytree_dataclass
 
 
@@ -147,6 +145,46 @@ def simulate(task, params, state, op, n_steps: int, record: bool = False):
     return _outcome(state, op), traj
 
 
+def sharded_rollout(
+    task,
+    params,
+    keys,
+    config_ids,
+    profile_ids,
+    plans,
+    plan_lens,
+    n_steps: int,
+    record: bool = False,
+    *,
+    mesh=None,
+):
+    """`rollout` with its episodes split over the "data" axis of `mesh`.
+
+    Same arguments and results as `rollout` (episode arrays [B] lead every input and
+    output); mesh=None means `parallel.make_mesh()` over all devices. B must split over
+    the data axis. Each device runs `rollout` on its B / n episodes. Pass env params
+    already `parallel.replicate`d to skip copying them on every call.
+
+    Without `record`, `rollout` stops once every episode of its batch is done, so each
+    device stops when its own slice is; done environments and their operators are
+    absorbing, so outcomes agree with one batch.
+    """
+    from vinejax import parallel
+
+    mesh = parallel.make_mesh() if mesh is None else mesh
+    episodes = parallel.shard_batch((keys, config_ids, profile_ids, plans, plan_lens), mesh)
+    program = _sharded_rollout_program(task, n_steps, record, mesh)
+    return program(parallel.replicate(params, mesh), *episodes)
+
+
+@functools.cache
+def _sharded_rollout_program(task, n_steps: int, record: bool, mesh):
+    from vinejax import parallel
+
+    local = lambda params, *episodes: rollout(task, params, *episodes, n_steps, record)
+    return parallel.sharded_jit(local, mesh, replicated=1, sharded=5)
+
+
 # ----------------------------------------------------------------------------- schedules
 
 DRAWER_STRATEGIES = ("pick", "push", "leave")
@@ -242,105 +280,3 @@ def balanced_schedule(task, n_episodes: int, configs=None) -> Schedule:
         path_ids=path_ids,
         paths=tuple(p.name for p in paths),
     )
-
-
-# ----------------------------------------------------------------------------- datasets
-
-
-def _progress(done: int, total: int, start: float, stream) -> None:
-    if stream is None:
-        return
-    frac = done / total
-    rate = done / max(time.perf_counter() - start, 1e-9)
-    bar = "#" * int(30 * frac)
-    stream.write(f"\r[{bar:30}] {done}/{total} episodes  {rate:7.1f} episodes/s")
-    stream.write("\n" if done >= total else "")
-    stream.flush()
-
-
-def collect_dataset(
-    task,
-    schedule: Schedule,
-    out,
-    key: jax.Array,
-    batch_size: int = 256,
-    params: base.EnvParams | None = None,
-    n_steps: int | None = None,
-    mesh=None,
-    cfg=None,
-    progress=sys.stderr,
-    info: dict | None = None,
-) -> dict:
-    """Runs a schedule batch by batch (rollout -> segment -> nodes/edges) into a dataset
-    directory `out` (`datasets.DatasetWriter`, one shard per batch). Returns timings and the
-    batch layout. params: default `task.make_params(engine=engine.default_engine())`.
-    mesh: split each batch over its "data" axis (`parallel.sharded_rollout`).
-
-    Every batch has the same shape (the last is padded with repeats that are not kept), so
-    everything compiles once; the first batch's time includes that compile.
-    """
-    from vinejax import parallel
-    from vinejax.data import datasets
-
-    params = task.make_params(engine=engine.default_engine()) if params is None else params
-    n_steps = params.max_steps if n_steps is None else n_steps
-    cfg = datasets.DatasetConfig() if cfg is None else cfg
-    n = len(schedule)
-    batch_size = min(batch_size, n) if mesh is None else batch_size
-    layout = None
-    if mesh is not None:
-        layout = parallel.batch_layout(mesh, global_batch=batch_size)
-        params = parallel.replicate(params, mesh)
-    info = dict(info or {})
-    info.update(
-        paths=list(schedule.paths),
-        configs=list(task.CONFIG_NAMES),
-        profiles=list(ops.PROFILE_NAMES),
-        n_steps=n_steps,
-        batch_size=batch_size,
-        engine=params.engine,
-    )
-    times, start = [], time.perf_counter()
-    with datasets.DatasetWriter(out, task.NAME, info, overwrite=True) as writer:
-        for b, lo in enumerate(range(0, n, batch_size)):
-            t0 = time.perf_counter()
-            hi = min(lo + batch_size, n)
-            idx = np.arange(lo, lo + batch_size) % n  # pad the last batch with repeats
-            args = (
-                jax.random.split(jax.random.fold_in(key, b), batch_size),
-                jnp.asarray(schedule.config_ids[idx]),
-                jnp.asarray(schedule.profile_ids[idx]),
-                jnp.asarray(schedule.plans[idx]),
-                jnp.asarray(schedule.plan_lens[idx]),
-            )
-            if mesh is None:
-                outcome, traj = rollout(task, params, *args, n_steps=n_steps, record=True)
-            else:
-                outcome, traj = parallel.sharded_rollout(
-                    task, params, *args, n_steps=n_steps, record=True, mesh=mesh
-                )
-            meta = {
-                "config_id": schedule.config_ids[idx],
-                "profile_id": schedule.profile_ids[idx],
-                "path_id": schedule.path_ids[idx],
-                "plan": schedule.plans[idx],
-                "plan_len": schedule.plan_lens[idx],
-            }
-            record = datasets.episodes_from_rollout(task, traj, outcome, meta, cfg)
-            record = datasets.take_episodes(record, np.arange(hi - lo))
-            writer.add(record)
-            times.append(time.perf_counter() - t0)
-            _progress(hi, n, start, progress)
-    steady = times[1:] or times
-    steady_episodes = batch_size * len(steady)
-    return {
-        "episodes": n,
-        "engine": params.engine,
-        "batches": len(times),
-        "batch_size": batch_size,
-        "per_device": layout.per_device if layout else batch_size,
-        "devices": layout.n_devices if layout else 1,
-        "wall_s": float(sum(times)),
-        "first_batch_s": float(times[0]),
-        "episodes_per_s": float(steady_episodes / sum(steady)),
-    }

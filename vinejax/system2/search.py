@@ -60,6 +60,8 @@ loop above follows DESIGN.md's account of Algorithm 1):
 
 from __future__ import annotations
 
+import functools
+
 import jax
 import jax.numpy as jnp
 from jax import lax
@@ -122,6 +124,29 @@ def search_batch(
     """`search` (or `dfs_search`) vmapped over problems: roots and keys carry a leading [P]."""
     fn = dfs_search if dfs else search
     return jax.vmap(lambda r, k: fn(models, r, k, cfg))(roots, keys)
+
+
+def sharded_search(models, roots, keys, cfg: SearchConfig, *, dfs: bool = False, mesh=None):
+    """`search_batch` with its problems split over the "data" axis of `mesh`.
+
+    Same arguments and results as `search_batch` (roots and keys carry a leading [P]);
+    model params are replicated. mesh=None means `parallel.make_mesh()` over all
+    devices; P must split over the data axis. Each device searches its P / n problems.
+    """
+    from vinejax import parallel
+
+    mesh = parallel.make_mesh() if mesh is None else mesh
+    roots, keys = parallel.shard_batch((roots, keys), mesh)
+    program = _sharded_search_program(cfg, dfs, mesh)
+    return program(parallel.replicate(models, mesh), roots, keys)
+
+
+@functools.cache
+def _sharded_search_program(cfg: SearchConfig, dfs: bool, mesh):
+    from vinejax import parallel
+
+    local = lambda models, roots, keys: search_batch(models, roots, keys, cfg, dfs=dfs)
+    return parallel.sharded_jit(local, mesh, replicated=1, sharded=2)
 
 
 # ----------------------------------------------------------------------------- the loop
