@@ -140,12 +140,19 @@ def raw_c_physics(task, params, state, steps: int, threads: int, repeats: int) -
     def go():
         mujoco.rollout.rollout(models, datas, x0, ctrl, initial_warmstart=warm)
 
-    go()
-    samples = []
-    for _ in range(repeats):
-        t = time.perf_counter()
+    # rollout's threads inherit this thread's affinity, which vinejax.runtime pinned to
+    # one core for XLA: let them use every core the C engine's threads may use
+    pinned = os.sched_getaffinity(0)
+    os.sched_setaffinity(0, set(engine._cores()))
+    try:
         go()
-        samples.append(time.perf_counter() - t)
+        samples = []
+        for _ in range(repeats):
+            t = time.perf_counter()
+            go()
+            samples.append(time.perf_counter() - t)
+    finally:
+        os.sched_setaffinity(0, pinned)
     median = float(np.median(samples))
     n = len(live)
     return {

@@ -68,6 +68,19 @@ def layout(record: dict) -> dict:
     }
 
 
+def assert_same_edges(p: Pair) -> None:
+    np.testing.assert_array_equal(np.asarray(p.mjx.seg.n_edges), np.asarray(p.c.seg.n_edges))
+    np.testing.assert_array_equal(np.asarray(p.mjx.seg.edge), np.asarray(p.c.seg.edge))
+
+
+def assert_same_layout(p: Pair) -> None:
+    """Dataset records, outcomes and trajectories: the same keys, dtypes and shapes."""
+    assert layout(p.mjx.record) == layout(p.c.record)
+    for tree_m, tree_c in ((p.mjx.outcome, p.c.outcome), (p.mjx.traj, p.c.traj)):
+        for a, b in zip(jax.tree.leaves(tree_m), jax.tree.leaves(tree_c), strict=True):
+            assert a.dtype == b.dtype and a.shape == b.shape
+
+
 def max_position_gap(unpack, a_obs, b_obs, frames: int, objects) -> float:
     """Largest |p_mjx - p_c| (m) of the objects' positions over the first `frames` frames."""
     pa = np.asarray(unpack(a_obs[:frames])["pos"])[:, objects]

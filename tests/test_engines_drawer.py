@@ -7,10 +7,9 @@ Leave) every object stays within 5 mm between engines, and the drawer within 3 m
 
 from __future__ import annotations
 
-import jax
 import numpy as np
 import pytest
-from engine_pairs import layout, max_position_gap, pair
+from engine_pairs import assert_same_edges, assert_same_layout, max_position_gap, pair
 
 from vinejax.envs import drawer
 
@@ -52,12 +51,8 @@ def test_every_episode_has_the_same_outcome_on_both_engines(drawer_pair):
 
 
 def test_every_segmented_edge_agrees_between_engines(drawer_pair):
-    m, c = drawer_pair.mjx.seg, drawer_pair.c.seg
-    np.testing.assert_array_equal(np.asarray(m.n_edges), np.asarray(c.n_edges))
-    np.testing.assert_array_equal(np.asarray(m.edge), np.asarray(c.edge))
+    assert_same_edges(drawer_pair)
 
 
 def test_records_have_identical_keys_dtypes_and_shapes(drawer_pair):
-    assert layout(drawer_pair.mjx.record) == layout(drawer_pair.c.record)
-    for a, b in zip(jax.tree.leaves(drawer_pair.mjx.traj), jax.tree.leaves(drawer_pair.c.traj)):
-        assert a.dtype == b.dtype and a.shape == b.shape
+    assert_same_layout(drawer_pair)

@@ -12,10 +12,9 @@ not compound the way an open-loop replay's would; measured gaps are printed on f
 
 from __future__ import annotations
 
-import jax
 import numpy as np
 import pytest
-from engine_pairs import layout, max_position_gap, pair
+from engine_pairs import assert_same_edges, assert_same_layout, max_position_gap, pair
 
 from vinejax.data import segment
 from vinejax.envs import plug
@@ -51,14 +50,8 @@ def test_every_episode_has_the_same_outcome_on_both_engines(plug_pair):
 
 
 def test_every_segmented_edge_agrees_between_engines(plug_pair):
-    m, c = plug_pair.mjx.seg, plug_pair.c.seg
-    np.testing.assert_array_equal(np.asarray(m.n_edges), np.asarray(c.n_edges))
-    np.testing.assert_array_equal(np.asarray(m.edge), np.asarray(c.edge))
+    assert_same_edges(plug_pair)
 
 
 def test_records_have_identical_keys_dtypes_and_shapes(plug_pair):
-    assert layout(plug_pair.mjx.record) == layout(plug_pair.c.record)
-    for a, b in zip(jax.tree.leaves(plug_pair.mjx.outcome), jax.tree.leaves(plug_pair.c.outcome)):
-        assert a.dtype == b.dtype and a.shape == b.shape
-    for a, b in zip(jax.tree.leaves(plug_pair.mjx.traj), jax.tree.leaves(plug_pair.c.traj)):
-        assert a.dtype == b.dtype and a.shape == b.shape
+    assert_same_layout(plug_pair)
