@@ -63,7 +63,7 @@ def test_schedules_are_balanced_over_every_path():
         assert set(s.profile_ids[s.path_ids == p]) == set(range(len(ops.PROFILE_NAMES)))
     d = collect.balanced_schedule(drawer, 240)
     assert sorted(d.paths) == sorted(
-        f"{x}/{y}" for x in ("box", "can") for y in collect.DRAWER_STRATEGIES
+        f"{x}/{y}" for x in ("box", "can") for y in drawer.STRATEGIES
     )
     assert np.bincount(d.path_ids).tolist() == [40] * 6
 

@@ -769,3 +769,59 @@ def test_phi_of_every_drawer_reset_round_trips_and_says_what_the_scene_is(resets
         _boxes_in_image(drawer, obs)
         edge = T.serialise_edge(np.array([V["pick"], 1, 0]), drawer, g)
         assert T.to_words(edge) == f"<edge> pick {c['distractor']} </edge>"
+
+
+# ----------------------------------------------------------------------------- one predicate
+
+
+def _settled(task, params, state, qpos):
+    """The environment's own evaluation of a state with this qpos (kinematics by the engine)."""
+    data = base.forward(params, state.data.replace(qpos=qpos), state.info)
+    obs, _, _, info = task.evaluate(params, data, state.info)
+    return obs, info
+
+
+@pytest.fixture(scope="module")
+def settle():
+    fns = {}
+    for task in (plug, drawer):
+        params = task.make_params(engine="c", threads=1)
+        fns[task.NAME] = params, jax.jit(lambda s, q, t=task, p=params: _settled(t, p, s, q))
+    return fns
+
+
+@pytest.mark.parametrize("offset", [0.0, 0.8, 0.98, 1.02, 1.3])
+def test_seated_in_evaluate_iff_inside_socket_in_phi_at_the_threshold(resets, settle, offset):
+    """The small charger moved along the strip from socket 0's centre by offset x
+    SEAT_XY_TOL: the environment's `seated` and the graph's inside_socket agree."""
+    params, fn = settle[plug.NAME]
+    state = jax.tree.map(lambda a: a[plug.CONFIG_NAMES.index("seen/A/3s")], resets[plug.NAME])
+    lay = plug.layout()
+    q = np.asarray(state.data.qpos).copy()
+    sx, sy, syaw = q[list(lay.strip_qpos)]
+    along = np.array([-np.sin(syaw), np.cos(syaw)])  # the strip's y axis in the world
+    centre = np.array([sx, sy]) + plug.socket_y()[0] * along
+    adr = lay.charger_qpos[0]
+    q[adr : adr + 2] = centre + offset * plug.SEAT_XY_TOL * along
+    q[adr + 2] = plug.POCKET_FLOOR
+    q[adr + 3 : adr + 7] = np.asarray(spatial.yaw_quat(jnp.float32(syaw)))
+    obs, info = fn(state, jnp.asarray(q))
+    in_socket = ("small", "inside_socket", "socket_0") in _relations(phi[plug](obs))
+    assert bool(info["seated"][0]) == in_socket == (offset < 1.0)
+
+
+@pytest.mark.parametrize("height", [0.0, 0.5, 0.98, 1.02, 1.5])
+def test_in_drawer_in_evaluate_iff_in_drawer_in_phi_at_the_threshold(resets, settle, height):
+    """The target lifted inside the tray by height x IN_DRAWER_HEIGHT above its floor."""
+    params, fn = settle[drawer.NAME]
+    state = jax.tree.map(lambda a: a[0], resets[drawer.NAME])
+    lay = drawer.layout()
+    tray_pos = np.asarray(state.data.xpos[lay.tray_body])
+    tray_rot = np.asarray(state.data.xmat[lay.tray_body]).reshape(3, 3)
+    spot = np.array([drawer.OPEN / 2, -0.05, drawer.FLOOR + height * drawer.IN_DRAWER_HEIGHT])
+    q = np.asarray(state.data.qpos).copy()
+    adr = lay.object_qpos[0]
+    q[adr : adr + 3] = tray_pos + tray_rot @ spot
+    obs, info = fn(state, jnp.asarray(q))
+    in_graph = ("spam", "in_drawer", None) in _relations(phi[drawer](obs))
+    assert bool(info["in_drawer"][0]) == in_graph == (height < 1.0)

@@ -1,29 +1,171 @@
 """The `vinejax` command.
 
-vinejax demo                          # both task families, 20 episodes per path, and their statistics
+vinejax demo                          # every path of both task families, 20 episodes each
 vinejax collect --task drawer --episodes 240 --out runs/data/drawer --png drawer.png
+vinejax inspect runs/data/drawer      # verify a dataset and print its statistics
+
+Every argument is checked before any work starts or any file is touched; a bad one is
+reported on one line (exit code 2, `--debug` shows the traceback of any failure). A
+directory that holds a dataset is replaced only with --overwrite (once the new one is
+complete) or added to with --append. Ctrl-C stops a collection within seconds and keeps
+its whole shards (exit code 130).
 """
 
 from __future__ import annotations
 
 import argparse
+import importlib.util
+import os
+import signal
 import sys
+import threading
+from pathlib import Path
+
+EXIT_FAILED, EXIT_USAGE, EXIT_INTERRUPTED = 1, 2, 130
+CONFIG_GROUPS = ("seen", "unseen", "all")
 
 
-def _collect(args) -> int:
+class UsageError(Exception):
+    """A bad argument: one line, exit code 2."""
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message):
+        raise UsageError(f"{self.prog}: error: {message}")
+
+
+class _Help(argparse.RawDescriptionHelpFormatter, argparse.ArgumentDefaultsHelpFormatter):
+    pass
+
+
+def _positive(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(
+            f"{text!r} is not an integer; expected a positive integer"
+        ) from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"{value} is not positive; expected 1 or more")
+    return value
+
+
+def _tasks():
+    from vinejax.envs import drawer, plug
+
+    return {plug.NAME: plug, drawer.NAME: drawer}
+
+
+def _config_help() -> str:
+    lines = ["configurations (--configs: seen, unseen, all or a comma-separated list of names):"]
+    for name, task in _tasks().items():
+        lines.append(f"  {name}: {', '.join(task.CONFIG_NAMES)}")
+    return "\n".join(lines)
+
+
+def _configs(task, spec: str) -> tuple[str, ...]:
+    """--configs as configuration names of `task`."""
+    valid = f"valid: {', '.join(CONFIG_GROUPS)} or a comma-separated list of {', '.join(task.CONFIG_NAMES)}"
+    groups = {"seen": task.SEEN, "unseen": task.UNSEEN, "all": task.CONFIG_NAMES}
+    if spec in groups:
+        return tuple(groups[spec])
+    names = tuple(c.strip() for c in spec.split(",") if c.strip())
+    if not names:
+        raise UsageError(f"--configs {spec!r} names no configuration; {valid}")
+    for c in names:
+        if c not in task.CONFIG_NAMES:
+            raise UsageError(f"--configs: unknown {task.NAME} configuration {c!r}; {valid}")
+    return names
+
+
+def _output_file(path: str | None, flag: str, suffix: str) -> None:
+    if path is None:
+        return
+    p = Path(path)
+    if p.suffix.lower() != suffix:
+        raise UsageError(f"{flag} {path!r}: expected a file name ending in {suffix}")
+    if p.is_dir():
+        raise UsageError(f"{flag} {path!r} is a directory; expected a {suffix} file")
+    above = next(q for q in (p.parent, *p.parent.parents) if q.exists())
+    if not above.is_dir() or not os.access(above, os.W_OK | os.X_OK):
+        raise UsageError(
+            f"{flag} {path!r}: cannot be written ({above} is not a writable directory)"
+        )
+
+
+def _per_task(path: str | None, name: str, several: bool) -> str | None:
+    """demo: one output file per task where the demo runs several."""
+    if path is None or not several:
+        return path
+    p = Path(path)
+    return str(p.with_name(f"{p.stem}_{name}{p.suffix}"))
+
+
+def _jobs(args) -> list[dict]:
+    """The collections a demo/collect command will run, every argument checked."""
+    from vinejax.data import collect, datasets
+
+    tasks = _tasks()
+    if args.command == "demo":
+        names = tuple(tasks) if args.task == "all" else (args.task,)
+        specs = [(n, "seen", None, f"{args.out}/{n}") for n in names]
+    else:
+        names = (args.task,)
+        specs = [(args.task, args.configs, args.episodes, args.out)]
+    if args.png and importlib.util.find_spec("matplotlib") is None:
+        raise UsageError("--png needs matplotlib: pip install 'vinejax[notebooks]'")
+    jobs = []
+    for name, spec, episodes, out in specs:
+        task = tasks[name]
+        configs = _configs(task, spec)
+        if episodes is None:  # demo: --per-path episodes of every path
+            episodes = args.per_path * len(collect.task_paths(task, configs))
+        try:
+            schedule = collect.balanced_schedule(task, episodes, configs)
+        except ValueError as e:
+            raise UsageError(str(e)) from None
+        try:
+            datasets.check_target(
+                out,
+                task.NAME,
+                overwrite=args.overwrite,
+                append=args.append,
+                paths=schedule.paths,
+                flags=("--overwrite", "--append"),
+            )
+        except datasets.DatasetError as e:
+            raise UsageError(f"--out {e}") from None
+        png = _per_task(args.png, name, len(names) > 1)
+        js = _per_task(args.json, name, len(names) > 1)
+        _output_file(png, "--png", ".png")
+        _output_file(js, "--json", ".json")
+        jobs.append(dict(task=task, configs=configs, schedule=schedule, out=out, png=png, json=js))
+    return jobs
+
+
+def _timing_line(t: dict) -> str:
+    if t["rate_basis"] == "steady":
+        basis = f"after the first batch ({t['batches']} batches)"
+    else:
+        basis = "in its only batch" + (", compile excluded" if t["compile_s"] is not None else "")
+    compiled = f"rollout compile {t['compile_s']:.1f} s, " if t["compile_s"] is not None else ""
+    return (
+        f"{t['episodes_per_s']:.3g} episodes/s {basis}; {compiled}first batch "
+        f"{t['first_batch_s']:.1f} s, all {t['wall_s']:.1f} s; batch {t['batch_size']} = "
+        f"{t['devices']} device(s) x {t['per_device']}"
+    )
+
+
+def _collect(args, job: dict) -> int:
     import jax
 
     from vinejax import io, parallel
-    from vinejax.data import collect, datasets, pipeline, report
-    from vinejax.envs import drawer, engine, plug
+    from vinejax.data import datasets, pipeline, report
+    from vinejax.envs import engine
 
-    task = {"plug": plug, "drawer": drawer}[args.task]
+    task, schedule = job["task"], job["schedule"]
     physics = args.engine or engine.default_engine()
     params = task.make_params(engine=physics, threads=args.threads)
-    configs = {"seen": task.SEEN, "unseen": task.UNSEEN, "all": task.CONFIG_NAMES}.get(
-        args.configs, tuple(c for c in args.configs.split(",") if c)
-    )
-    schedule = collect.balanced_schedule(task, args.episodes, configs)
     mesh = parallel.make_mesh() if jax.device_count() > 1 else None
     where = (
         f"MuJoCo C on {params.c_engine.threads} threads"
@@ -36,48 +178,92 @@ def _collect(args) -> int:
         else "seconds"
     )
     print(
-        f"{args.episodes} {args.task} episodes over {len(schedule.paths)} paths, engine "
-        f"{physics} ({where}); the first batch compiles ({compile_note})",
+        f"{len(schedule)} {task.NAME} episodes over {len(schedule.paths)} paths into "
+        f"{job['out']}, engine {physics} ({where}); compiling first ({compile_note})",
         flush=True,
     )
     timing = pipeline.collect_dataset(
         task,
         schedule,
-        args.out,
+        job["out"],
         jax.random.key(args.seed),
         args.batch,
         params=params,
         n_steps=args.steps,
         mesh=mesh,
-        info={"seed": args.seed, "configs": list(configs)},
+        info={"seed": args.seed, "argv": sys.argv[1:]},
+        progress=sys.stderr,
+        overwrite=args.overwrite,
+        append=args.append,
     )
-    ds = datasets.load(args.out)
-    print(report.summary(ds, timing))
+    ds = datasets.load(job["out"])
+    print(report.summary(ds))
+    print(_timing_line(timing))
     rows = report.dataset_rows(ds)
-    if args.png:
-        report.plot_tree(rows, args.png, f"{args.task}: {len(ds)} demonstrations")
-        print(f"path tree: {args.png}")
-    if args.json:
-        io.atomic_write_json(args.json, {"task": args.task, "paths": rows, "timing": timing})
+    if job["png"]:
+        report.plot_tree(rows, job["png"], f"{task.NAME}: {len(ds)} demonstrations")
+        print(f"path tree: {job['png']}")
+    if job["json"]:
+        io.atomic_write_json(job["json"], {"task": task.NAME, "paths": rows, "timing": timing})
     return 0
+
+
+def _inspect(args) -> int:
+    from vinejax.data import datasets, report
+
+    ds = datasets.load(args.dir, allow_incomplete=True)  # verifies every shard
+    m = ds.manifest
+    info = m["info"]
+    size = sum(s["bytes"] for s in m["shards"])
+    print(report.summary(ds))
+    print(
+        f"schema {m['schema_version']}, task {m['task']}, vocabulary {m['vocabulary']}, "
+        f"created {m.get('created', '?')}"
+    )
+    print(
+        f"{'complete' if m['complete'] else 'INCOMPLETE (collection did not finish)'}: "
+        f"{len(m['shards'])} shards, {size / 1e6:.1f} MB, every sha256 verified"
+    )
+    for key in ("engine", "n_steps", "batch_size", "seed", "configs", "argv"):
+        if key in info:
+            value = ", ".join(map(str, info[key])) if isinstance(info[key], list) else info[key]
+            print(f"  {key}: {value}")
+    for run in m.get("appended", []):
+        print(f"  appended {run.get('created', '?')}: {run.get('info', {}).get('argv', '')}")
+    return 0 if m["complete"] else EXIT_FAILED
 
 
 def _add_collect_args(p, demo: bool = False) -> None:
     if demo:
         p.add_argument("--task", choices=("plug", "drawer", "all"), default="all")
-        p.add_argument("--per-path", type=int, default=20, help="episodes per path")
-        p.add_argument("--out", default="runs/demo", help="datasets go to OUT/TASK (replaced)")
+        p.add_argument("--per-path", type=_positive, default=20, help="episodes per path")
+        p.add_argument("--out", default="runs/demo", help="datasets go to OUT/TASK")
     else:
         p.add_argument("--task", choices=("plug", "drawer"), default="plug")
-        p.add_argument("--episodes", type=int, default=16)
+        p.add_argument("--episodes", type=_positive, default=16)
         p.add_argument(
-            "--configs", default="seen", help="seen | unseen | all | comma-separated names"
+            "--configs",
+            default="seen",
+            help="seen | unseen | all | comma-separated names (listed below)",
         )
-        p.add_argument("--out", required=True, help="dataset directory (replaced)")
-    p.add_argument("--batch", type=int, default=256, help="episodes per rollout (all devices)")
+        p.add_argument("--out", required=True, help="dataset directory")
+    where = p.add_mutually_exclusive_group()
+    where.add_argument(
+        "--overwrite",
+        action="store_true",
+        help="replace a dataset already there (once the new one is complete)",
+    )
+    where.add_argument(
+        "--append",
+        action="store_true",
+        help="add shards to a dataset already there (same task, paths and vocabulary)",
+    )
+    p.add_argument(
+        "--batch", type=_positive, default=256, help="episodes per rollout (all devices)"
+    )
     p.add_argument("--seed", type=int, default=0)
     p.add_argument(
-        "--steps", type=int, default=None, help="control steps (default: the task limit)"
+        "--steps", type=_positive, default=None, help="control steps (default: the task limit)"
     )
     p.add_argument(
         "--engine",
@@ -87,54 +273,98 @@ def _add_collect_args(p, demo: bool = False) -> None:
         "host threads; default on a CPU)",
     )
     p.add_argument(
-        "--threads", type=int, default=None, help="C engine threads (default: all cores)"
+        "--threads", type=_positive, default=None, help="C engine threads (default: all cores)"
     )
-    p.add_argument("--png", default=None, help="draw the path tree to this PNG")
+    p.add_argument(
+        "--png",
+        default=None,
+        help="draw the path tree to this PNG"
+        + (" (demo: one per task, _TASK added)" if demo else ""),
+    )
     p.add_argument("--json", default=None, help="write per-path statistics and timings here")
 
 
-def _demo(args) -> int:
-    """Every path of each family with `--per-path` episodes, each family its own dataset."""
-    import argparse as _argparse
+def _parser() -> argparse.ArgumentParser:
+    ap = _Parser(prog="vinejax", description=__doc__, formatter_class=_Help)
+    sub = ap.add_subparsers(dest="command", required=True, parser_class=_Parser)
+    epilog = _config_help()
+    demo = sub.add_parser(
+        "demo",
+        help="collect every path of both task families (seen) and print their statistics",
+        description="Collects --per-path episodes of every path of each task family (seen "
+        "configurations) into OUT/TASK and prints per-path statistics.",
+        epilog=epilog,
+        formatter_class=_Help,
+    )
+    _add_collect_args(demo, demo=True)
+    coll = sub.add_parser(
+        "collect",
+        help="collect a demonstration dataset balanced over paths",
+        description="Collects a demonstration dataset balanced over the paths of the "
+        "selected configurations and prints per-path statistics.",
+        epilog=epilog,
+        formatter_class=_Help,
+    )
+    _add_collect_args(coll)
+    insp = sub.add_parser(
+        "inspect",
+        help="verify a dataset and print its statistics, schema and provenance",
+        description="Verifies every shard of a dataset (hashes, sizes, counts) and prints "
+        "its per-path table, counts, schema and how it was collected; exit code 1 if it is "
+        "incomplete or corrupt.",
+        formatter_class=_Help,
+    )
+    insp.add_argument("dir", help="dataset directory")
+    for p in (demo, coll, insp):
+        p.add_argument("--debug", action="store_true", help="show tracebacks")
+    return ap
 
-    from vinejax.data import collect
-    from vinejax.envs import drawer, plug
 
-    tasks = {"plug": plug, "drawer": drawer}
-    for name in ("plug", "drawer") if args.task == "all" else (args.task,):
-        n_paths = len(collect.task_paths(tasks[name]))
-        one = _argparse.Namespace(
-            **{
-                **vars(args),
-                "task": name,
-                "episodes": args.per_path * n_paths,
-                "configs": "seen",
-                "out": f"{args.out}/{name}",
-            }
-        )
-        if _collect(one):
-            return 1
-        print()
-    return 0
+def _interrupt(signum, frame):
+    raise KeyboardInterrupt
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(
-        prog="vinejax", description=__doc__, formatter_class=argparse.RawTextHelpFormatter
-    )
-    sub = ap.add_subparsers(dest="command", required=True)
-    demo = sub.add_parser(
-        "demo", help="collect every path of both task families (seen) and print their statistics"
-    )
-    _add_collect_args(demo, demo=True)
-    collect = sub.add_parser("collect", help="collect a demonstration dataset balanced over paths")
-    _add_collect_args(collect)
-    args = ap.parse_args(argv)
-
     from vinejax import runtime
 
     runtime.configure()
-    return _demo(args) if args.command == "demo" else _collect(args)
+    argv = sys.argv[1:] if argv is None else list(argv)
+    try:
+        args = _parser().parse_args(argv)
+        jobs = _jobs(args) if args.command in ("demo", "collect") else []
+    except UsageError as e:
+        print(e, file=sys.stderr)
+        return EXIT_USAGE
+    handlers = {}
+    if threading.current_thread() is threading.main_thread():
+        # SIGINT may arrive ignored (a background job); SIGTERM should stop as cleanly
+        handlers = {s: signal.signal(s, _interrupt) for s in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        if args.command == "inspect":
+            return _inspect(args)
+        for i, job in enumerate(jobs):
+            if i:
+                print()
+            _collect(args, job)
+        return 0
+    except KeyboardInterrupt:
+        print("vinejax: interrupted", file=sys.stderr)
+        sys.stdout.flush()
+        sys.stderr.flush()
+        if any(t.name == "vinejax-batch" and t.is_alive() for t in threading.enumerate()):
+            os._exit(EXIT_INTERRUPTED)  # a rollout that cannot be stopped (MJX) must not hold exit
+        return EXIT_INTERRUPTED
+    except Exception as e:
+        if args.debug:
+            raise
+        from vinejax.data import datasets
+
+        kind = "" if isinstance(e, datasets.DatasetError) else f"{type(e).__name__}: "
+        print(f"vinejax {args.command}: error: {kind}{e}".splitlines()[0], file=sys.stderr)
+        return EXIT_FAILED
+    finally:
+        for s, h in handlers.items():
+            signal.signal(s, h)
 
 
 if __name__ == "__main__":

@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import ctypes
 import dataclasses
+import errno
 import hashlib
 import importlib
 import json
@@ -16,7 +18,9 @@ import numpy as np
 def atomic_write_bytes(path: str | os.PathLike, chunks) -> None:
     """Writes `chunks` (bytes or an iterable of bytes) to path via temp file + fsync + rename.
 
-    A reader sees either the old file or the complete new one, never a partial write.
+    A reader sees either the old file or the complete new one, never a partial write. The
+    file is readable as the umask allows (mkstemp alone would leave it 0600, unreadable to
+    a group sharing a dataset or checkpoint).
     """
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -28,16 +32,64 @@ def atomic_write_bytes(path: str | os.PathLike, chunks) -> None:
             for chunk in chunks:
                 f.write(chunk)
             f.flush()
+            os.fchmod(f.fileno(), 0o666 & ~umask())
             os.fsync(f.fileno())
         os.replace(tmp, path)
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
         raise
-    dir_fd = os.open(path.parent, os.O_RDONLY)
+    fsync_dir(path.parent)
+
+
+def fsync_dir(path: str | os.PathLike) -> None:
+    """Makes renames inside a directory durable."""
+    dir_fd = os.open(path, os.O_RDONLY)
     try:
         os.fsync(dir_fd)
     finally:
         os.close(dir_fd)
+
+
+def umask() -> int:
+    """The process umask, read without changing it where /proc allows (os.umask can only
+    be read by setting it, which races with other threads creating files)."""
+    try:
+        for line in Path("/proc/self/status").read_text().splitlines():
+            if line.startswith("Umask:"):
+                return int(line.split()[1], 8)
+    except (OSError, ValueError, IndexError):
+        pass
+    mask = os.umask(0o022)
+    os.umask(mask)
+    return mask
+
+
+_AT_FDCWD, _RENAME_EXCHANGE = -100, 2
+
+
+def exchange(a: str | os.PathLike, b: str | os.PathLike) -> None:
+    """Swaps two existing paths (directories or files) in one step.
+
+    On Linux this is renameat2(RENAME_EXCHANGE): there is no moment at which either name
+    is missing. Elsewhere (or on a file system without it) three renames, so a crash
+    between them leaves `a`'s old contents under a `.swap-` name beside it.
+    """
+    a, b = Path(a), Path(b)
+    rename2 = getattr(ctypes.CDLL(None, use_errno=True), "renameat2", None)
+    if rename2 is not None:
+        rename2.argtypes = [ctypes.c_int, ctypes.c_char_p, ctypes.c_int, ctypes.c_char_p]
+        rename2.argtypes += [ctypes.c_uint]
+        if rename2(_AT_FDCWD, os.fsencode(a), _AT_FDCWD, os.fsencode(b), _RENAME_EXCHANGE) == 0:
+            fsync_dir(a.parent)
+            return
+        err = ctypes.get_errno()
+        if err not in (errno.ENOSYS, errno.EINVAL, errno.EOPNOTSUPP):
+            raise OSError(err, os.strerror(err), str(a), None, str(b))
+    aside = a.with_name(f".{a.name}.swap-{os.getpid()}")
+    os.rename(a, aside)
+    os.rename(b, a)
+    os.rename(aside, b)
+    fsync_dir(a.parent)
 
 
 def atomic_write_json(path: str | os.PathLike, obj) -> None:

@@ -3,11 +3,19 @@
 On a CPU-only machine, XLA's vmapped MJX step loops can deadlock with two CPU
 threads (seen on 2-core machines), so MJX work is pinned to one core. The
 persistent compilation cache makes the second run of any entry point fast.
+mujoco.mjx prints "Failed to import warp" (twice) at import when its optional Warp
+backend is absent; vinejax never uses it, so `configure` imports mjx with just those
+lines held back.
 """
 
 from __future__ import annotations
 
+import contextlib
+import io
 import os
+import sys
+
+_MJX_NOISE = ("Failed to import warp:", "Failed to import mujoco_warp:")
 
 
 def _has_gpu() -> bool:
@@ -39,3 +47,18 @@ def configure(pin_cpu: bool | None = None, cache_dir: str | None = None) -> None
     jax.config.update("jax_compilation_cache_dir", cache)
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
     jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
+    quiet_mjx_import()
+
+
+def quiet_mjx_import() -> None:
+    """Imports mujoco.mjx without its warp-backend notices (other output passes through)."""
+    if "mujoco.mjx" in sys.modules:
+        return
+    printed = io.StringIO()
+    try:
+        with contextlib.redirect_stdout(printed):
+            import mujoco.mjx  # noqa: F401
+    finally:
+        for line in printed.getvalue().splitlines():
+            if not line.startswith(_MJX_NOISE):
+                print(line)

@@ -187,8 +187,6 @@ def _sharded_rollout_program(task, n_steps: int, record: bool, mesh):
 
 # ----------------------------------------------------------------------------- schedules
 
-DRAWER_STRATEGIES = ("pick", "push", "leave")
-
 
 @dataclasses.dataclass(frozen=True)
 class Path:
@@ -218,7 +216,7 @@ def task_paths(task, configs=None) -> list[Path]:
                 for order in itertools.permutations(rec["instructed"])
             ]
         elif task.NAME == drawer.NAME:
-            ways = [(f"{rec['distractor']}/{s}", ops.drawer_plan(s)) for s in DRAWER_STRATEGIES]
+            ways = [(f"{rec['distractor']}/{s}", ops.drawer_plan(s)) for s in drawer.STRATEGIES]
         else:
             raise ValueError(f"no paths for task {task.NAME!r}")
         for name, plan in ways:

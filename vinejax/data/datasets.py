@@ -19,6 +19,8 @@ On disk (`DatasetWriter`, `load`): shards `shard-NNNNN.npz` and a `manifest.json
 (schema version, vocabulary digest, counts, sha256 and size per shard) rewritten
 atomically after every shard, so an interrupted collection leaves a loadable dataset
 of whole shards (`complete: false`), never a half-written shard under its final name.
+A dataset is replaced only on request and only once its successor is complete; every
+loader error is a `DatasetError` naming the file and what differs.
 """
 
 from __future__ import annotations
@@ -28,6 +30,8 @@ import datetime
 import functools
 import io as _io
 import json
+import os
+import shutil
 from pathlib import Path
 
 import jax
@@ -211,6 +215,9 @@ def frame_start(record: dict) -> np.ndarray:
 
 # ----------------------------------------------------------------------------- storage
 
+_SHARD_KEYS = ("file", "episodes", "frames", "bytes", "sha256")
+_MANIFEST_KEYS = ("task", "vocabulary", "complete", "episodes", "frames", "shards", "info")
+
 
 def _shard_bytes(record: dict) -> bytes:
     buf = _io.BytesIO()
@@ -219,37 +226,139 @@ def _shard_bytes(record: dict) -> bytes:
     return buf.getvalue()
 
 
+def _now() -> str:
+    return datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds")
+
+
+def check_target(
+    root,
+    task: str,
+    overwrite: bool = False,
+    append: bool = False,
+    paths=None,
+    flags: tuple[str, str] = ("overwrite=True", "append=True"),
+) -> dict | None:
+    """Checks that a dataset may be written to `root`; returns the manifest it appends to.
+
+    A directory holding a dataset (a manifest) is refused unless `overwrite` (replaced
+    once the new set is complete) or `append` (same schema, vocabulary, task and, given
+    `paths`, the same path list, since shards store path ids into it). A file, or a
+    non-empty directory that holds no dataset, is always refused: nothing but a dataset
+    is ever replaced. flags: how the caller spells the two options, for the messages.
+    """
+    root = Path(root)
+    if overwrite and append:
+        raise DatasetError(f"{root}: {flags[0]} and {flags[1]} exclude each other")
+    if root.exists() and not root.is_dir():
+        raise DatasetError(f"{root}: is a file, not a dataset directory")
+    if not root.exists():
+        above = next(p for p in (root, *root.parents) if p.exists())
+        if not above.is_dir():
+            raise DatasetError(f"{root}: cannot be created ({above} is a file)")
+        if not os.access(above, os.W_OK | os.X_OK):
+            raise DatasetError(f"{root}: cannot be created ({above} is not writable)")
+        return None
+    if not (root / MANIFEST).exists():
+        if any(root.iterdir()):
+            raise DatasetError(
+                f"{root}: not empty and holds no dataset ({MANIFEST}); choose a new or "
+                "empty directory"
+            )
+        return None
+    if append:
+        manifest = read_manifest(root)
+        if manifest["task"] != task:
+            raise DatasetError(
+                f"{root}: holds a {manifest['task']} dataset; cannot append {task} episodes"
+            )
+        old = manifest["info"].get("paths")
+        if paths is not None and old is not None and list(old) != list(paths):
+            raise DatasetError(
+                f"{root}: its episodes index paths {old}; this collection's paths are "
+                f"{list(paths)} (select the same configurations to append)"
+            )
+        return manifest
+    if not overwrite:
+        try:
+            what = read_manifest(root)
+            what = f"{what['episodes']} {what['task']} episodes"
+        except DatasetError:
+            what = "an unreadable dataset"
+        raise DatasetError(
+            f"{root}: already holds a dataset ({what}); {flags[0]} replaces it, "
+            f"{flags[1]} adds to it"
+        )
+    if not os.access(root.parent, os.W_OK | os.X_OK):
+        raise DatasetError(f"{root}: cannot be replaced ({root.parent} is not writable)")
+    return None
+
+
 class DatasetWriter:
     """Writes a dataset directory shard by shard; the manifest follows every shard.
 
     info: JSON-able facts kept in the manifest (task configuration names, path names,
     how it was collected). Use as a context manager or call `close()` to mark it complete.
+
+    A new dataset is written in place, so an interrupted one is a loadable incomplete set
+    of whole shards. `overwrite` writes the new set in a sibling directory (`staging`)
+    and swaps it in only when complete: until then the old set loads as before, and an
+    interrupted overwrite leaves the old set and the new incomplete one beside it.
+    `append` continues the shard numbering of the dataset there (`check_target`).
     """
 
-    def __init__(self, root, task: str, info: dict | None = None, overwrite: bool = False):
+    def __init__(
+        self,
+        root,
+        task: str,
+        info: dict | None = None,
+        overwrite: bool = False,
+        append: bool = False,
+        paths=None,
+    ):
         task_module(task)
         self.root = Path(root)
-        if (self.root / MANIFEST).exists() and not overwrite:
-            raise FileExistsError(
-                f"{self.root} already holds a dataset (overwrite=True replaces it)"
-            )
-        self.root.mkdir(parents=True, exist_ok=True)
-        self.manifest = {
-            "schema_version": SCHEMA_VERSION,
-            "task": task,
-            "vocabulary": text.vocabulary_digest(),
-            "created": datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds"),
-            "complete": False,
-            "episodes": 0,
-            "frames": 0,
-            "shards": [],
-            "info": info or {},
-        }
+        info = dict(info or {})
+        old = check_target(self.root, task, overwrite, append, paths or info.get("paths"))
+        self.staging = None
+        if old is not None:
+            self.manifest = old
+            self.manifest["complete"] = False
+            merged = list(old["info"].get("configs", []))
+            merged += [c for c in info.get("configs", []) if c not in merged]
+            if merged:
+                self.manifest["info"]["configs"] = merged
+            self.manifest.setdefault("appended", []).append({"created": _now(), "info": info})
+            self.dir = self.root
+        else:
+            if (self.root / MANIFEST).exists():  # overwrite: stage beside it, swap on close
+                self.staging = self.root.with_name(
+                    f"{self.root.name}.new-{datetime.datetime.now():%Y%m%d-%H%M%S}-{os.getpid()}"
+                )
+                self.dir = self.staging
+            else:
+                self.dir = self.root
+            self.dir.mkdir(parents=True, exist_ok=True)
+            self.manifest = {
+                "schema_version": SCHEMA_VERSION,
+                "task": task,
+                "vocabulary": text.vocabulary_digest(),
+                "created": _now(),
+                "complete": False,
+                "episodes": 0,
+                "frames": 0,
+                "shards": [],
+                "info": info,
+            }
+        taken = [_shard_index(s["file"]) for s in self.manifest["shards"]]
+        self._next = max([i for i in taken if i is not None], default=-1) + 1
+        if old is not None:  # the manifest no longer says complete while shards are added
+            io.atomic_write_json(self.dir / MANIFEST, self.manifest)
 
     def add(self, record: dict) -> None:
-        name = f"shard-{len(self.manifest['shards']):05d}.npz"
+        name = f"shard-{self._next:05d}.npz"
+        self._next += 1
         data = _shard_bytes(record)
-        io.atomic_write_bytes(self.root / name, data)
+        io.atomic_write_bytes(self.dir / name, data)
         e, f = len(record["episodes"]["length"]), len(record["frames"]["obs"])
         self.manifest["shards"].append(
             {
@@ -262,11 +371,15 @@ class DatasetWriter:
         )
         self.manifest["episodes"] += e
         self.manifest["frames"] += f
-        io.atomic_write_json(self.root / MANIFEST, self.manifest)
+        io.atomic_write_json(self.dir / MANIFEST, self.manifest)
 
     def close(self) -> None:
         self.manifest["complete"] = True
-        io.atomic_write_json(self.root / MANIFEST, self.manifest)
+        io.atomic_write_json(self.dir / MANIFEST, self.manifest)
+        if self.staging is not None:
+            io.exchange(self.staging, self.root)  # the old set now sits at self.staging
+            shutil.rmtree(self.staging)
+            self.staging, self.dir = None, self.root
 
     def __enter__(self):
         return self
@@ -276,9 +389,22 @@ class DatasetWriter:
             self.close()
 
 
-def write(root, task: str, record: dict, info: dict | None = None, shard_episodes: int = 4096):
-    """Writes a whole record as a complete dataset (shards of shard_episodes episodes)."""
-    with DatasetWriter(root, task, info, overwrite=True) as w:
+def _shard_index(name: str) -> int | None:
+    stem = Path(name).stem
+    return int(stem[6:]) if stem.startswith("shard-") and stem[6:].isdigit() else None
+
+
+def write(
+    root,
+    task: str,
+    record: dict,
+    info: dict | None = None,
+    shard_episodes: int = 4096,
+    overwrite: bool = True,
+):
+    """Writes a whole record as a complete dataset (shards of shard_episodes episodes);
+    a dataset already at `root` is replaced once the new one is complete."""
+    with DatasetWriter(root, task, info, overwrite=overwrite) as w:
         starts = frame_start(record)
         n = len(starts)
         for lo in range(0, n, shard_episodes):
@@ -316,24 +442,53 @@ class Dataset:
 
 
 def read_manifest(root) -> dict:
+    """The manifest of a dataset directory, checked for schema, vocabulary, task and keys."""
     path = Path(root) / MANIFEST
     if not path.exists():
         raise DatasetError(f"{root}: no {MANIFEST} (not a dataset, or nothing finished writing)")
     try:
         manifest = json.loads(path.read_text())
-    except json.JSONDecodeError as e:
+    except (json.JSONDecodeError, UnicodeDecodeError) as e:
         raise DatasetError(f"{path}: not valid JSON ({e})") from e
+    except OSError as e:
+        raise DatasetError(f"{path}: unreadable ({e.strerror})") from e
+    if not isinstance(manifest, dict):
+        raise DatasetError(f"{path}: a JSON {type(manifest).__name__}, expected an object")
     version = manifest.get("schema_version")
     if version != SCHEMA_VERSION:
         raise DatasetError(
             f"{path}: schema version {version!r}; this vinejax reads version {SCHEMA_VERSION}"
+        )
+    missing = [k for k in _MANIFEST_KEYS if k not in manifest]
+    if missing:
+        raise DatasetError(
+            f"{path}: lacks {', '.join(map(repr, missing))} (schema {SCHEMA_VERSION} has "
+            f"{', '.join(_MANIFEST_KEYS)})"
         )
     if manifest.get("vocabulary") != text.vocabulary_digest():
         raise DatasetError(
             f"{path}: tokens were written with another vocabulary "
             f"({manifest.get('vocabulary')!r}, this vinejax: {text.vocabulary_digest()!r})"
         )
-    task_module(manifest.get("task"))
+    if manifest["task"] not in TASKS:
+        raise DatasetError(f"{path}: unknown task {manifest['task']!r}; known: {', '.join(TASKS)}")
+    for key, kind in (("complete", bool), ("shards", list), ("info", dict)):
+        if not isinstance(manifest[key], kind):
+            raise DatasetError(
+                f"{path}: {key!r} is {manifest[key]!r}, expected a JSON {kind.__name__}"
+            )
+    for i, entry in enumerate(manifest["shards"]):
+        lacks = [k for k in _SHARD_KEYS if k not in entry] if isinstance(entry, dict) else None
+        if lacks is None or lacks:
+            raise DatasetError(
+                f"{path}: shard entry {i} lacks {', '.join(map(repr, lacks or _SHARD_KEYS))}"
+            )
+        if Path(str(entry["file"])).name != entry["file"] or entry["file"].startswith("."):
+            raise DatasetError(f"{path}: shard entry {i} names {entry['file']!r}, not a shard file")
+    for key in ("episodes", "frames"):
+        total = sum(int(s[key]) for s in manifest["shards"])
+        if total != manifest[key]:
+            raise DatasetError(f"{path}: says {manifest[key]!r} {key}, its shards hold {total}")
     return manifest
 
 
@@ -342,18 +497,31 @@ def _read_shard(root: Path, entry: dict) -> dict:
     if not path.exists():
         raise DatasetError(f"{path}: shard listed in the manifest is missing")
     data = path.read_bytes()
-    if len(data) != entry["bytes"] or io.sha256(data) != entry["sha256"]:
+    if len(data) != entry["bytes"]:
         raise DatasetError(
-            f"{path}: corrupt (sha256 or size differs from the manifest: "
-            f"{len(data)} bytes, expected {entry['bytes']})"
+            f"{path}: corrupt: {len(data)} bytes, the manifest says {entry['bytes']}"
         )
-    with np.load(_io.BytesIO(data)) as z:
-        flat = {k: z[k] for k in z.files}
+    digest = io.sha256(data)
+    if digest != entry["sha256"]:
+        raise DatasetError(
+            f"{path}: corrupt: sha256 {digest} differs from the manifest's {entry['sha256']} "
+            f"(the size, {len(data)} bytes, matches)"
+        )
+    try:
+        with np.load(_io.BytesIO(data)) as z:
+            flat = {k: z[k] for k in z.files}
+    except Exception as e:  # zipfile.BadZipFile, a truncated member, pickled objects, ...
+        raise DatasetError(f"{path}: not a readable .npz archive ({type(e).__name__}: {e})") from e
     record = {"episodes": {}, "frames": {}}
     for key, value in flat.items():
-        part, name = key.split("/", 1)
+        part, _, name = key.partition("/")
+        if part not in record or not name:
+            raise DatasetError(f"{path}: array {key!r} is neither episodes/... nor frames/...")
         record[part][name] = value
-    e, f = len(record["episodes"].get("length", [])), len(record["frames"].get("obs", []))
+    for part, name in (("episodes", "length"), ("frames", "obs")):
+        if name not in record[part]:
+            raise DatasetError(f"{path}: lacks the array {part}/{name}")
+    e, f = len(record["episodes"]["length"]), len(record["frames"]["obs"])
     if (e, f) != (entry["episodes"], entry["frames"]):
         raise DatasetError(
             f"{path}: {e} episodes / {f} frames, manifest says {entry['episodes']} / {entry['frames']}"

@@ -3,12 +3,22 @@
 `collect_dataset` runs a `collect.Schedule` batch by batch on either engine (one shard
 per batch, `datasets.DatasetWriter`), on one device or split over a mesh, with a
 progress line. The simulation itself is `collect.rollout`; this module only strings
-the stages together and keeps time.
+the stages together, keeps time and reports.
+
+Each batch runs in a worker thread while the calling thread reports progress and stays
+responsive to Ctrl-C. On the C engine (which returns to the host every control period
+anyway) the task's `step` also reports finished episodes to the host, so progress
+counts episodes within a batch and an interrupt stops the rollout at the next control
+period; on MJX progress counts whole batches and an interrupt abandons the running
+batch. Either way the shards already written stay, and the manifest says
+`complete: false`.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import sys
+import threading
 import time
 
 import jax
@@ -20,16 +30,133 @@ from vinejax.data import collect, datasets
 from vinejax.data import operators as ops
 from vinejax.envs import base, engine
 
+REPORT_EVERY_S = 5.0  # progress lines to a file or pipe; a terminal's line updates twice a second
+STOP_WAIT_S = 3.0  # how long an interrupt waits for the running batch to stop
 
-def _progress(done: int, total: int, start: float, stream) -> None:
-    if stream is None:
-        return
-    frac = done / total
-    rate = done / max(time.perf_counter() - start, 1e-9)
-    bar = "#" * int(30 * frac)
-    stream.write(f"\r[{bar:30}] {done}/{total} episodes  {rate:7.1f} episodes/s")
-    stream.write("\n" if done >= total else "")
-    stream.flush()
+
+@dataclasses.dataclass
+class Progress:
+    """What the running collection has done (written by the worker and the step callback)."""
+
+    total: int  # episodes in the schedule
+    batches: int
+    batch: int = 0  # 1-based index of the running batch
+    batch_episodes: int = 0  # real (not padding) episodes of the running batch
+    batch_done: int = 0  # of those, finished
+    done: int = 0  # episodes in shards written
+    phase: str = "starting"
+    start: float = dataclasses.field(default_factory=time.perf_counter)
+    compile_s: float = 0.0
+    stop: bool = False
+
+
+class Interrupted(Exception):
+    """Raised inside the rollout (by the step callback) when an interrupt asks it to stop."""
+
+
+class _Counting:
+    """The task module with a `step` that also reports finished episodes to the host.
+
+    Only for the C engine, whose physics already makes a host call every control
+    period; the callback returns `done` unchanged (so the results are those of the plain
+    task) and raises `Interrupted` when asked to stop. Hashed by identity: one instance
+    per collection, so every batch reuses one compile.
+    """
+
+    def __init__(self, task, progress: Progress):
+        self._task, self._progress = task, progress
+
+    def __getattr__(self, name):
+        return getattr(self._task, name)
+
+    def step(self, params, state, action):
+        state = self._task.step(params, state, action)
+        done = jax.pure_callback(
+            self._report,
+            jax.ShapeDtypeStruct(state.done.shape, jnp.bool_),
+            state.done,
+            vmap_method="expand_dims",
+        )
+        return dataclasses.replace(state, done=done)
+
+    def _report(self, done):
+        p = self._progress
+        if p.stop:
+            raise Interrupted("collection interrupted")
+        p.batch_done = int(np.asarray(done).reshape(-1)[: p.batch_episodes].sum())
+        return np.asarray(done)
+
+
+def _rate(episodes: int, seconds: float) -> str:
+    if episodes <= 0 or seconds <= 0:
+        return "rate: after the first episodes finish"
+    rate = episodes / seconds
+    return f"{rate:.3g} episodes/s" if rate >= 0.01 else f"{seconds / episodes:.3g} s/episode"
+
+
+def format_progress(p: Progress) -> str:
+    """One progress line: episodes done (within the running batch too), time, rate."""
+    elapsed = time.perf_counter() - p.start
+    done = p.done + p.batch_done
+    bar = "#" * int(20 * done / max(p.total, 1))
+    batch = f"batch {p.batch}/{p.batches} {p.phase}"
+    if p.phase == "simulating" and p.batch_done:
+        batch += f" ({p.batch_done}/{p.batch_episodes} done)"
+    return (
+        f"[{bar:20}] {done}/{p.total} episodes  {batch}  {elapsed:.0f} s  "
+        f"{_rate(done, elapsed - p.compile_s)}"
+    )
+
+
+class _Reporter:
+    """Writes progress lines: rewritten in place on a terminal, every REPORT_EVERY_S else."""
+
+    def __init__(self, stream):
+        self.stream = stream
+        self.tty = stream is not None and getattr(stream, "isatty", lambda: False)()
+        self.last = -float("inf")
+
+    def __call__(self, p: Progress, force: bool = False) -> None:
+        if self.stream is None:
+            return
+        now = time.perf_counter()
+        if not force and now - self.last < (0.5 if self.tty else REPORT_EVERY_S):
+            return
+        self.last = now
+        line = format_progress(p)
+        self.stream.write(f"\r{line:100}" if self.tty else line + "\n")
+        self.stream.flush()
+
+    def end(self) -> None:
+        if self.stream is not None and self.tty:
+            self.stream.write("\n")
+            self.stream.flush()
+
+
+def _in_worker(fn, progress: Progress, report: _Reporter):
+    """fn() in a daemon thread; reports while it runs. On Ctrl-C asks it to stop, waits
+    STOP_WAIT_S at most and re-raises KeyboardInterrupt."""
+    box = {}
+
+    def work():
+        try:
+            box["out"] = fn()
+        except BaseException as e:  # handed to the calling thread
+            box["err"] = e
+
+    thread = threading.Thread(target=work, name="vinejax-batch", daemon=True)
+    thread.start()
+    try:
+        while thread.is_alive():
+            thread.join(0.25)
+            report(progress)
+    except KeyboardInterrupt:
+        progress.stop = True
+        thread.join(STOP_WAIT_S)
+        raise
+    if "err" in box:
+        raise box["err"]
+    return box["out"]
 
 
 def collect_dataset(
@@ -44,14 +171,20 @@ def collect_dataset(
     cfg=None,
     progress=sys.stderr,
     info: dict | None = None,
+    overwrite: bool = False,
+    append: bool = False,
 ) -> dict:
     """Runs a schedule batch by batch (rollout -> segment -> nodes/edges) into a dataset
     directory `out` (`datasets.DatasetWriter`, one shard per batch). Returns timings and the
     batch layout. params: default `task.make_params(engine=engine.default_engine())`.
-    mesh: split each batch over its "data" axis (`collect.sharded_rollout`).
+    mesh: split each batch over its "data" axis (`collect.sharded_rollout`). progress: a
+    stream for progress lines (None: quiet). overwrite / append: what to do where `out`
+    already holds a dataset (`datasets.check_target`; by default it is refused).
 
     Every batch has the same shape (the last is padded with repeats that are not kept), so
-    everything compiles once; the first batch's time includes that compile.
+    everything compiles once; on one device the rollout is compiled ahead of the first
+    batch and `compile_s` reports it apart. KeyboardInterrupt stops the collection within
+    seconds and keeps the shards written (the manifest says `complete: false`).
     """
     params = task.make_params(engine=engine.default_engine()) if params is None else params
     n_steps = params.max_steps if n_steps is None else n_steps
@@ -65,45 +198,100 @@ def collect_dataset(
     info = dict(info or {})
     info.update(
         paths=list(schedule.paths),
-        configs=list(task.CONFIG_NAMES),
+        # the configurations this schedule actually runs, not every one of the task
+        configs=[task.CONFIG_NAMES[i] for i in sorted(set(schedule.config_ids.tolist()))],
         profiles=list(ops.PROFILE_NAMES),
         n_steps=n_steps,
         batch_size=batch_size,
         engine=params.engine,
     )
-    times, start = [], time.perf_counter()
-    with datasets.DatasetWriter(out, task.NAME, info, overwrite=True) as writer:
+    n_batches = -(-n // batch_size)
+    state = Progress(total=n, batches=n_batches)
+    report = _Reporter(progress)
+    counting = mesh is None and params.engine == engine.C
+    sim_task = _Counting(task, state) if counting else task
+    program = None
+
+    def batch_args(b, lo):
+        idx = np.arange(lo, lo + batch_size) % n  # pad the last batch with repeats
+        args = (
+            jax.random.split(jax.random.fold_in(key, b), batch_size),
+            jnp.asarray(schedule.config_ids[idx]),
+            jnp.asarray(schedule.profile_ids[idx]),
+            jnp.asarray(schedule.plans[idx]),
+            jnp.asarray(schedule.plan_lens[idx]),
+        )
+        return idx, args
+
+    def run_batch(b, lo, hi):
+        nonlocal program
+        idx, args = batch_args(b, lo)
+        if mesh is None and program is None:
+            state.phase = "compiling the rollout"
+            t0 = time.perf_counter()
+            program = collect.rollout.lower(
+                sim_task, params, *args, n_steps=n_steps, record=True
+            ).compile()
+            state.compile_s = time.perf_counter() - t0
+        state.phase = "simulating"
+        if mesh is None:
+            outcome, traj = program(params, *args)
+        else:
+            outcome, traj = collect.sharded_rollout(
+                task, params, *args, n_steps=n_steps, record=True, mesh=mesh
+            )
+        state.phase = "segmenting" + (" (compiles once)" if b == 0 else "")
+        jax.block_until_ready(traj)
+        state.batch_done = hi - lo
+        meta = {
+            "config_id": schedule.config_ids[idx],
+            "profile_id": schedule.profile_ids[idx],
+            "path_id": schedule.path_ids[idx],
+            "plan": schedule.plans[idx],
+            "plan_len": schedule.plan_lens[idx],
+        }
+        record = datasets.episodes_from_rollout(task, traj, outcome, meta, cfg)
+        return datasets.take_episodes(record, np.arange(hi - lo))
+
+    times = []
+    writer = datasets.DatasetWriter(out, task.NAME, info, overwrite=overwrite, append=append)
+    try:
         for b, lo in enumerate(range(0, n, batch_size)):
             t0 = time.perf_counter()
             hi = min(lo + batch_size, n)
-            idx = np.arange(lo, lo + batch_size) % n  # pad the last batch with repeats
-            args = (
-                jax.random.split(jax.random.fold_in(key, b), batch_size),
-                jnp.asarray(schedule.config_ids[idx]),
-                jnp.asarray(schedule.profile_ids[idx]),
-                jnp.asarray(schedule.plans[idx]),
-                jnp.asarray(schedule.plan_lens[idx]),
-            )
-            if mesh is None:
-                outcome, traj = collect.rollout(task, params, *args, n_steps=n_steps, record=True)
-            else:
-                outcome, traj = collect.sharded_rollout(
-                    task, params, *args, n_steps=n_steps, record=True, mesh=mesh
-                )
-            meta = {
-                "config_id": schedule.config_ids[idx],
-                "profile_id": schedule.profile_ids[idx],
-                "path_id": schedule.path_ids[idx],
-                "plan": schedule.plans[idx],
-                "plan_len": schedule.plan_lens[idx],
-            }
-            record = datasets.episodes_from_rollout(task, traj, outcome, meta, cfg)
-            record = datasets.take_episodes(record, np.arange(hi - lo))
+            state.batch, state.batch_episodes, state.batch_done = b + 1, hi - lo, 0
+            state.phase = "starting"
+            report(state, force=True)
+            try:
+                record = _in_worker(lambda b=b, lo=lo, hi=hi: run_batch(b, lo, hi), state, report)
+            except Exception as e:
+                if state.stop and (isinstance(e, Interrupted) or "interrupted" in str(e)):
+                    raise KeyboardInterrupt from e
+                raise
             writer.add(record)
+            state.done, state.batch_done = hi, 0
             times.append(time.perf_counter() - t0)
-            _progress(hi, n, start, progress)
-    steady = times[1:] or times
-    steady_episodes = batch_size * len(steady)
+            state.phase = "written"
+            report(state, force=True)
+        writer.close()
+    except KeyboardInterrupt:
+        report.end()
+        if progress is not None:
+            where = writer.dir
+            progress.write(
+                f"interrupted: {where} keeps {len(writer.manifest['shards'])} whole shard(s), "
+                f"{writer.manifest['episodes']} episodes (manifest complete: false"
+                + (f"; {writer.root} still holds the previous dataset" if writer.staging else "")
+                + ")\n"
+            )
+            progress.flush()
+        raise
+    report.end()
+    compile_s = state.compile_s
+    if len(times) > 1:  # batches after the first: compile and warm-up excluded
+        steady_s, steady_episodes, basis = sum(times[1:]), batch_size * (len(times) - 1), "steady"
+    else:
+        steady_s, steady_episodes, basis = times[0] - compile_s, n, "first batch"
     return {
         "episodes": n,
         "engine": params.engine,
@@ -113,5 +301,9 @@ def collect_dataset(
         "devices": layout.n_devices if layout else 1,
         "wall_s": float(sum(times)),
         "first_batch_s": float(times[0]),
-        "episodes_per_s": float(steady_episodes / sum(steady)),
+        "compile_s": float(compile_s) if mesh is None else None,
+        "episodes_per_s": float(steady_episodes / max(steady_s, 1e-9)),
+        # "steady": batches after the first; "first batch": its time less the rollout
+        # compile (with a mesh, the compile is not separated and is included)
+        "rate_basis": basis,
     }

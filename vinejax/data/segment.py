@@ -111,13 +111,7 @@ def _drawer_labels(obs: jax.Array) -> dict:
     local = (u["pos"][:2] - tray_pos) @ tray_rot  # target, distractor in the tray frame
     yaw = spatial.matrix_yaw(spatial.quat_matrix(u["quat"][:2])) - spatial.matrix_yaw(tray_rot)
     half_y = jnp.abs(jnp.cos(yaw)) * u["size"][:2, 1] + jnp.abs(jnp.sin(yaw)) * u["size"][:2, 0]
-    inner = drawer.TRAY_HALF_WIDTH - drawer.WALL
-    room_left = inner - (local[d, 1] + half_y[d])
-    room_right = (local[d, 1] - half_y[d]) + inner
-    side = jnp.where(room_left >= room_right, 1.0, -1.0)
-    beside_y = jnp.clip(
-        local[d, 1] + side * (half_y[d] + half_y[t]), -inner + half_y[t], inner - half_y[t]
-    )
+    beside_y = drawer.beside_spot(local[d, 1], half_y[d], half_y[t])
     beside = graph.drawer_contents(u)[d] & (jnp.abs(local[t, 1] - beside_y) < jnp.abs(local[t, 1]))
     put = jnp.stack([jnp.int32(ops.PUT), jnp.int32(t), beside.astype(jnp.int32)])
     place = jnp.array([ops.PLACE, d, 0], jnp.int32)

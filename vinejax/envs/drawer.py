@@ -447,16 +447,30 @@ def unpack_obs(obs: jax.Array) -> dict:
 FAILURE_CAUSES = ("off_table", "drawer_blocked", "closed_without_target")
 
 
-def in_tray(data, points: jax.Array) -> tuple[jax.Array, jax.Array]:
-    """(inside the tray's interior footprint, height above the tray floor) of world points [..., 3]."""
-    origin, rot = tray_frame(data)
-    local = (points - origin) @ rot
+def tray_contents(
+    tray_pos: jax.Array, tray_rot: jax.Array, points: jax.Array
+) -> tuple[jax.Array, jax.Array]:
+    """(inside the tray's interior footprint, height above the tray floor) of world points
+    [..., 3], for the tray origin tray_pos [3] and frame tray_rot [3, 3]."""
+    local = (points - tray_pos) @ tray_rot
     inside = (
         (local[..., 0] > WALL)
         & (local[..., 0] < TRAY_DEPTH - WALL)
         & (jnp.abs(local[..., 1]) < TRAY_HALF_WIDTH - WALL)
     )
     return inside, local[..., 2] - FLOOR
+
+
+def in_drawer(tray_pos: jax.Array, tray_rot: jax.Array, points: jax.Array) -> jax.Array:
+    """bool[...]: object bottoms [..., 3] lie in the drawer. The one definition: `evaluate`
+    reports it on simulator poses, the scene graph's `in_drawer` relation on observed ones."""
+    inside, above_floor = tray_contents(tray_pos, tray_rot, points)
+    return inside & (above_floor < IN_DRAWER_HEIGHT)
+
+
+def in_tray(data, points: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """`tray_contents` in the simulator's tray frame."""
+    return tray_contents(*tray_frame(data), points)
 
 
 def evaluate(params, data, info):
@@ -499,7 +513,7 @@ def evaluate(params, data, info):
         **info,
         "blocked_count": blocked_count,
         "failure_cause": jnp.stack([jnp.any(off_table), blocked, shut_out]),
-        "in_drawer": inside & (above_floor < IN_DRAWER_HEIGHT),
+        "in_drawer": in_drawer(*tray_frame(data), pos),
     }
     return observe(params, data, info), success, failure, info
 
@@ -602,6 +616,19 @@ _HALF_X = jnp.array(
 )  # ... along the tray depth
 
 
+def beside_spot(distractor_y, distractor_half_y, target_half_y, gap: float = 0.0) -> jax.Array:
+    """Tray-frame y of the target's centre set down beside the distractor, on the roomier
+    side, `gap` clear of it and inside the walls. Half extents are along the tray's width.
+    The operator aims there; segmentation labels a release nearer it than the tray's
+    middle as "put beside"."""
+    inner = TRAY_HALF_WIDTH - WALL
+    room_left = inner - (distractor_y + distractor_half_y)
+    room_right = (distractor_y - distractor_half_y) + inner
+    side = jnp.where(room_left >= room_right, 1.0, -1.0)
+    spot = distractor_y + side * (distractor_half_y + target_half_y + gap)
+    return jnp.clip(spot, -inner + target_half_y, inner - target_half_y)
+
+
 def operator_scene(view: dict, verb, obj, target) -> dict:
     """Where the operator's motions go for an edge on object obj (target, distractor, drawer).
 
@@ -625,15 +652,10 @@ def operator_scene(view: dict, verb, obj, target) -> dict:
     k = kinds[jnp.minimum(obj, 1)]
     grasp_point = origin + rot @ jnp.array([0.0, 0.0, _GRASP_H[jnp.minimum(obj, 1), k]])
 
-    # put: middle of the exposed tray, or beside the distractor
+    # put: middle of the exposed tray, or beside the distractor (4 mm clear of it)
     d_local = (view["xpos"][lay.distractor_body] - tray_o) @ tray_r
     hw_t, hw_d = _HALF_Y[0, kinds[0]], _HALF_Y[1, kinds[1]]
-    inner = TRAY_HALF_WIDTH - WALL
-    room_left = inner - (d_local[1] + hw_d)
-    room_right = (d_local[1] - hw_d) + inner
-    side = jnp.where(room_left >= room_right, 1.0, -1.0)
-    beside_y = jnp.clip(d_local[1] + side * (hw_d + hw_t + 0.004), -inner + hw_t, inner - hw_t)
-    put_y = jnp.where(target == 1, beside_y, 0.0)
+    put_y = jnp.where(target == 1, beside_spot(d_local[1], hw_d, hw_t, gap=0.004), 0.0)
     put = to_world(jnp.array([(WALL + OPEN) / 2, 0.0, FLOOR]).at[1].set(put_y))
     # place: the table spot farther from the target
     spots = jnp.array([[x, y, 0.0] for x, y in PLACE_SPOTS])

@@ -439,18 +439,21 @@ def held(data: mjx.Data, info: dict) -> jax.Array:
 SEAT_ANGLE_TOL = 0.2  # rad: largest tilt and keying yaw error of a seated plug
 
 
-def seated_sockets(params: base.EnvParams, data: mjx.Data, info: dict) -> jax.Array:
-    """bool[3 chargers, 3 sockets]: the charger's plug is in that pocket, upright and keyed."""
-    lay = layout()
-    n_sockets = params.configs["n_sockets"][info["config_id"]]
-    pos = data.xpos[jnp.array(lay.charger_body)]  # plug bottom centres
-    rot = data.xmat[jnp.array(lay.charger_body)].reshape(3, 3, 3)
-    yaw_s = strip_yaw(data)
-    rel = (pos - strip_pose3(data)) @ spatial.yaw_matrix(yaw_s)  # strip frame
+def seated(
+    pos: jax.Array, rot: jax.Array, strip_pos: jax.Array, strip_yaw: jax.Array, n_sockets
+) -> jax.Array:
+    """bool[3 chargers, MAX_SOCKETS]: the charger's plug is in that pocket, upright and keyed.
+
+    pos [3, 3] plug bottom centres (the charger origins) and rot [3, 3, 3] their frames, in
+    the world; strip_pos [3] the strip origin, strip_yaw its yaw; n_sockets of the strip.
+    The one definition of "seated": `evaluate` calls it on simulator poses, the scene
+    graph's `inside_socket` relation on observed ones.
+    """
+    rel = (pos - strip_pos) @ spatial.yaw_matrix(strip_yaw)  # strip frame
     dy = rel[:, None, 1] - socket_y()[None, :]
     in_xy = (jnp.abs(rel[:, None, 0]) < SEAT_XY_TOL) & (jnp.abs(dy) < SEAT_XY_TOL)
     in_z = jnp.abs(rel[:, 2] - POCKET_FLOOR) < SEAT_Z_TOL
-    dyaw = spatial.wrap_angle(spatial.matrix_yaw(rot) - yaw_s)
+    dyaw = spatial.wrap_angle(spatial.matrix_yaw(rot) - strip_yaw)
     keyed = jnp.stack(
         [
             jnp.abs(spatial.wrap_angle(4 * dyaw[0]))
@@ -462,6 +465,18 @@ def seated_sockets(params: base.EnvParams, data: mjx.Data, info: dict) -> jax.Ar
     upright = spatial.tilt(rot) < SEAT_ANGLE_TOL
     ok = (in_z & upright & keyed)[:, None] & in_xy
     return ok & (jnp.arange(MAX_SOCKETS) < n_sockets)[None, :]
+
+
+def seated_sockets(params: base.EnvParams, data: mjx.Data, info: dict) -> jax.Array:
+    """`seated` on the simulator's poses."""
+    lay = layout()
+    return seated(
+        data.xpos[jnp.array(lay.charger_body)],
+        data.xmat[jnp.array(lay.charger_body)].reshape(3, 3, 3),
+        strip_pose3(data),
+        strip_yaw(data),
+        params.configs["n_sockets"][info["config_id"]],
+    )
 
 
 def evaluate(params: base.EnvParams, data: mjx.Data, info: dict):

@@ -102,8 +102,6 @@ TABLE_X, TABLE_Y = plug.TABLE_X, plug.TABLE_Y
 if (drawer.TABLE_X, drawer.TABLE_Y) != (TABLE_X, TABLE_Y):
     raise RuntimeError("plug and drawer table extents differ; phi assumes one table")
 # the environments' own thresholds, so relations agree with success and failure
-IN_DRAWER_HEIGHT = drawer.IN_DRAWER_HEIGHT
-SEAT_ANGLE_TOL = plug.SEAT_ANGLE_TOL
 
 
 @dataclasses.dataclass(frozen=True)
@@ -326,28 +324,16 @@ def _plug_objects(u: dict) -> dict:
 
 
 def _plug_relations(u: dict, objs: dict) -> list:
-    """inside_socket and blocks, by the tests of plug.seated_sockets on observations."""
+    """inside_socket (`plug.seated` on the observed poses) and blocks."""
     n = plug.N_CHARGERS
     rot = spatial.quat_matrix(u["quat"][:n])
     strip_pos, strip_rot = u["pos"][n], spatial.quat_matrix(u["quat"][n])
     strip_yaw = spatial.matrix_yaw(strip_rot)
     sy = plug.socket_y()
-    rel = (u["pos"][:n] - strip_pos) @ strip_rot  # plug bottoms in the strip frame
-    in_xy = (jnp.abs(rel[:, None, 0]) < plug.SEAT_XY_TOL) & (
-        jnp.abs(rel[:, None, 1] - sy[None, :]) < plug.SEAT_XY_TOL
-    )
-    in_z = jnp.abs(rel[:, 2] - plug.POCKET_FLOOR) < plug.SEAT_Z_TOL
-    dyaw = spatial.wrap_angle(spatial.matrix_yaw(rot) - strip_yaw)
-    keyed = jnp.stack(
-        [
-            jnp.abs(spatial.wrap_angle(4 * dyaw[0])) < 4 * SEAT_ANGLE_TOL,  # any quarter turn
-            jnp.ones((), bool),  # round
-            jnp.abs(dyaw[2]) < SEAT_ANGLE_TOL,  # the rectangular plug is keyed
-        ]
-    )
-    upright = spatial.tilt(rot) < SEAT_ANGLE_TOL
+    seated = plug.seated(u["pos"][:n], rot, strip_pos, strip_yaw, u["n_sockets"])
+    seated = seated & u["present"][:n, None]
     socket_ok = jnp.arange(plug.MAX_SOCKETS) < u["n_sockets"]
-    seated = (in_z & upright & keyed & u["present"][:n])[:, None] & in_xy & socket_ok[None, :]
+    dyaw = spatial.wrap_angle(spatial.matrix_yaw(rot) - strip_yaw)
     # a seated charger blocks a free socket whose pocket its body covers in plan view
     body = (objs["centre"][:n] - strip_pos) @ strip_rot
     c, s = jnp.abs(jnp.cos(dyaw)), jnp.abs(jnp.sin(dyaw))
@@ -381,15 +367,9 @@ def _drawer_objects(u: dict) -> dict:
 
 
 def drawer_contents(u: dict) -> jax.Array:
-    """bool[2]: target, distractor lie in the drawer (as drawer.evaluate), from unpack_obs."""
+    """bool[2]: target, distractor lie in the drawer (`drawer.in_drawer`), from unpack_obs."""
     tray_pos, tray_rot = u["pos"][2], spatial.quat_matrix(u["quat"][2])
-    local = (u["pos"][:2] - tray_pos) @ tray_rot
-    inside = (
-        (local[:, 0] > drawer.WALL)
-        & (local[:, 0] < drawer.TRAY_DEPTH - drawer.WALL)
-        & (jnp.abs(local[:, 1]) < drawer.TRAY_HALF_WIDTH - drawer.WALL)
-    )
-    return inside & (local[:, 2] - drawer.FLOOR < IN_DRAWER_HEIGHT) & u["present"][:2]
+    return drawer.in_drawer(tray_pos, tray_rot, u["pos"][:2]) & u["present"][:2]
 
 
 def _drawer_relations(u: dict, objs: dict) -> list:
