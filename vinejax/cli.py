@@ -333,7 +333,10 @@ def main(argv=None) -> int:
         args = _parser().parse_args(argv)
         jobs = _jobs(args) if args.command in ("demo", "collect") else []
     except UsageError as e:
-        print(e, file=sys.stderr)
+        message = str(e)
+        if not message.startswith("vinejax"):
+            message = f"vinejax {argv[0] if argv else ''}: error: {message}"
+        print(message, file=sys.stderr)
         return EXIT_USAGE
     handlers = {}
     if threading.current_thread() is threading.main_thread():
