@@ -212,6 +212,7 @@ def assets_mjcf() -> str:
 
 
 CABINET_X, CABINET_Y = 0.52, 0.0  # the closed drawer's front face
+DRAWER_Z = 0.10  # tray origin height: a top drawer
 
 
 def _placements():
@@ -268,9 +269,6 @@ def scene_xml(sim: base.SimConfig = base.SimConfig()) -> str:
     return base.scene_mjcf(
         "drawer", bodies, assets_mjcf(), sim, camera.mjcf(camera.default_camera())
     )
-
-
-DRAWER_Z = 0.10  # tray origin height: a top drawer
 
 
 class Layout:
@@ -560,7 +558,7 @@ def reset(params, key, config_id) -> base.EnvState:
     qpos = qpos.at[adr_t : adr_t + 3].set(jnp.array([t_pose[0], t_pose[1], 0.0005]))
     qpos = qpos.at[adr_t + 3 : adr_t + 7].set(spatial.yaw_quat(t_pose[2]))
     qpos = qpos.at[adr_d : adr_d + 3].set(d_pos)
-    d_quat = _quat_mul(
+    d_quat = spatial.quat_mul(
         jnp.array([math.cos(-tilt / 2), 0.0, math.sin(-tilt / 2), 0.0]),
         spatial.yaw_quat(d_local[2]),
     )
@@ -577,19 +575,6 @@ def reset(params, key, config_id) -> base.EnvState:
         failure=false,
         done=false,
         info=info,
-    )
-
-
-def _quat_mul(a, b):
-    w1, x1, y1, z1 = a
-    w2, x2, y2, z2 = b
-    return jnp.stack(
-        [
-            w1 * w2 - x1 * x2 - y1 * y2 - z1 * z2,
-            w1 * x2 + x1 * w2 + y1 * z2 - z1 * y2,
-            w1 * y2 - x1 * z2 + y1 * w2 + z1 * x2,
-            w1 * z2 + x1 * y2 - y1 * x2 + z1 * w2,
-        ]
     )
 
 
@@ -637,8 +622,6 @@ def operator_scene(view: dict, verb, obj, target) -> dict:
     spot away from the target; push: the distractor from its robot side to PUSH_TO; close:
     the handle pushed until the drawer is shut.
     """
-    from vinejax.envs.base import VERBS
-
     lay = layout()
     info = view["info"]
     kinds = jnp.stack([info["target_kind"], info["distractor_kind"]])
@@ -661,13 +644,13 @@ def operator_scene(view: dict, verb, obj, target) -> dict:
     spots = jnp.array([[x, y, 0.0] for x, y in PLACE_SPOTS])
     t_xy = view["xpos"][lay.target_body, :2]
     spot = spots[jnp.argmax(jnp.linalg.norm(spots[:, :2] - t_xy, axis=1))]
-    slot = jnp.where(verb == VERBS.index("put"), put, spot)
+    slot = jnp.where(verb == base.VERBS.index("put"), put, spot)
     square_yaw = (
         spatial.matrix_yaw(tray_r)
         + jnp.round((obj_yaw - spatial.matrix_yaw(tray_r)) / jnp.pi) * jnp.pi
     )
     goal_yaw = jnp.where(
-        (verb == VERBS.index("pick")) & (obj == 0) & (kinds[0] == 0), square_yaw, obj_yaw
+        (verb == base.VERBS.index("pick")) & (obj == 0) & (kinds[0] == 0), square_yaw, obj_yaw
     )
 
     # push the distractor along the tray x from its robot side; close by the handle
@@ -691,7 +674,7 @@ def operator_scene(view: dict, verb, obj, target) -> dict:
     h_lead = to_world(jnp.array([handle_face + PUSH_LEAD - pad, 0.0, 0.034]))
     closed_handle = jnp.array([CABINET_X + handle_face - pad + 0.012, CABINET_Y, DRAWER_Z + 0.034])
     h_end = closed_handle.at[0].set(jnp.minimum(closed_handle[0], h_lead[0]))
-    is_close = verb == VERBS.index("close")
+    is_close = verb == base.VERBS.index("close")
     push_start = to_world(jnp.where(is_close, h_start, d_start))
     # the push goal is fixed in the world (the nominal open tray), so a drawer dragged along
     # by what is pushed is not chased shut

@@ -42,3 +42,17 @@ def quat_matrix(q):
         ],
         -2,
     )
+
+
+def quat_mul(a, b):
+    """Hamilton product a * b of quaternions [4] (w, x, y, z): rotate by b, then by a."""
+    w1, x1, y1, z1 = a
+    w2, x2, y2, z2 = b
+    return jnp.stack(
+        [
+            w1 * w2 - x1 * x2 - y1 * y2 - z1 * z2,
+            w1 * x2 + x1 * w2 + y1 * z2 - z1 * y2,
+            w1 * y2 - x1 * z2 + y1 * w2 + z1 * x2,
+            w1 * z2 + x1 * y2 - y1 * x2 + z1 * w2,
+        ]
+    )
