@@ -1,0 +1,398 @@
+"""The `vinejax` command keeps datasets safe and says what it is doing.
+
+One tiny plug dataset (two shards, collected through the CLI in-process on the C engine)
+is copied into each test that needs a dataset; every refusal leaves its files byte for
+byte as they were. Collections that must be a separate process (Ctrl-C, the demo's first
+seconds, what reaches the terminal) run `python -m vinejax.cli`.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import hashlib
+import io
+import json
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+import tomllib
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from vinejax import cli
+from vinejax.data import datasets, pipeline
+from vinejax.envs import plug
+
+pytestmark = pytest.mark.timeout(600)
+
+REPO = Path(__file__).resolve().parents[1]
+# the smallest collection: two plug episodes of 40 control steps, one per batch
+TINY = ["--configs", "seen/A/2s", "--steps", "40", "--engine", "c", "--threads", "1"]
+
+
+def run(args) -> tuple[int, str, str]:
+    """vinejax.cli.main in-process: (exit code, stdout, stderr)."""
+    out, err = io.StringIO(), io.StringIO()
+    with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+        try:
+            code = cli.main([str(a) for a in args])
+        except SystemExit as e:  # --help
+            code = e.code
+    return code, out.getvalue(), err.getvalue()
+
+
+def files(root: Path) -> dict[str, str]:
+    """{name: sha256} of every file under root (what a refusal must leave alone)."""
+    return {
+        str(p.relative_to(root)): hashlib.sha256(p.read_bytes()).hexdigest()
+        for p in sorted(root.rglob("*"))
+        if p.is_file()
+    }
+
+
+def assert_one_line_error(code, err, *names):
+    assert code == 2, err
+    lines = err.strip().splitlines()
+    assert len(lines) == 1, err
+    assert "Traceback" not in err
+    for name in names:
+        assert name in lines[0], (name, lines[0])
+
+
+@pytest.fixture(scope="module")
+def original(tmp_path_factory):
+    root = tmp_path_factory.mktemp("cli") / "plug"
+    code, out, err = run(["collect", "--episodes", 2, "--batch", 1, *TINY, "--out", root])
+    assert code == 0, err
+    return root, files(root)
+
+
+@pytest.fixture
+def dataset(original, tmp_path):
+    """A copy of the tiny dataset and its file hashes."""
+    root = tmp_path / "plug"
+    shutil.copytree(original[0], root)
+    return root, files(root)
+
+
+def assert_unchanged(root, before):
+    assert files(root) == before
+    ds = datasets.load(root)
+    assert [s["sha256"] for s in ds.manifest["shards"]] == [
+        before[s["file"]] for s in ds.manifest["shards"]
+    ]
+
+
+# ----------------------------------------------------------------------------- refusals
+
+
+def test_negative_batch_into_a_dataset_is_refused_before_anything_is_touched(dataset):
+    root, before = dataset
+    code, _, err = run(["collect", "--batch", -1, *TINY, "--out", root])
+    assert_one_line_error(code, err, "--batch", "-1", "1 or more")
+    assert_unchanged(root, before)
+
+
+def test_a_directory_holding_a_dataset_is_refused_without_overwrite(dataset):
+    root, before = dataset
+    code, _, err = run(["collect", "--episodes", 1, *TINY, "--out", root])
+    assert_one_line_error(
+        code, err, str(root), "already holds a dataset", "--overwrite", "--append"
+    )
+    assert_unchanged(root, before)
+
+
+@pytest.mark.parametrize(
+    "args, names",
+    [
+        (["--configs", "bogus"], ["'bogus'", "seen/A/2s", "unseen/placement"]),
+        (["--configs", ""], ["--configs ''", "seen/A/2s"]),
+        (["--episodes", "0"], ["--episodes", "0", "1 or more"]),
+        (["--batch", "0"], ["--batch", "0", "1 or more"]),
+        (["--steps", "-5"], ["--steps", "-5", "1 or more"]),
+        (["--episodes", "two"], ["--episodes", "'two'", "integer"]),
+        (["--task", "cup"], ["--task", "'cup'", "plug", "drawer"]),
+    ],
+)
+def test_bad_arguments_are_one_line_naming_the_value_and_the_valid_ones(tmp_path, args, names):
+    out = tmp_path / "new"
+    code, _, err = run(["collect", *TINY, *args, "--out", out])
+    assert_one_line_error(code, err, *names)
+    assert not out.exists()
+
+
+def test_out_naming_a_file_is_refused(tmp_path):
+    target = tmp_path / "notes.txt"
+    target.write_text("mine")
+    code, _, err = run(["collect", *TINY, "--out", target])
+    assert_one_line_error(code, err, str(target), "is a file")
+    assert target.read_text() == "mine"
+
+
+def test_a_non_empty_directory_without_a_dataset_is_refused_even_with_overwrite(tmp_path):
+    (tmp_path / "thesis.tex").write_text("mine")
+    code, _, err = run(["collect", *TINY, "--overwrite", "--out", tmp_path])
+    assert_one_line_error(code, err, str(tmp_path), "holds no dataset")
+    assert (tmp_path / "thesis.tex").read_text() == "mine"
+
+
+def test_debug_shows_the_traceback_of_a_failure(tmp_path):
+    code, _, err = run(["inspect", tmp_path / "none"])
+    assert code == 1 and len(err.strip().splitlines()) == 1 and "no manifest.json" in err
+    with pytest.raises(datasets.DatasetError, match="no manifest.json"):
+        cli.main(["inspect", str(tmp_path / "none"), "--debug"])
+
+
+def test_help_lists_defaults_and_every_configuration_name():
+    code, out, _ = run(["collect", "--help"])
+    assert code == 0
+    assert "(default: 256)" in out and "(default: seen)" in out
+    for name in plug.CONFIG_NAMES:
+        assert name in out
+    assert "seen/A/box/spam" in out  # drawer's too
+
+
+# ----------------------------------------------------------------------------- writing
+
+
+def test_overwrite_replaces_the_dataset_and_leaves_no_old_shard(dataset):
+    root, before = dataset
+    assert len([f for f in before if f.startswith("shard-")]) == 2
+    code, _, err = run(["collect", "--episodes", 1, *TINY, "--overwrite", "--out", root])
+    assert code == 0, err
+    ds = datasets.load(root)
+    assert len(ds) == 1 and sorted(files(root)) == ["manifest.json", "shard-00000.npz"]
+    assert sorted(p.name for p in root.parent.iterdir()) == ["plug"]  # no staging left
+
+
+def test_an_unfinished_overwrite_leaves_the_old_dataset_loading(dataset):
+    root, before = dataset
+    old = datasets.load(root)
+    writer = datasets.DatasetWriter(root, plug.NAME, old.manifest["info"], overwrite=True)
+    writer.add(datasets.take_episodes(old.record, [0]))  # then the process dies
+    assert_unchanged(root, before)
+    staged = datasets.load(writer.dir, allow_incomplete=True)
+    assert not staged.manifest["complete"] and len(staged) == 1
+    writer.close()
+    assert len(datasets.load(root)) == 1
+    assert sorted(p.name for p in root.parent.iterdir()) == ["plug"]
+
+
+def test_append_continues_the_shard_numbering(dataset):
+    root, before = dataset
+    code, _, err = run(["collect", "--episodes", 1, *TINY, "--append", "--seed", 1, "--out", root])
+    assert code == 0, err
+    ds = datasets.load(root)
+    assert [s["file"] for s in ds.manifest["shards"]] == [f"shard-0000{i}.npz" for i in range(3)]
+    assert len(ds) == 3 and ds.manifest["complete"]
+    assert {k: v for k, v in files(root).items() if k != "manifest.json"}.items() >= {
+        k: v for k, v in before.items() if k != "manifest.json"
+    }.items()
+
+
+def test_append_of_another_task_or_other_paths_is_refused(dataset):
+    root, before = dataset
+    code, _, err = run(["collect", "--task", "drawer", "--append", "--out", root])
+    assert_one_line_error(code, err, "holds a plug dataset", "drawer")
+    code, _, err = run(["collect", "--configs", "seen/A/3s", "--append", "--out", root])
+    assert_one_line_error(code, err, "paths")
+    assert_unchanged(root, before)
+
+
+def test_the_manifest_records_the_configurations_collected(original):
+    manifest = json.loads((original[0] / "manifest.json").read_text())
+    assert manifest["info"]["configs"] == ["seen/A/2s"]
+
+
+@pytest.mark.parametrize("umask", [0o022, 0o002])
+def test_files_are_readable_as_the_umask_allows(dataset, tmp_path, umask):
+    record = datasets.load(dataset[0]).record
+    old = os.umask(umask)
+    try:
+        datasets.write(tmp_path / "d", plug.NAME, record, {"paths": []})
+    finally:
+        os.umask(old)
+    for p in (tmp_path / "d").iterdir():
+        assert p.stat().st_mode & 0o777 == 0o666 & ~umask, p
+
+
+# ----------------------------------------------------------------------------- loading
+
+
+def _edit_manifest(root, change):
+    path = root / "manifest.json"
+    manifest = json.loads(path.read_text())
+    change(manifest)
+    path.write_text(json.dumps(manifest))
+
+
+def test_a_wrong_sha256_is_named_apart_from_the_size(dataset):
+    root, _ = dataset
+    _edit_manifest(root, lambda m: m["shards"][0].update(sha256="0" * 64))
+    with pytest.raises(datasets.DatasetError) as e:
+        datasets.load(root)
+    assert "shard-00000.npz: corrupt: sha256" in str(e.value) and "size" in str(e.value)
+    assert "0" * 64 in str(e.value) and "matches" in str(e.value)
+    code, _, err = run(["inspect", root])
+    assert code == 1 and "sha256" in err and len(err.strip().splitlines()) == 1
+
+
+def test_a_wrong_size_is_named_as_the_size(dataset):
+    root, before = dataset
+    _edit_manifest(root, lambda m: m["shards"][1].update(bytes=7))
+    with pytest.raises(
+        datasets.DatasetError, match=r"shard-00001.npz: corrupt: \d+ bytes, the manifest says 7"
+    ):
+        datasets.load(root)
+
+
+def test_a_truncated_shard_with_a_matching_manifest_is_an_unreadable_archive(dataset):
+    root, _ = dataset
+    shard = root / "shard-00000.npz"
+    data = shard.read_bytes()[:1000]
+    shard.write_bytes(data)
+    sha = hashlib.sha256(data).hexdigest()
+    _edit_manifest(root, lambda m: m["shards"][0].update(bytes=len(data), sha256=sha))
+    with pytest.raises(datasets.DatasetError, match="shard-00000.npz: not a readable .npz archive"):
+        datasets.load(root)
+
+
+@pytest.mark.parametrize("key", ["complete", "shards", "task", "info"])
+def test_a_manifest_missing_a_key_names_it(dataset, key):
+    root, _ = dataset
+    _edit_manifest(root, lambda m: m.pop(key))
+    with pytest.raises(datasets.DatasetError, match=f"manifest.json: lacks '{key}'"):
+        datasets.load(root)
+
+
+def test_inspect_verifies_and_prints_the_table_counts_schema_and_provenance(original):
+    root, before = original
+    code, out, err = run(["inspect", root])
+    assert code == 0, err
+    assert "per-path success" in out and "2s/" in out
+    assert "2 episodes" in out and "schema 1" in out and "complete: 2 shards" in out
+    assert "configs: seen/A/2s" in out and "engine: c" in out
+    assert files(root) == before
+
+
+# ----------------------------------------------------------------------------- progress
+
+
+def test_progress_counts_episodes_within_a_batch_with_meaningful_digits():
+    p = pipeline.Progress(total=40, batches=2, batch=2, batch_episodes=20, batch_done=3)
+    p.done, p.phase, p.start = 20, "simulating", time.perf_counter() - 10.0
+    line = pipeline.format_progress(p)
+    assert "23/40 episodes" in line and "batch 2/2" in line and "(3/20 done)" in line
+    assert "10 s" in line and "2.3 episodes/s" in line
+    first = pipeline.Progress(total=40, batches=2, batch=1, batch_episodes=20)
+    assert "0.0" not in pipeline.format_progress(first)
+
+
+def test_the_step_callback_counts_real_episodes_and_stops_on_request():
+    p = pipeline.Progress(total=3, batches=1, batch=1, batch_episodes=2)
+    counting = pipeline._Counting(plug, p)
+    assert counting.NAME == plug.NAME
+    done = np.array([True, False, True])  # the third is padding
+    np.testing.assert_array_equal(counting._report(done), done)
+    assert p.batch_done == 1
+    p.stop = True
+    with pytest.raises(pipeline.Interrupted):
+        counting._report(done)
+
+
+def test_one_batch_reports_its_rate_without_claiming_a_first_batch(original, tmp_path):
+    code, out, err = run(["collect", "--episodes", 1, *TINY, "--out", tmp_path / "one"])
+    assert code == 0, err
+    timing = [line for line in out.splitlines() if "episodes/s" in line]
+    assert len(timing) == 1 and "in its only batch, compile excluded" in timing[0]
+    assert "after the first batch" not in out and "0.0 episodes/s" not in out
+    assert "compiling the rollout" in err
+
+
+# ----------------------------------------------------------------------------- processes
+
+
+def _process(args, **kw):
+    return subprocess.Popen(
+        [sys.executable, "-m", "vinejax.cli", *map(str, args)],
+        cwd=REPO,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+        **kw,
+    )
+
+
+def test_the_demo_shows_progress_within_ten_seconds_and_runs_drawer_alone(tmp_path):
+    start = time.monotonic()
+    proc = _process(
+        ["demo", "--task", "drawer", "--per-path", 1, "--steps", 40, "--batch", 3]
+        + ["--engine", "c", "--threads", 1, "--out", tmp_path]
+    )
+    seen, first_progress = [], None
+    for line in proc.stdout:
+        seen.append(line)
+        if first_progress is None and "episodes" in line and line.startswith("["):
+            first_progress = time.monotonic() - start
+    assert proc.wait(timeout=300) == 0, "".join(seen)
+    output = "".join(seen)
+    assert first_progress is not None and first_progress < 10.0, (first_progress, output)
+    assert "Failed to import" not in output and "Traceback" not in output
+    assert "after the first batch (2 batches)" in output
+    assert len(datasets.load(tmp_path / "drawer")) == 6
+
+
+def test_sigint_stops_a_collection_within_seconds_keeping_whole_shards(tmp_path):
+    out = tmp_path / "d"
+    proc = _process(
+        ["collect", "--episodes", 60, "--batch", 4, "--configs", "seen/A/2s"]
+        + ["--engine", "c", "--threads", 1, "--out", out]
+    )
+    deadline = time.monotonic() + 240
+    while (
+        not (out / "manifest.json").exists()
+        or not json.loads((out / "manifest.json").read_text())["shards"]
+    ):
+        assert proc.poll() is None and time.monotonic() < deadline, proc.stdout.read()
+        time.sleep(0.05)
+    time.sleep(0.5)  # well into the next batch's rollout
+    sent = time.monotonic()
+    proc.send_signal(signal.SIGINT)
+    code = proc.wait(timeout=60)
+    latency = time.monotonic() - sent
+    output = proc.stdout.read()
+    assert code == 130, output
+    assert latency < 5.0, (latency, output)
+    assert "interrupted" in output and "Traceback" not in output
+    with pytest.raises(datasets.DatasetError, match="did not finish"):
+        datasets.load(out)
+    ds = datasets.load(out, allow_incomplete=True)
+    shards = ds.manifest["shards"]
+    assert not ds.manifest["complete"] and len(ds) == 4 * len(shards) < 60
+    assert sorted(p.name for p in out.iterdir()) == ["manifest.json"] + [s["file"] for s in shards]
+
+
+# ----------------------------------------------------------------------------- packaging
+
+
+def _install_commands(text: str) -> list[str]:
+    return [
+        line.strip()
+        for line in text.splitlines()
+        if line.strip().startswith(("pip install", "python -m pip install"))
+    ]
+
+
+def test_the_readme_install_is_the_ci_install_and_the_license_is_spdx():
+    readme = (REPO / "README.md").read_text()
+    section = readme.split("## Install and run", 1)[1].split("\n## ", 1)[0]
+    ci = (REPO / ".ci/run").read_text()
+    assert _install_commands(section) == _install_commands(ci) != []
+    project = tomllib.loads((REPO / "pyproject.toml").read_text())
+    assert project["project"]["license"] == "Apache-2.0"
+    assert "setuptools>=77" in project["build-system"]["requires"]
