@@ -293,16 +293,15 @@ def test_progress_counts_episodes_within_a_batch_with_meaningful_digits():
     assert "0.0" not in pipeline.format_progress(first)
 
 
-def test_the_step_callback_counts_real_episodes_and_stops_on_request():
+def test_the_step_callback_counts_real_episodes_and_ends_the_loop_on_request():
     p = pipeline.Progress(total=3, batches=1, batch=1, batch_episodes=2)
     counting = pipeline._Counting(plug, p)
     assert counting.NAME == plug.NAME
     done = np.array([True, False, True])  # the third is padding
     np.testing.assert_array_equal(counting._report(done), done)
     assert p.batch_done == 1
-    p.stop = True
-    with pytest.raises(pipeline.Interrupted):
-        counting._report(done)
+    p.stop = True  # every episode reads as done: the rollout's loop ends at the next step
+    np.testing.assert_array_equal(counting._report(done), [True, True, True])
 
 
 def test_one_batch_reports_its_rate_without_claiming_a_first_batch(original, tmp_path):

@@ -51,7 +51,7 @@ class Progress:
 
 
 class Interrupted(Exception):
-    """Raised inside the rollout (by the step callback) when an interrupt asks it to stop."""
+    """Raised by the worker when an interrupt asked the running batch to stop."""
 
 
 class _Counting:
@@ -59,8 +59,10 @@ class _Counting:
 
     Only for the C engine, whose physics already makes a host call every control
     period; the callback returns `done` unchanged (so the results are those of the plain
-    task) and raises `Interrupted` when asked to stop. Hashed by identity: one instance
-    per collection, so every batch reuses one compile.
+    task), or all true when asked to stop, which ends the rollout's loop at the next
+    control period (an exception in a callback would end it too, but JAX logs it with a
+    traceback). Hashed by identity: one instance per collection, so every batch reuses
+    one compile.
     """
 
     def __init__(self, task, progress: Progress):
@@ -80,11 +82,11 @@ class _Counting:
         return dataclasses.replace(state, done=done)
 
     def _report(self, done):
-        p = self._progress
-        if p.stop:
-            raise Interrupted("collection interrupted")
-        p.batch_done = int(np.asarray(done).reshape(-1)[: p.batch_episodes].sum())
-        return np.asarray(done)
+        p, done = self._progress, np.asarray(done)
+        if p.stop:  # every episode "done" ends the rollout's loop; the batch is discarded
+            return np.ones_like(done)
+        p.batch_done = int(done.reshape(-1)[: p.batch_episodes].sum())
+        return done
 
 
 def _rate(episodes: int, seconds: float) -> str:
@@ -154,6 +156,8 @@ def _in_worker(fn, progress: Progress, report: _Reporter):
         progress.stop = True
         thread.join(STOP_WAIT_S)
         raise
+    if isinstance(box.get("err"), Interrupted):  # stopped before the caller saw the signal
+        raise KeyboardInterrupt from box["err"]
     if "err" in box:
         raise box["err"]
     return box["out"]
@@ -240,8 +244,10 @@ def collect_dataset(
             outcome, traj = collect.sharded_rollout(
                 task, params, *args, n_steps=n_steps, record=True, mesh=mesh
             )
-        state.phase = "segmenting" + (" (compiles once)" if b == 0 else "")
         jax.block_until_ready(traj)
+        if state.stop:
+            raise Interrupted(f"batch {b + 1} interrupted")
+        state.phase = "segmenting" + (" (compiles once)" if b == 0 else "")
         state.batch_done = hi - lo
         meta = {
             "config_id": schedule.config_ids[idx],
@@ -262,12 +268,7 @@ def collect_dataset(
             state.batch, state.batch_episodes, state.batch_done = b + 1, hi - lo, 0
             state.phase = "starting"
             report(state, force=True)
-            try:
-                record = _in_worker(lambda b=b, lo=lo, hi=hi: run_batch(b, lo, hi), state, report)
-            except Exception as e:
-                if state.stop and (isinstance(e, Interrupted) or "interrupted" in str(e)):
-                    raise KeyboardInterrupt from e
-                raise
+            record = _in_worker(lambda b=b, lo=lo, hi=hi: run_batch(b, lo, hi), state, report)
             writer.add(record)
             state.done, state.batch_done = hi, 0
             times.append(time.perf_counter() - t0)
