@@ -191,7 +191,7 @@ def _collect(args, job: dict) -> int:
         params=params,
         n_steps=args.steps,
         mesh=mesh,
-        info={"seed": args.seed, "argv": sys.argv[1:]},
+        info={"seed": args.seed, "argv": args.argv},
         progress=sys.stderr,
         overwrite=args.overwrite,
         append=args.append,
@@ -331,6 +331,7 @@ def main(argv=None) -> int:
     argv = sys.argv[1:] if argv is None else list(argv)
     try:
         args = _parser().parse_args(argv)
+        args.argv = argv  # provenance, kept in the manifest
         jobs = _jobs(args) if args.command in ("demo", "collect") else []
     except UsageError as e:
         message = str(e)

@@ -267,7 +267,7 @@ def collect_dataset(
             hi = min(lo + batch_size, n)
             state.batch, state.batch_episodes, state.batch_done = b + 1, hi - lo, 0
             state.phase = "starting"
-            report(state, force=True)
+            report(state, force=b == 0)  # at once for the first; then with the reporter's pace
             record = _in_worker(lambda b=b, lo=lo, hi=hi: run_batch(b, lo, hi), state, report)
             writer.add(record)
             state.done, state.batch_done = hi, 0
