@@ -183,6 +183,17 @@ def test_an_unfinished_overwrite_leaves_the_old_dataset_loading(dataset):
     assert sorted(p.name for p in root.parent.iterdir()) == ["plug"]
 
 
+def test_an_unfinished_append_leaves_the_old_dataset_complete(dataset):
+    root, before = dataset
+    old = datasets.load(root)
+    writer = datasets.DatasetWriter(root, plug.NAME, old.manifest["info"], append=True)
+    writer.add(datasets.take_episodes(old.record, [0]))  # then the process dies
+    assert_unchanged(root, before)
+    staged = datasets.load(writer.dir, allow_incomplete=True)
+    assert [s["file"] for s in staged.manifest["shards"]][-1] == "shard-00002.npz"
+    assert not staged.manifest["complete"] and len(staged) == 3
+
+
 def test_append_continues_the_shard_numbering(dataset):
     root, before = dataset
     code, _, err = run(["collect", "--episodes", 1, *TINY, "--append", "--seed", 1, "--out", root])

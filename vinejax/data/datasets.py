@@ -303,7 +303,9 @@ class DatasetWriter:
     of whole shards. `overwrite` writes the new set in a sibling directory (`staging`)
     and swaps it in only when complete: until then the old set loads as before, and an
     interrupted overwrite leaves the old set and the new incomplete one beside it.
-    `append` continues the shard numbering of the dataset there (`check_target`).
+    `append` (`check_target`) stages the same way, starting from hard links to the old
+    shards and continuing their numbering, so an interrupted append leaves the old set
+    complete too.
     """
 
     def __init__(
@@ -320,6 +322,12 @@ class DatasetWriter:
         info = dict(info or {})
         old = check_target(self.root, task, overwrite, append, paths or info.get("paths"))
         self.staging = None
+        if (self.root / MANIFEST).exists():  # overwrite or append: stage beside it, swap on close
+            stamp = f"{datetime.datetime.now():%Y%m%d-%H%M%S}-{os.getpid()}"
+            self.staging = self.root.absolute().with_name(f"{self.root.name}.new-{stamp}")
+            self.staging.mkdir()
+        self.dir = self.staging or self.root
+        self.dir.mkdir(parents=True, exist_ok=True)
         if old is not None:
             self.manifest = old
             self.manifest["complete"] = False
@@ -328,16 +336,10 @@ class DatasetWriter:
             if merged:
                 self.manifest["info"]["configs"] = merged
             self.manifest.setdefault("appended", []).append({"created": _now(), "info": info})
-            self.dir = self.root
+            for entry in old["shards"]:  # shards are never rewritten in place: links are safe
+                _link_or_copy(self.root / entry["file"], self.dir / entry["file"])
+            io.atomic_write_json(self.dir / MANIFEST, self.manifest)
         else:
-            if (self.root / MANIFEST).exists():  # overwrite: stage beside it, swap on close
-                self.staging = self.root.with_name(
-                    f"{self.root.name}.new-{datetime.datetime.now():%Y%m%d-%H%M%S}-{os.getpid()}"
-                )
-                self.dir = self.staging
-            else:
-                self.dir = self.root
-            self.dir.mkdir(parents=True, exist_ok=True)
             self.manifest = {
                 "schema_version": SCHEMA_VERSION,
                 "task": task,
@@ -351,8 +353,7 @@ class DatasetWriter:
             }
         taken = [_shard_index(s["file"]) for s in self.manifest["shards"]]
         self._next = max([i for i in taken if i is not None], default=-1) + 1
-        if old is not None:  # the manifest no longer says complete while shards are added
-            io.atomic_write_json(self.dir / MANIFEST, self.manifest)
+        self.added = 0  # shards this writer wrote
 
     def add(self, record: dict) -> None:
         name = f"shard-{self._next:05d}.npz"
@@ -371,6 +372,7 @@ class DatasetWriter:
         )
         self.manifest["episodes"] += e
         self.manifest["frames"] += f
+        self.added += 1
         io.atomic_write_json(self.dir / MANIFEST, self.manifest)
 
     def close(self) -> None:
@@ -381,12 +383,26 @@ class DatasetWriter:
             shutil.rmtree(self.staging)
             self.staging, self.dir = None, self.root
 
+    def abandon(self) -> None:
+        """After a failure: removes a staging directory this writer added nothing to (a
+        new dataset's directory, or staging with shards in it, stays)."""
+        if self.staging is not None and self.added == 0:
+            shutil.rmtree(self.staging)
+            self.staging = None
+
     def __enter__(self):
         return self
 
     def __exit__(self, exc_type, *_):
         if exc_type is None:
             self.close()
+
+
+def _link_or_copy(src: Path, dst: Path) -> None:
+    try:
+        os.link(src, dst)
+    except OSError:
+        shutil.copy2(src, dst)
 
 
 def _shard_index(name: str) -> int | None:

@@ -275,16 +275,25 @@ def collect_dataset(
             state.phase = "written"
             report(state, force=True)
         writer.close()
-    except KeyboardInterrupt:
+    except BaseException as e:
         report.end()
+        writer.abandon()
         if progress is not None:
-            where = writer.dir
-            progress.write(
-                f"interrupted: {where} keeps {len(writer.manifest['shards'])} whole shard(s), "
-                f"{writer.manifest['episodes']} episodes (manifest complete: false"
-                + (f"; {writer.root} still holds the previous dataset" if writer.staging else "")
-                + ")\n"
-            )
+            what = "interrupted" if isinstance(e, KeyboardInterrupt) else "failed"
+            if writer.staging is None and writer.dir != writer.root:
+                line = f"{what}: {writer.root} still holds the previous dataset, unchanged"
+            else:
+                line = (
+                    f"{what}: {writer.dir} keeps {len(writer.manifest['shards'])} whole "
+                    f"shard(s), {writer.manifest['episodes']} episodes (manifest complete: false"
+                    + (
+                        f"; {writer.root} still holds the previous dataset"
+                        if writer.staging
+                        else ""
+                    )
+                    + ")"
+                )
+            progress.write(line + "\n")
             progress.flush()
         raise
     report.end()
