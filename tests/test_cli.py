@@ -115,6 +115,7 @@ def test_a_directory_holding_a_dataset_is_refused_without_overwrite(dataset):
         (["--episodes", "0"], ["--episodes", "0", "1 or more"]),
         (["--batch", "0"], ["--batch", "0", "1 or more"]),
         (["--steps", "-5"], ["--steps", "-5", "1 or more"]),
+        (["--steps", "5000"], ["--steps 5000", "episode limit 640", "1 to 640"]),
         (["--episodes", "two"], ["--episodes", "'two'", "integer"]),
         (["--task", "cup"], ["--task", "'cup'", "plug", "drawer"]),
     ],

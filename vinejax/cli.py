@@ -104,8 +104,10 @@ def _per_task(path: str | None, name: str, several: bool) -> str | None:
 def _jobs(args) -> list[dict]:
     """The collections a demo/collect command will run, every argument checked."""
     from vinejax.data import collect, datasets
+    from vinejax.envs import engine
 
     tasks = _tasks()
+    physics = args.engine or engine.default_engine()
     if args.command == "demo":
         names = tuple(tasks) if args.task == "all" else (args.task,)
         specs = [(n, "seen", None, f"{args.out}/{n}") for n in names]
@@ -135,11 +137,17 @@ def _jobs(args) -> list[dict]:
             )
         except datasets.DatasetError as e:
             raise UsageError(f"--out {e}") from None
+        params = task.make_params(engine=physics, threads=args.threads)
+        if args.steps is not None and args.steps > params.max_steps:
+            raise UsageError(
+                f"--steps {args.steps}: more than the {name} episode limit {params.max_steps} "
+                f"(episodes fail there); expected 1 to {params.max_steps}"
+            )
         png = _per_task(args.png, name, len(names) > 1)
         js = _per_task(args.json, name, len(names) > 1)
         _output_file(png, "--png", ".png")
         _output_file(js, "--json", ".json")
-        jobs.append(dict(task=task, configs=configs, schedule=schedule, out=out, png=png, json=js))
+        jobs.append(dict(task=task, params=params, schedule=schedule, out=out, png=png, json=js))
     return jobs
 
 
@@ -163,9 +171,8 @@ def _collect(args, job: dict) -> int:
     from vinejax.data import datasets, pipeline, report
     from vinejax.envs import engine
 
-    task, schedule = job["task"], job["schedule"]
-    physics = args.engine or engine.default_engine()
-    params = task.make_params(engine=physics, threads=args.threads)
+    task, schedule, params = job["task"], job["schedule"], job["params"]
+    physics = params.engine
     mesh = parallel.make_mesh() if jax.device_count() > 1 else None
     where = (
         f"MuJoCo C on {params.c_engine.threads} threads"
