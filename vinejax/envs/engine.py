@@ -67,14 +67,9 @@ POSE_FIELDS = (
 )
 _ARRAY_STATE = ("qpos", "qvel", "act", "qacc_warmstart", "ctrl")  # STATE_FIELDS less time
 _READ = _ARRAY_STATE + POSE_FIELDS  # what a call returns besides time
-_UNSTABLE = np.array(
-    [
-        mujoco.mjtWarning.mjWARN_BADQPOS,
-        mujoco.mjtWarning.mjWARN_BADQVEL,
-        mujoco.mjtWarning.mjWARN_BADQACC,
-    ],
-    int,
-)
+# MuJoCo's warnings for a state it gave up on (and reset): bad qpos, qvel, qacc, adjacent
+_UNSTABLE = slice(int(mujoco.mjtWarning.mjWARN_BADQPOS), int(mujoco.mjtWarning.mjWARN_BADQACC) + 1)
+assert _UNSTABLE.stop - _UNSTABLE.start == 3
 
 
 def default_engine() -> str:
@@ -165,7 +160,11 @@ class CEngine:
         outputs are zeros. Returns (state and poses {name: [n, ...] float32}, unstable bool[n]).
         """
         n = state["qpos"].shape[0]
-        out = {k: np.zeros((n,) + _flat_shape(s), np.float32) for k, s in self.shapes.items()}
+        # float64 on both sides of the per-environment copies: a plain memcpy each, and one
+        # vectorised conversion per batch
+        state = {k: np.asarray(v, np.float64) for k, v in state.items()}
+        fields = {k: np.asarray(v, np.float64) for k, v in fields.items()}
+        out = {k: np.zeros((n,) + _flat_shape(s)) for k, s in self.shapes.items()}
         unstable = np.zeros(n, bool)
         live = np.arange(n) if frozen is None else np.flatnonzero(~frozen)
         chunks = np.array_split(live, self.threads)
@@ -176,7 +175,7 @@ class CEngine:
                     work(k)
             else:
                 list(self._pool.map(work, range(len(chunks))))
-        out = {k: v.reshape((n,) + self.shapes[k]) for k, v in out.items()}
+        out = {k: v.reshape((n,) + self.shapes[k]).astype(np.float32) for k, v in out.items()}
         return out, unstable
 
     def _run_chunk(self, k, envs, state, fields, substeps, out, unstable) -> None:
@@ -185,6 +184,7 @@ class CEngine:
         state_views = [(views[name], state[name]) for name in _ARRAY_STATE]
         out_views = [(views[name], out[name]) for name in _READ]
         warnings, times = views["warning"], state["time"]
+        gave_up = warnings[_UNSTABLE]
         for i in envs:
             for view, value in model_views:
                 view[:] = value[i]
@@ -197,7 +197,7 @@ class CEngine:
             for _ in range(substeps):
                 mujoco.mj_step(m, d)
             # an unstable state is reset by MuJoCo and stepped on; its result is discarded
-            unstable[i] = warnings[_UNSTABLE].any()
+            unstable[i] = gave_up.any()
             out["time"][i] = d.time
             for view, buf in out_views:
                 buf[i] = view
