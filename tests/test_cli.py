@@ -300,9 +300,16 @@ def test_progress_counts_episodes_within_a_batch_with_meaningful_digits():
     p.done, p.phase, p.start = 20, "simulating", time.perf_counter() - 10.0
     line = pipeline.format_progress(p)
     assert "23/40 episodes" in line and "batch 2/2" in line and "(3/20 done)" in line
-    assert "10 s" in line and "2.3 episodes/s" in line
+    assert "10 s" in line and "2.30 episodes/s" in line
     first = pipeline.Progress(total=40, batches=2, batch=1, batch_episodes=20)
     assert "0.0" not in pipeline.format_progress(first)
+    assert [pipeline.significant(x) for x in (3.0, 0.16649, 15.24, 1523.7, 0.0)] == [
+        "3.00",
+        "0.166",
+        "15.2",
+        "1524",
+        "0.00",
+    ]
 
 
 def test_the_step_callback_counts_real_episodes_and_ends_the_loop_on_request():
@@ -361,7 +368,7 @@ def test_the_demo_shows_progress_within_ten_seconds_and_runs_drawer_alone(tmp_pa
 def test_sigint_stops_a_collection_within_seconds_keeping_whole_shards(tmp_path):
     out = tmp_path / "d"
     proc = _process(
-        ["collect", "--episodes", 60, "--batch", 4, "--configs", "seen/A/2s"]
+        ["collect", "--episodes", 80, "--batch", 8, "--configs", "seen/A/2s"]
         + ["--engine", "c", "--threads", 1, "--out", out]
     )
     deadline = time.monotonic() + 240
@@ -384,7 +391,7 @@ def test_sigint_stops_a_collection_within_seconds_keeping_whole_shards(tmp_path)
         datasets.load(out)
     ds = datasets.load(out, allow_incomplete=True)
     shards = ds.manifest["shards"]
-    assert not ds.manifest["complete"] and len(ds) == 4 * len(shards) < 60
+    assert not ds.manifest["complete"] and len(ds) == 8 * len(shards) < 80
     assert sorted(p.name for p in out.iterdir()) == ["manifest.json"] + [s["file"] for s in shards]
 
 

@@ -152,13 +152,15 @@ def _jobs(args) -> list[dict]:
 
 
 def _timing_line(t: dict) -> str:
+    from vinejax.data import pipeline
+
     if t["rate_basis"] == "steady":
         basis = f"after the first batch ({t['batches']} batches)"
     else:
         basis = "in its only batch" + (", compile excluded" if t["compile_s"] is not None else "")
     compiled = f"rollout compile {t['compile_s']:.1f} s, " if t["compile_s"] is not None else ""
     return (
-        f"{t['episodes_per_s']:.3g} episodes/s {basis}; {compiled}first batch "
+        f"{pipeline.significant(t['episodes_per_s'])} episodes/s {basis}; {compiled}first batch "
         f"{t['first_batch_s']:.1f} s, all {t['wall_s']:.1f} s; batch {t['batch_size']} = "
         f"{t['devices']} device(s) x {t['per_device']}"
     )

@@ -17,6 +17,7 @@ batch. Either way the shards already written stay, and the manifest says
 from __future__ import annotations
 
 import dataclasses
+import math
 import sys
 import threading
 import time
@@ -89,11 +90,22 @@ class _Counting:
         return done
 
 
+def significant(x: float, digits: int = 3) -> str:
+    """x with `digits` significant digits, trailing zeros kept and no exponent: 3.00,
+    0.166, 15.2, 1520."""
+    if x == 0 or not math.isfinite(x):
+        return f"{x:.{digits - 1}f}"
+    decimals = max(0, digits - 1 - math.floor(math.log10(abs(x))))
+    return f"{round(x, decimals):.{decimals}f}"
+
+
 def _rate(episodes: int, seconds: float) -> str:
     if episodes <= 0 or seconds <= 0:
         return "rate: after the first episodes finish"
     rate = episodes / seconds
-    return f"{rate:.3g} episodes/s" if rate >= 0.01 else f"{seconds / episodes:.3g} s/episode"
+    if rate >= 0.01:
+        return f"{significant(rate)} episodes/s"
+    return f"{significant(seconds / episodes)} s/episode"
 
 
 def format_progress(p: Progress) -> str:
