@@ -19,7 +19,7 @@ import numpy as np
 
 from vinejax.data import operators as ops
 from vinejax.envs import base, drawer, plug
-from vinejax.types import pytree_dataclass
+from vinejax.types import pytree_dataclass, replace
 
 
 @pytree_dataclass
@@ -27,7 +27,8 @@ class Outcome:
     success: jax.Array  # bool[B]
     failure: jax.Array  # bool[B]
     steps: jax.Array  # int32[B] control steps until done (or the horizon)
-    failure_cause: jax.Array  # bool[B, n_causes] at the end
+    failure_cause: jax.Array  # bool[B, n_causes] at the end, columns base.failure_causes(task)
+    cause: jax.Array  # int32[B] the one cause that ended a failed episode (-1: none)
     edges_done: jax.Array  # int32[B] plan edges the operator completed
 
 
@@ -44,7 +45,10 @@ class Trajectory:
 def _start(task, params, key, config_id, profile, plan, plan_len):
     k_env, k_op = jax.random.split(key)
     state = task.reset(params, k_env, config_id)
-    return state, ops.init(k_op, profile, plan, plan_len, ops.view_of(state.data, state.info))
+    op = ops.init(k_op, profile, plan, plan_len, ops.view_of(state.data, state.info))
+    # the time limit follows the plan and the operator's pace, never a fixed horizon
+    limit = jnp.minimum(ops.step_limit(op, params.sim.ctrl_dt), params.max_steps)
+    return replace(state, info={**state.info, "step_limit": limit}), op
 
 
 def _tick(task, params, state, op):
@@ -55,11 +59,15 @@ def _tick(task, params, state, op):
 
 
 def _outcome(state, op) -> Outcome:
+    cause = state.info["cause"]
+    n = state.info["failure_cause"].shape[-1]
+    common = jnp.stack([cause == n, cause == n + 1], axis=-1)  # timeout, diverged
     return Outcome(
         success=state.success,
         failure=state.failure,
         steps=state.step,
-        failure_cause=state.info["failure_cause"],
+        failure_cause=jnp.concatenate([state.info["failure_cause"], common], axis=-1),
+        cause=cause,
         edges_done=jnp.minimum(op.edge, op.plan_len),
     )
 

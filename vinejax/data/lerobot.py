@@ -22,6 +22,7 @@ import numpy as np
 
 from vinejax import io
 from vinejax.data import datasets
+from vinejax.envs import base
 from vinejax.scene import text
 
 CODEBASE_VERSION = "v3.0"
@@ -137,6 +138,7 @@ def export(ds: datasets.Dataset, out, robot_type: str = "vinejax_arm6") -> dict:
     configs = ds.manifest["info"].get("configs", [])
     profiles = ds.manifest["info"].get("profiles", [])
     name = lambda names, i: names[i] if i < len(names) else str(i)
+    causes = base.failure_causes(ds.task)
     episodes = pa.table(
         {
             "episode_index": pa.array(np.arange(n_ep), pa.int64()),
@@ -151,6 +153,10 @@ def export(ds: datasets.Dataset, out, robot_type: str = "vinejax_arm6") -> dict:
             "profile": pa.array([name(profiles, int(i)) for i in ep["profile_id"]], pa.string()),
             "success": pa.array(ep["success"].astype(bool)),
             "failure": pa.array(ep["failure"].astype(bool)),
+            # what ended a failed episode (base.failure_causes), "" for a success
+            "failure_cause": pa.array(
+                [causes[c] if c >= 0 else "" for c in ep["cause"].astype(int)], pa.string()
+            ),
             "edges": pa.array(
                 [
                     [datasets.edge_text(ds.record, e, k) for k in range(int(ep["n_tuples"][e]))]

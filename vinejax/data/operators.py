@@ -169,6 +169,23 @@ def finished(op: OperatorState) -> jax.Array:
     return op.edge >= op.plan_len
 
 
+# An episode may take this much longer than its operator's own timing of the plan, plus a
+# few seconds to settle, before it times out: so the limit never decides a plan that works.
+PLAN_TIME_MARGIN = 1.25
+SETTLE_S = 2.0
+
+
+def step_limit(op: OperatorState, ctrl_dt: float) -> jax.Array:
+    """int32[]: control steps this operator's plan may take (its phases at its slowness)."""
+    _, _, durs, _ = _phase_table()
+    verbs = op.plan[:, 0]
+    per_edge = jnp.sum(durs[verbs], axis=1)  # [K] nominal seconds
+    seconds = jnp.sum(jnp.where(jnp.arange(op.plan.shape[0]) < op.plan_len, per_edge, 0.0))
+    return jnp.ceil((PLAN_TIME_MARGIN * seconds * op.slowness + SETTLE_S) / ctrl_dt).astype(
+        jnp.int32
+    )
+
+
 # ----------------------------------------------------------------------------- geometry
 
 

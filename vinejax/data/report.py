@@ -19,16 +19,40 @@ def steps(path: str) -> tuple[str, ...]:
     return tuple(s for s in re.split(r"[/>]", path) if s)
 
 
-def path_rows(paths, path_ids, success) -> list[dict]:
-    """One row per path: path, n (trials), successes, success_rate (nan for no trials)."""
+def wilson(successes: int, n: int, z: float = 1.96) -> tuple[float, float]:
+    """Wilson score interval of a binomial rate (95% by default); (nan, nan) for n = 0."""
+    if n == 0:
+        return float("nan"), float("nan")
+    p = successes / n
+    centre = (p + z * z / (2 * n)) / (1 + z * z / n)
+    half = z * np.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / (1 + z * z / n)
+    return float(max(centre - half, 0.0)), float(min(centre + half, 1.0))
+
+
+def path_rows(paths, path_ids, success, cause=None, cause_names=()) -> list[dict]:
+    """One row per path: path, n (trials), successes, success_rate (nan for no trials), its
+    Wilson interval ci_low / ci_high and, given each episode's cause (index into
+    cause_names, -1 none), causes: failures per cause."""
     path_ids, success = np.asarray(path_ids), np.asarray(success, bool)
     rows = []
     for i, name in enumerate(paths):
         hit = path_ids == i
         n, s = int(hit.sum()), int(success[hit].sum())
-        rows.append(
-            {"path": name, "n": n, "successes": s, "success_rate": s / n if n else float("nan")}
-        )
+        lo, hi = wilson(s, n)
+        row = {
+            "path": name,
+            "n": n,
+            "successes": s,
+            "success_rate": s / n if n else float("nan"),
+            "ci_low": lo,
+            "ci_high": hi,
+        }
+        if cause is not None:
+            c = np.asarray(cause)[hit & ~success]
+            row["causes"] = {
+                k: int((c == j).sum()) for j, k in enumerate(cause_names) if (c == j).any()
+            }
+        rows.append(row)
     return rows
 
 
@@ -47,10 +71,13 @@ def tree(rows: list[dict]) -> dict:
 def format_table(rows: list[dict], title: str = "") -> str:
     width = max([len(r["path"]) for r in rows] + [4])
     lines = [title] if title else []
-    lines.append(f"{'path':{width}} {'trials':>6} {'successes':>9} {'p':>5}")
+    lines.append(f"{'path':{width}} {'trials':>6} {'successes':>9} {'p':>5}  {'95% CI':11}  causes")
     for r in rows:
+        ci = f"{r['ci_low']:.2f}-{r['ci_high']:.2f}" if "ci_low" in r else ""
+        causes = ", ".join(f"{k} {v}" for k, v in r.get("causes", {}).items())
         lines.append(
-            f"{r['path']:{width}} {r['n']:6d} {r['successes']:9d} {r['success_rate']:5.2f}"
+            f"{r['path']:{width}} {r['n']:6d} {r['successes']:9d} {r['success_rate']:5.2f}  "
+            f"{ci:11}  {causes}"
         )
     n, s = sum(r["n"] for r in rows), sum(r["successes"] for r in rows)
     lines.append(f"{'all':{width}} {n:6d} {s:9d} {s / max(n, 1):5.2f}")
@@ -108,8 +135,12 @@ def plot_tree(rows: list[dict], png, title: str = "") -> None:
 
 def dataset_rows(ds) -> list[dict]:
     """path_rows of a loaded dataset (`datasets.load`), path names from its manifest."""
+    from vinejax.envs import base
+
     ep = ds.episodes
-    return path_rows(ds.manifest["info"]["paths"], ep["path_id"], ep["success"])
+    cause = ep.get("cause")
+    names = base.failure_causes(ds.task)
+    return path_rows(ds.manifest["info"]["paths"], ep["path_id"], ep["success"], cause, names)
 
 
 def summary(ds, timing: dict | None = None) -> str:
@@ -146,12 +177,8 @@ def dataset_row(ds, timing: dict, scale: str) -> dict:
         "success_rate": float(ok.mean()),
         "segmentation_recovered": float(ep["plan_recovered"][ok].mean()) if ok.any() else None,
         "paths": [
-            {
-                "path": r["path"],
-                "n": r["n"],
-                "successes": r["successes"],
-                "success_rate": r["success_rate"],
-            }
+            {k: r[k] for k in ("path", "n", "successes", "success_rate", "ci_low", "ci_high")}
+            | {"causes": r.get("causes", {})}
             for r in dataset_rows(ds)
         ],
         "episodes_per_s": timing["episodes_per_s"],

@@ -226,6 +226,38 @@ def physics(
     return data, jnp.zeros((), bool)
 
 
+# Failure causes every task has, after its own `FAILURE_CAUSES`: the episode's time limit
+# (which scales with its plan, see collect.rollout) ran out, or the physics diverged.
+COMMON_CAUSES = ("timeout", "diverged")
+
+
+def failure_causes(task) -> tuple[str, ...]:
+    """Names of a task's failure causes, in the order of `Outcome.failure_cause` columns
+    and the index `Outcome.cause` takes."""
+    return tuple(task.FAILURE_CAUSES) + COMMON_CAUSES
+
+
+def episode_info(params: EnvParams) -> dict:
+    """The fields of EnvState.info that `advance` keeps; every task's reset starts with them.
+
+    step_limit: control steps the episode may take (at most params.max_steps; rollouts set
+    it from the plan); cause: index into `failure_causes` of what ended the episode as a
+    failure (-1: none yet); diverged: the last step's physics diverged."""
+    return {
+        "step_limit": jnp.asarray(params.max_steps, jnp.int32),
+        "cause": jnp.asarray(-1, jnp.int32),
+        "diverged": jnp.zeros((), bool),
+    }
+
+
+def first_cause(task_flags: jax.Array, timeout: jax.Array, bad: jax.Array) -> jax.Array:
+    """One exclusive cause per failure: divergence first (the task's predicates then ran
+    on the last good state), then the task's causes in their order, then the time limit."""
+    n = task_flags.shape[-1]
+    task_cause = jnp.where(jnp.any(task_flags), jnp.argmax(task_flags), -1)
+    return jnp.where(bad, n + 1, jnp.where(task_cause >= 0, task_cause, jnp.where(timeout, n, -1)))
+
+
 def diverged(data: mjx.Data, max_speed: float) -> jax.Array:
     """NaN/inf anywhere in the state, or a speed no real scene reaches."""
     finite = jnp.all(jnp.isfinite(data.qpos)) & jnp.all(jnp.isfinite(data.qvel))
@@ -241,9 +273,10 @@ def advance(
     """The task-independent body of `step`.
 
     evaluate(params, data, info) -> (obs, success, failure, info) computes the task's
-    observation and predicates. A done environment is frozen (absorbing); a diverged
-    one is marked failed and its physics state kept finite (the last good one) so that
-    nothing downstream sees NaN before it is reset.
+    observation and predicates (info["failure_cause"]: bool flags, one per task cause). A
+    done environment is frozen (absorbing); a diverged one is marked failed and its
+    physics state kept finite (the last good one) so that nothing downstream sees NaN
+    before it is reset. The step that ends an episode in failure records its cause.
     """
     ctrl = robot.action_to_ctrl(action)
     data, unstable = physics(params, state.data, state.info, ctrl, frozen=state.done)
@@ -251,7 +284,9 @@ def advance(
     data = jax.tree.map(lambda new, old: jnp.where(bad, old, new), data, state.data)
     obs, success, failure, info = evaluate(params, data, state.info)
     step = state.step + 1
-    failure = failure | bad | (step >= params.max_steps)
+    timeout = step >= jnp.minimum(state.info["step_limit"], params.max_steps)
+    cause = first_cause(info["failure_cause"], timeout, bad)
+    failure = failure | bad | timeout
     success = success & ~failure
     new = EnvState(
         data=data,
@@ -260,7 +295,7 @@ def advance(
         success=success,
         failure=failure,
         done=success | failure,
-        info={**info, "diverged": bad},
+        info={**info, "diverged": bad, "cause": jnp.where(failure, cause, -1)},
     )
     # absorbing: a finished episode does not move
     return jax.tree.map(lambda old, nxt: jnp.where(state.done, old, nxt), state, new)

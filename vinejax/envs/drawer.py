@@ -521,6 +521,7 @@ def reset(params, key, config_id) -> base.EnvState:
     cfg = jax.tree.map(lambda a: a[config_id], params.configs)
     k_d, k_t = jax.random.split(key)
     info = {
+        **base.episode_info(params),
         "config_id": jnp.asarray(config_id, jnp.int32),
         "geom_size": cfg["geom_size"],
         "geom_pos": cfg["geom_pos"],
@@ -531,7 +532,6 @@ def reset(params, key, config_id) -> base.EnvState:
         "blocked_count": jnp.zeros((), jnp.int32),
         "failure_cause": jnp.zeros(len(FAILURE_CAUSES), bool),
         "in_drawer": jnp.zeros(2, bool),
-        "diverged": jnp.zeros((), bool),
     }
     qpos = jnp.asarray(params.model.qpos0)
     qpos = qpos.at[jnp.array(lay.arm_qpos)].set(jnp.array(robot.HOME_Q))

@@ -284,7 +284,7 @@ def make_model(sim: base.SimConfig = base.SimConfig()):
 
 def make_params(
     sim: base.SimConfig = base.SimConfig(),
-    max_steps: int = 640,
+    max_steps: int = 900,
     engine: str = "mjx",
     threads: int | None = None,
 ) -> base.EnvParams:
@@ -553,6 +553,7 @@ def reset(params: base.EnvParams, key: jax.Array, config_id: jax.Array) -> base.
         qpos = qpos.at[adr : adr + 3].set(jnp.concatenate([xy[i], z[i : i + 1]]))
         qpos = qpos.at[adr + 3 : adr + 7].set(spatial.yaw_quat(yaw[i]))
     info = {
+        **base.episode_info(params),
         "config_id": jnp.asarray(config_id, jnp.int32),
         "geom_size": cfg["geom_size"],
         "geom_pos": cfg["geom_pos"],
@@ -561,7 +562,6 @@ def reset(params: base.EnvParams, key: jax.Array, config_id: jax.Array) -> base.
         "seated": jnp.zeros(N_CHARGERS, bool),
         "held": jnp.zeros(N_CHARGERS, bool),
         "failure_cause": jnp.zeros(len(FAILURE_CAUSES), bool),
-        "diverged": jnp.zeros((), bool),
     }
     data = base.make_data(params, qpos, robot.action_to_ctrl(home_action()))
     data = base.forward(params, data, info)
