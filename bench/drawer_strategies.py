@@ -21,7 +21,7 @@ from common import run_info
 from vinejax import io
 from vinejax.data import collect
 from vinejax.data import operators as ops
-from vinejax.envs import drawer
+from vinejax.envs import base, drawer
 
 
 def run(params, strategy: str, distractor: str, n: int, key, configs) -> dict:
@@ -42,14 +42,15 @@ def run(params, strategy: str, distractor: str, n: int, key, configs) -> dict:
         params.max_steps,
     )
     success = np.asarray(out.success)
-    causes = np.asarray(out.failure_cause & out.failure[:, None])
+    cause = np.asarray(out.cause)  # one exclusive cause per failed episode
     return {
         "strategy": strategy,
         "distractor": distractor,
         "success_rate": float(success.mean()),
         "n": int(success.size),
-        "timeouts": int(np.sum(~success & ~causes.any(axis=1))),
-        "failure_causes": {c: int(causes[:, i].sum()) for i, c in enumerate(drawer.FAILURE_CAUSES)},
+        "failure_causes": {
+            c: int((cause == i).sum()) for i, c in enumerate(base.failure_causes(drawer))
+        },
         "configs": cfgs,
     }
 
@@ -74,7 +75,7 @@ def main():
         )
         rows.append(row)
         print(
-            f"{strategy:6} {distractor:5} {row['success_rate']:.3f}  n={row['n']}  timeouts={row['timeouts']}  "
+            f"{strategy:6} {distractor:5} {row['success_rate']:.3f}  n={row['n']}  "
             f"{row['failure_causes']}",
             flush=True,
         )

@@ -23,7 +23,7 @@ from common import run_info
 from vinejax import io
 from vinejax.data import collect
 from vinejax.data import operators as ops
-from vinejax.envs import plug
+from vinejax.envs import base, plug
 
 HOLD_S = 3.0
 LIFT_MIN = 0.06  # m above the starting height, throughout the hold
@@ -92,14 +92,14 @@ def orders(params, n: int, key, sockets: int) -> list[dict]:
         )
         out, _ = collect.rollout(plug, params, *inputs, params.max_steps)
         succ = np.asarray(out.success)
-        causes = np.asarray(out.failure_cause & out.failure[:, None])
+        cause = np.asarray(out.cause)  # one exclusive cause per failed episode
         rows.append(
             {
                 "order": ">".join(order),
                 "success_rate": float(succ.mean()),
                 "n": int(succ.size),
                 "failure_causes": {
-                    c: int(causes[:, i].sum()) for i, c in enumerate(plug.FAILURE_CAUSES)
+                    c: int((cause == i).sum()) for i, c in enumerate(base.failure_causes(plug))
                 },
                 "configs": cfgs,
             }
