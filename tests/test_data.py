@@ -62,10 +62,26 @@ def test_schedules_are_balanced_over_every_path():
         assert set(s.config_ids[s.path_ids == p]) == set(path.config_ids)
         assert set(s.profile_ids[s.path_ids == p]) == set(range(len(ops.PROFILE_NAMES)))
     d = collect.balanced_schedule(drawer, 240)
-    assert sorted(d.paths) == sorted(
-        f"{x}/{y}" for x in ("box", "can") for y in drawer.STRATEGIES
-    )
+    assert sorted(d.paths) == sorted(f"{x}/{y}" for x in ("box", "can") for y in drawer.STRATEGIES)
     assert np.bincount(d.path_ids).tolist() == [40] * 6
+
+
+@pytest.mark.parametrize("per_path", [1, 3, 8, 24])
+def test_a_path_is_spread_over_its_configurations_and_profiles_at_any_n(per_path):
+    """Within a path, configurations and profiles are within one episode of even at any n,
+    and C x P episodes of the path see every (configuration, profile) pair."""
+    paths = collect.task_paths(plug)
+    s = collect.balanced_schedule(plug, per_path * len(paths))
+    n_prof = len(ops.PROFILE_NAMES)
+    for p, path in enumerate(paths):
+        hit = s.path_ids == p
+        configs = np.array([path.config_ids.index(c) for c in s.config_ids[hit]])
+        for ids, k in ((configs, len(path.config_ids)), (s.profile_ids[hit], n_prof)):
+            counts = np.bincount(ids, minlength=k)
+            assert counts.max() - counts.min() <= 1, (path.name, counts)
+        if per_path >= len(path.config_ids) * n_prof:
+            pairs = set(zip(configs, s.profile_ids[hit]))
+            assert len(pairs) == len(path.config_ids) * n_prof
 
 
 def test_schedule_names_an_unknown_configuration():

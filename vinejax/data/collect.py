@@ -262,8 +262,10 @@ class Schedule:
 
 
 def balanced_schedule(task, n_episodes: int, configs=None) -> Schedule:
-    """n_episodes spread evenly over the task's paths (`task_paths`); within a path the
-    operator profiles cycle fastest, then the path's configurations."""
+    """n_episodes spread evenly over the task's paths (`task_paths`), and within a path
+    evenly over its configurations and the operator profiles at any n: configurations
+    cycle fastest, profiles too, shifted by one after each common period, so that every
+    (configuration, profile) pair comes up once in each C x P episodes of the path."""
     paths = task_paths(task, configs)
     if n_episodes < 1:
         raise ValueError(f"n_episodes must be positive, got {n_episodes}")
@@ -271,16 +273,16 @@ def balanced_schedule(task, n_episodes: int, configs=None) -> Schedule:
     path_ids = (i % len(paths)).astype(np.int32)
     j = i // len(paths)  # the episode's index within its path
     n_prof = len(ops.PROFILE_NAMES)
+    n_cfg = np.array([len(paths[p].config_ids) for p in path_ids])
+    period = np.lcm(n_cfg, n_prof)
     config_ids = np.array(
-        [
-            paths[p].config_ids[(jj // n_prof) % len(paths[p].config_ids)]
-            for p, jj in zip(path_ids, j)
-        ],
+        [paths[p].config_ids[jj % len(paths[p].config_ids)] for p, jj in zip(path_ids, j)],
         np.int32,
     )
+    profile_ids = ((j % n_prof + j // period) % n_prof).astype(np.int32)
     return Schedule(
         config_ids=config_ids,
-        profile_ids=(j % n_prof).astype(np.int32),
+        profile_ids=profile_ids,
         plans=np.stack([paths[p].plan for p in path_ids]),
         plan_lens=np.array([paths[p].plan_len for p in path_ids], np.int32),
         path_ids=path_ids,
