@@ -24,6 +24,11 @@ CFG = G.GraphConfig()
 serialise = jax.jit(T.serialise_node)
 canonical = jax.jit(G.canonical)
 phi = {task: jax.jit(functools.partial(G.phi, task)) for task in (plug, drawer)}
+# the `blocks` ablation: phi with the failure-rule relations on
+phi_blocks = {
+    task: jax.jit(functools.partial(G.phi, task, cfg=G.GraphConfig(blocks=True)))
+    for task in (plug, drawer)
+}
 geometry = jax.jit(G.object_geometry, static_argnums=0)
 SETTINGS = settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 
@@ -586,7 +591,7 @@ def _plug_scene(rect_socket, small="held", n_sockets=3, rect_yaw_offset=0.0):
 
 
 def test_phi_sees_a_seated_rectangular_charger_block_its_free_neighbour_and_a_held_charger():
-    g = phi[plug](_plug_scene(rect_socket=0))
+    g = phi_blocks[plug](_plug_scene(rect_socket=0))
     rel = _relations(g)
     assert ("rectangular", "inside_socket", "socket_0") in rel
     assert ("rectangular", "blocks", "socket_1") in rel
@@ -600,15 +605,15 @@ def test_phi_sees_a_seated_rectangular_charger_block_its_free_neighbour_and_a_he
 
 def test_a_seated_rectangular_charger_in_the_middle_blocks_both_neighbours_of_a_3_socket_strip():
     blocked = lambda g: {r[2] for r in _relations(g) if r[1] == "blocks"}
-    assert blocked(phi[plug](_plug_scene(rect_socket=1))) == {"socket_0", "socket_2"}
+    assert blocked(phi_blocks[plug](_plug_scene(rect_socket=1))) == {"socket_0", "socket_2"}
     # socket 2 is capped on a 2-socket strip: not in the node, so not blocked
-    g2 = phi[plug](_plug_scene(rect_socket=1, n_sockets=2))
+    g2 = phi_blocks[plug](_plug_scene(rect_socket=1, n_sockets=2))
     assert blocked(g2) == {"socket_0"}
     assert G.SOCKETS[2] not in [G.CLASSES[c] for c, v in zip(g2.obj_class, g2.obj_valid) if v]
 
 
 def test_an_occupied_neighbour_is_not_blocked_and_an_unkeyed_plug_is_not_seated():
-    g = phi[plug](_plug_scene(rect_socket=0, small=1))
+    g = phi_blocks[plug](_plug_scene(rect_socket=0, small=1))
     rel = _relations(g)
     assert {
         ("rectangular", "inside_socket", "socket_0"),
@@ -617,7 +622,7 @@ def test_an_occupied_neighbour_is_not_blocked_and_an_unkeyed_plug_is_not_seated(
     assert not any(r[1] == "blocks" for r in rel)
     assert int(g.held) == G.NONE and bool(g.gripper_open)
     # the rectangular plug is keyed: turned 90 degrees it is not in the socket
-    turned = _relations(phi[plug](_plug_scene(rect_socket=0, rect_yaw_offset=math.pi / 2)))
+    turned = _relations(phi_blocks[plug](_plug_scene(rect_socket=0, rect_yaw_offset=math.pi / 2)))
     assert not any(r[0] == "rectangular" for r in turned if r[1] in ("inside_socket", "blocks"))
 
 
@@ -659,14 +664,14 @@ def _pack_drawer(target_pos, distractor_local, opening, fingers=(0.036, 0.036), 
 
 
 def test_a_distractor_in_the_exposed_tray_blocks_the_drawer_until_pushed_under_the_cabinet():
-    at_front = _relations(phi[drawer](_pack_drawer((0.3, -0.2, 0.0), (0.066, 0.0), 0.11)))
+    at_front = _relations(phi_blocks[drawer](_pack_drawer((0.3, -0.2, 0.0), (0.066, 0.0), 0.11)))
     assert {
         ("spam", "on_table", None),
         ("box", "in_drawer", None),
         ("box", "blocks", "drawer"),
         ("drawer", "drawer_open", None),
     } <= at_front
-    pushed = _relations(phi[drawer](_pack_drawer((0.3, -0.2, 0.0), (0.17, 0.0), 0.11)))
+    pushed = _relations(phi_blocks[drawer](_pack_drawer((0.3, -0.2, 0.0), (0.17, 0.0), 0.11)))
     assert ("box", "in_drawer", None) in pushed and ("box", "blocks", "drawer") not in pushed
 
 
@@ -701,8 +706,8 @@ def resets():
     return {task.NAME: _reset_obs(task) for task in (plug, drawer)}
 
 
-def _nodes(task, states):
-    graphs_ = jax.jit(jax.vmap(functools.partial(G.phi, task)))(states.obs)
+def _nodes(task, states, cfg=G.GraphConfig()):
+    graphs_ = jax.jit(jax.vmap(functools.partial(G.phi, task, cfg=cfg)))(states.obs)
     return [jax.tree.map(lambda a, i=i: a[i], graphs_) for i in range(len(task.CONFIG_NAMES))]
 
 
@@ -751,7 +756,10 @@ def test_phi_of_every_drawer_reset_round_trips_and_says_what_the_scene_is(resets
     states = resets[drawer.NAME]
     configs = drawer.config_table()
     for c, obs, g, in_drawer in zip(
-        configs, states.obs, _nodes(drawer, states), np.asarray(states.info["in_drawer"])
+        configs,
+        states.obs,
+        _nodes(drawer, states, G.GraphConfig(blocks=True)),
+        np.asarray(states.info["in_drawer"]),
     ):
         assert G.equal(T.parse_node(serialise(g)), g), c["name"]
         assert _names(g) == [c["target"], c["distractor"], "drawer"], c["name"]
@@ -769,6 +777,13 @@ def test_phi_of_every_drawer_reset_round_trips_and_says_what_the_scene_is(resets
         _boxes_in_image(drawer, obs)
         edge = T.serialise_edge(np.array([V["pick"], 1, 0]), drawer, g)
         assert T.to_words(edge) == f"<edge> pick {c['distractor']} </edge>"
+
+
+def test_phi_reports_no_blocks_relation_unless_asked():
+    """`blocks` encodes the failure rule itself: off by default, on for the ablation."""
+    scene = _plug_scene(rect_socket=0)
+    assert not any(r[1] == "blocks" for r in _relations(phi[plug](scene)))
+    assert ("rectangular", "blocks", "socket_1") in _relations(phi_blocks[plug](scene))
 
 
 # ----------------------------------------------------------------------------- one predicate

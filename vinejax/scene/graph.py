@@ -142,6 +142,11 @@ class GraphConfig:
     table_tol: box bottom within this of the table plane (m) for `on_table`.
     left_margin: a is left_of b when its box centre is this far left of b's (px), so an
       object and the drawer around it, whose centres nearly agree, are not ordered by noise.
+    blocks: report `blocks` relations (a seated charger covering a free socket, a
+      distractor in the exposed tray). Off by default: they encode the seen failure rule
+      itself (and miss the unseen, height-based one), so a value model reading them is
+      handed the answer; the paper's relations are coarse spatial ones from box geometry.
+      On for the ablation.
     """
 
     max_objects: int = 7
@@ -152,6 +157,7 @@ class GraphConfig:
     open_tol: float = 0.003
     table_tol: float = 0.01
     left_margin: float = 8.0
+    blocks: bool = False
     noise: NoiseConfig = NoiseConfig()
 
     def __post_init__(self):
@@ -474,6 +480,8 @@ def phi(task, obs: jax.Array, cfg: GraphConfig = GraphConfig(), cam=None) -> Sce
         (jnp.full((), GRIPPER), HOLDING, held, held != NONE),
         (jnp.broadcast_to(cls[:, None], (n, n)), LEFT_OF, jnp.broadcast_to(cls, (n, n)), left),
     ] + task_relations(u, objs)
+    if not cfg.blocks:
+        rels = [r for r in rels if r[1] != BLOCKS]
     flat = [
         [jnp.broadcast_to(jnp.asarray(x, jnp.int32), jnp.shape(v)).reshape(-1) for x in (s, p, o)]
         + [jnp.asarray(v, bool).reshape(-1)]
