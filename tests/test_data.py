@@ -106,6 +106,17 @@ def test_segmentation_recovers_the_commanded_edges(collected):
         assert keys[-1] <= ep["length"][e]
 
 
+def test_no_failed_chain_ends_with_a_repeated_edge(collected):
+    task, _, ds, _ = collected
+    ep = ds.episodes
+    failed = np.flatnonzero(ep["failure"])
+    assert failed.size, f"no failed {task.NAME} episode in the tiny set"
+    for e in failed:
+        n = int(ep["n_tuples"][e])
+        if n >= 2:
+            assert not np.array_equal(ep["edge"][e, n - 1], ep["edge"][e, n - 2]), ep["edge"][e]
+
+
 def test_segment_rejects_a_batch_without_vmap():
     obs = jnp.zeros((2, 5, plug.OBS_DIM))
     with pytest.raises(ValueError, match="one episode"):

@@ -81,8 +81,12 @@ def _chains(task, obs, action, done, success, failure, op_edge, plans, plan_lens
     s = seg.segment_batch(task, obs, action, done, succ, cfg.segment)
     n = s.n_edges
     last_key = s.keyframe[rows, n]
-    trailing_edge = plans[rows, jnp.minimum(op_edge[rows, length - 1], plans.shape[1] - 1)]
-    trailing = fail & (last_key < s.end) & (op_edge[rows, length - 1] < plan_lens)
+    op_last = op_edge[rows, length - 1]  # the plan edge the operator ended on
+    trailing_edge = plans[rows, jnp.minimum(op_last, plans.shape[1] - 1)]
+    # a failed episode's last, unfinished edge: the one the operator was executing, unless
+    # segmentation already cut it (a failure during an insert's release, after the open
+    # event ended that insert, must not repeat it)
+    trailing = fail & (last_key < s.end) & (op_last < plan_lens) & (op_last >= n)
     # node frames: keyframes, then the final state for a trailing failed edge (keyframes
     # are padded with the final frame, so the padding is that state too)
     node_frame = jnp.concatenate([s.keyframe, s.end[:, None]], axis=1)
@@ -174,7 +178,8 @@ def episodes_from_rollout(task, traj, outcome, meta: dict, cfg: DatasetConfig = 
         "done_label": c.pop("frame_done")[keep],
     }
     episodes = dict(c)
-    episodes["failure_cause"] = np.asarray(outcome.failure_cause)
+    episodes["failure_cause"] = np.asarray(outcome.failure_cause)  # [E, n_causes]
+    episodes["cause"] = np.asarray(outcome.cause, np.int8)  # base.failure_causes, -1: none
     episodes["instruction"] = text.instructions(task)[np.asarray(meta["config_id"])]
     episodes["node_tokens"] = episodes["node_tokens"].astype(np.int16)
     episodes["edge_tokens"] = episodes["edge_tokens"].astype(np.int16)
