@@ -33,6 +33,7 @@ pytestmark = pytest.mark.timeout(600)
 REPO = Path(__file__).resolve().parents[1]
 # the smallest collection: two plug episodes of 40 control steps, one per batch
 TINY = ["--configs", "seen/A/2s", "--steps", "40", "--engine", "c", "--threads", "1"]
+LIMIT = plug.make_params(engine="c", threads=1).max_steps  # plug's episode limit
 
 
 def run(args) -> tuple[int, str, str]:
@@ -115,7 +116,7 @@ def test_a_directory_holding_a_dataset_is_refused_without_overwrite(dataset):
         (["--episodes", "0"], ["--episodes", "0", "1 or more"]),
         (["--batch", "0"], ["--batch", "0", "1 or more"]),
         (["--steps", "-5"], ["--steps", "-5", "1 or more"]),
-        (["--steps", "5000"], ["--steps 5000", "episode limit 640", "1 to 640"]),
+        (["--steps", "5000"], ["--steps 5000", f"episode limit {LIMIT}", f"1 to {LIMIT}"]),
         (["--episodes", "two"], ["--episodes", "'two'", "integer"]),
         (["--task", "cup"], ["--task", "'cup'", "plug", "drawer"]),
     ],
