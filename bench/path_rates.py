@@ -1,0 +1,150 @@
+"""Per-path success of the scripted operators, with Wilson intervals and failure causes.
+
+For each task family and split (seen / unseen configurations), a balanced schedule over
+every path (`collect.task_paths`), spread evenly over the path's configurations and the
+operator profiles, runs `--per-path` episodes per path through `collect.rollout` (no
+recording) on the chosen engine. Each row: family, split, path, n, success, ci_low,
+ci_high (95% Wilson), causes (failed episodes per exclusive cause, `base.failure_causes`),
+and the paper's rate for the seen paths it reports, so the gap reads off the table.
+
+    python bench/path_rates.py                         # C engine, 200 per seen path
+    python bench/path_rates.py --engine mjx --per-path 256 --out bench/results/path_rates_mjx.json
+    python bench/path_rates.py --quick
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from common import run_info, write_result
+
+from vinejax import runtime
+from vinejax.data import collect, report
+from vinejax.envs import base, drawer, engine, plug
+
+TASKS = {"plug": plug, "drawer": drawer}
+
+# The paper's per-path rates from human demonstrations (a range as (lo, hi)); order names
+# follow collect.task_paths. "any order with rectangular early" covers every 3-socket
+# order that does not seat the rectangular charger last.
+PAPER = {
+    "plug": {
+        "3s/small>round>rectangular": (0.96, 0.96),
+        "3s/small>rectangular>round": (0.0, 0.18),
+        "3s/round>rectangular>small": (0.0, 0.18),
+        "3s/rectangular>small>round": (0.0, 0.18),
+        "3s/rectangular>round>small": (0.0, 0.18),
+        "2s/small>rectangular": (1.0, 1.0),
+        "2s/rectangular>small": (0.09, 0.09),
+    },
+    "drawer": {
+        "box/push": (1.0, 1.0),
+        "box/pick": (0.55, 0.55),
+        "box/leave": (0.30, 0.35),
+        "can/pick": (0.91, 1.0),
+        "can/push": (0.45, 0.45),
+        "can/leave": (0.0, 0.05),
+    },
+}
+
+
+def path_table(task, params, configs, per_path: int, batch: int, key) -> tuple[list, dict]:
+    paths = collect.task_paths(task, configs)
+    schedule = collect.balanced_schedule(task, per_path * len(paths), configs)
+    n = len(schedule)
+    success, cause, steps = [], [], []
+    t0 = time.perf_counter()
+    for b, lo in enumerate(range(0, n, batch)):
+        idx = np.arange(lo, lo + batch) % n  # the last batch padded, the repeats dropped
+        out, _ = collect.rollout(
+            task,
+            params,
+            jax.random.split(jax.random.fold_in(key, b), batch),
+            jnp.asarray(schedule.config_ids[idx]),
+            jnp.asarray(schedule.profile_ids[idx]),
+            jnp.asarray(schedule.plans[idx]),
+            jnp.asarray(schedule.plan_lens[idx]),
+            n_steps=params.max_steps,
+        )
+        keep = slice(0, min(batch, n - lo))
+        success.append(np.asarray(out.success)[keep])
+        cause.append(np.asarray(out.cause)[keep])
+        steps.append(np.asarray(out.steps)[keep])
+    wall = time.perf_counter() - t0
+    success, cause = np.concatenate(success), np.concatenate(cause)
+    names = base.failure_causes(task)
+    rows = report.path_rows(schedule.paths, schedule.path_ids, success, cause, names)
+    return rows, {
+        "episodes": n,
+        "wall_s": wall,
+        "mean_steps": float(np.mean(np.concatenate(steps))),
+    }
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
+    ap.add_argument("--engine", default=None, choices=engine.ENGINES)
+    ap.add_argument("--task", default="all", choices=("plug", "drawer", "all"))
+    ap.add_argument("--per-path", type=int, default=200, help="episodes per seen path")
+    ap.add_argument("--unseen-per-path", type=int, default=50)
+    ap.add_argument("--batch", type=int, default=256)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--quick", action="store_true")
+    ap.add_argument("--out", default=None)
+    args = ap.parse_args()
+    runtime.configure()
+    physics = args.engine or engine.default_engine()
+    if args.quick:
+        args.per_path, args.unseen_per_path, args.batch = 2, 1, 32
+    out = args.out or f"bench/results/path_rates{'_quick' if args.quick else ''}.json"
+    result = {
+        **run_info("mujoco", "mujoco-mjx", seeds={"seed": args.seed}),
+        "engine": physics,
+        "per_path": {"seen": args.per_path, "unseen": args.unseen_per_path},
+        "interval": "95% Wilson score",
+        "causes": "one exclusive cause per failed episode (vinejax.envs.base.first_cause)",
+        "rows": [],
+        "runs": [],
+    }
+    tasks = ("plug", "drawer") if args.task == "all" else (args.task,)
+    for t, name in enumerate(tasks):
+        task = TASKS[name]
+        params = task.make_params(engine=physics)
+        for s, (split, configs, per_path) in enumerate(
+            (("seen", task.SEEN, args.per_path), ("unseen", task.UNSEEN, args.unseen_per_path))
+        ):
+            key = jax.random.fold_in(jax.random.fold_in(jax.random.key(args.seed), t), s)
+            rows, run = path_table(task, params, configs, per_path, args.batch, key)
+            print(report.format_table(rows, f"{name} {split} ({physics})"), flush=True)
+            for r in rows:
+                paper = PAPER[name].get(r["path"]) if split == "seen" else None
+                gap = None
+                if paper is not None:
+                    lo, hi = paper
+                    gap = max(lo - r["success_rate"], r["success_rate"] - hi, 0.0)
+                result["rows"].append(
+                    {
+                        "family": name,
+                        "split": split,
+                        "path": r["path"],
+                        "n": r["n"],
+                        "success": r["success_rate"],
+                        "ci_low": r["ci_low"],
+                        "ci_high": r["ci_high"],
+                        "causes": r.get("causes", {}),
+                        "paper": paper,
+                        "gap_to_paper": gap,
+                    }
+                )
+            result["runs"].append({"family": name, "split": split, **run})
+            write_result(out, result)
+    write_result(out, result, complete=True)
+    print(f"wrote {out}")
+
+
+if __name__ == "__main__":
+    main()
