@@ -7,7 +7,7 @@ Arithmetic is float32 like the JAX version; the tests use models whose values ar
 dyadic rationals, so sums are exact in any order.
 
 Models are per-node callables on numpy arrays:
-    propose(path) -> (edges int[P, E], prob float32[P], done bool[P])
+    propose(path) -> (edges int[P, E], prob float32[P], done bool[P][, valid bool[P]])
     predict(path, edge int[E]) -> (node int[L], failure bool)
     value(path) -> float32
 where path = {"nodes": int[D + 1, L], "edges": int[D, E], "length": int}.
@@ -34,7 +34,7 @@ class Node:
     value: np.float32 = f32(0)
     visits: int = 0
     value_sum: np.float32 = f32(0)
-    expanded: bool = False
+    expanded: bool = False  # selected in some round, with or without children
     terminal: bool = False
     failure: bool = False
 
@@ -90,7 +90,8 @@ def reference_search(
             return f32(0)
         if variant == "tree":
             return nodes[i].prior
-        return f32(value(path_to(nodes, i, max_depth)))
+        v = f32(value(path_to(nodes, i, max_depth)))
+        return f32(min(max(v, 0), 1)) if np.isfinite(v) else f32(0)
 
     def back_up(i: int, v: np.float32):
         while i >= 0:
@@ -116,20 +117,30 @@ def reference_search(
         else:
             open_leaves.sort(key=lambda i: ranks_from_root(nodes, i))
         leaves = open_leaves[:frontier]
+        for leaf in leaves:
+            nodes[leaf].expanded = True  # off the frontier, even if no child is kept
 
         candidates = []  # (sort key, leaf, proposal index, edge, prob, done, score)
         for leaf_rank, leaf in enumerate(leaves):
-            edges, prob, done = propose(path_to(nodes, leaf, max_depth))
+            edges, prob, done, *valid = propose(path_to(nodes, leaf, max_depth))
+            valid = valid[0] if valid else np.ones(proposals, bool)
+            taken = 0  # valid proposals of this leaf so far (DFS keeps the first `width`)
             for j in range(proposals):
-                s = f32(f32(alpha) * nodes[leaf].q + f32(1.0 - alpha) * f32(prob[j]))
-                index = leaf_rank * proposals + j
-                if order == "q":
-                    key = (-s, index)
-                elif j < width:
-                    key = (index,)
-                else:
+                if not valid[j] or not np.isfinite(prob[j]):
                     continue
-                candidates.append((key, leaf, j, edges[j], f32(prob[j]), bool(done[j]), s))
+                p = f32(min(max(f32(prob[j]), 0), 1))
+                s = f32(f32(alpha) * nodes[leaf].q + f32(1.0 - alpha) * p)
+                index = leaf_rank * proposals + j
+                taken += 1
+                if order == "dfs":
+                    if taken > width:
+                        continue
+                    key = (index,)
+                elif variant == "chain":
+                    key = (-p, index)
+                else:
+                    key = (-s, index)
+                candidates.append((key, leaf, j, edges[j], p, bool(done[j]), s))
         candidates.sort(key=lambda c: c[0])
 
         for _, leaf, j, edge, prob, done, s in candidates[: frontier * width]:
@@ -149,8 +160,9 @@ def reference_search(
             i = len(nodes) - 1
             child.value = evaluate(i)
             back_up(i, child.value)
-            nodes[leaf].expanded = True
 
+    # Complete plans (a `<done>` leaf that is not a failure) first, then any leaf.
     ends = [i for i, n in enumerate(nodes) if not n.expanded and not n.failure]
+    ends = [i for i in ends if nodes[i].terminal] or ends
     end = min(ends, key=lambda i: (-nodes[i].q, i)) if ends else 0
     return nodes, path_to(nodes, end, max_depth)["ids"]

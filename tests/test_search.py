@@ -22,7 +22,16 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from reference_mcts import reference_search
 
-from vinejax.system2 import SearchConfig, SearchModels, SearchRoot, q_values, search, search_batch
+from vinejax.system2 import (
+    SearchConfig,
+    SearchModels,
+    SearchRoot,
+    dfs_search,
+    q_values,
+    search,
+    search_batch,
+)
+from vinejax.system2.search import dfs_config
 
 NODE_LEN, EDGE_LEN, VOCAB = 4, 3, 61
 PROBLEMS = 6
@@ -63,6 +72,7 @@ class HashModels:
     grid: int = 1024  # probabilities and values are multiples of 1 / grid
     done_every: int = 5  # about 1 / done_every proposals are `<done>`; 0: never
     fail_every: int = 6  # about 1 / fail_every predicted nodes are failures; 0: never
+    invalid_every: int = 0  # about 1 / invalid_every proposals are invalid; 0: no mask
 
     def propose(self, xp, salt, path):
         h = _hash(xp, salt[0], _last_node(xp, path), path.edges, path.length[:, None])
@@ -73,7 +83,10 @@ class HashModels:
         ).astype(xp.int32)
         prob = ((hj >> 8) % xp.uint32(self.grid) + 1).astype(xp.float32) / self.grid
         done = (hj >> 20) % xp.uint32(max(self.done_every, 1)) == 0
-        return edges, prob, done & (self.done_every > 0)
+        if not self.invalid_every:
+            return edges, prob, done & (self.done_every > 0)
+        valid = (hj >> 26) % xp.uint32(self.invalid_every) != 0
+        return edges, prob, done & (self.done_every > 0), valid
 
     def predict(self, xp, salt, path, edge):
         h = _hash(xp, salt[1], _last_node(xp, path), edge)
@@ -100,8 +113,7 @@ class HashModels:
         one = lambda p: _NpPath(p["nodes"][None], p["edges"][None], np.array([p["length"]]))
 
         def propose(p):
-            edges, prob, done = self.propose(np, salt, one(p))
-            return edges[0], prob[0], done[0]
+            return tuple(x[0] for x in self.propose(np, salt, one(p)))
 
         def predict(p, edge):
             node, failure = self.predict(np, salt, one(p), np.asarray(edge)[None])
@@ -144,6 +156,15 @@ FULL = SearchConfig(
     proposals=3,
     max_depth=3,
 )
+STARVE = SearchConfig(  # width 1 < proposals 3: a leaf often loses all its proposals
+    iterations=5,
+    frontier=2,
+    width=1,
+    node_len=NODE_LEN,
+    edge_len=EDGE_LEN,
+    proposals=3,
+    max_depth=3,
+)
 TREE = SearchConfig(
     iterations=4,
     frontier=2,
@@ -172,9 +193,11 @@ CHAIN = SearchConfig(
     variant="chain",
 )
 HASH = {
-    "full": (FULL, HashModels(3, grid=8), False),  # a coarse grid: many ties in Q and S
+    # A coarse grid: many ties in Q and S. Some proposals invalid in "full" and "dfs".
+    "full": (FULL, HashModels(3, grid=8, invalid_every=4), False),
+    "starve": (STARVE, HashModels(3, grid=8, done_every=0, fail_every=0, invalid_every=4), False),
     "tree": (TREE, HashModels(2, grid=8), False),
-    "dfs": (DFS, HashModels(3), True),
+    "dfs": (DFS, HashModels(3, invalid_every=4), True),
     "chain": (CHAIN, HashModels(3, done_every=0, fail_every=0), False),
 }
 _JAX_MODELS = {name: spec[1].jax() for name, spec in HASH.items()}
@@ -209,7 +232,7 @@ def assert_matches_reference(name, roots, params):
             alpha=cfg.alpha,
             max_depth=cfg.depth,
             edge_len=cfg.edge_len,
-            variant="tree" if cfg.variant == "tree" else "full",
+            variant=cfg.variant,
             order="dfs" if dfs else "q",
         )
         n = len(nodes)
@@ -240,7 +263,7 @@ def assert_matches_reference(name, roots, params):
         assert int(plan.length) == len(plan_ids) - 1
 
 
-@pytest.mark.parametrize("name", ["full", "tree", "dfs", "chain"])
+@pytest.mark.parametrize("name", ["full", "starve", "tree", "dfs", "chain"])
 def test_search_matches_plain_python_reference(name):
     rng = np.random.default_rng(1)
     roots, params = hash_roots(rng), salts(rng)
@@ -252,9 +275,17 @@ def test_reference_comparison_exercises_branching_terminals_and_failures():
     rng = np.random.default_rng(1)
     _, trees = run_hash("full", hash_roots(rng), salts(rng))
     t = jax.tree.map(np.asarray, trees)
-    assert (t.cursor > 1 + FULL.frontier * FULL.width).all()
+    # Most problems grow past one round (dead ends and `<done>` may end a tree early).
+    assert (t.cursor > 1 + FULL.frontier * FULL.width).mean() >= 0.5
+    assert (t.cursor > 2 * FULL.frontier * FULL.width).any()
     assert t.failure.any() and (t.terminal & ~t.failure).any()
     assert (t.depth == FULL.depth).any()
+    _, trees = run_hash("starve", hash_roots(rng), salts(rng))
+    t = jax.tree.map(np.asarray, trees)
+    childless = [
+        t.expanded[i] & ~np.isin(np.arange(STARVE.capacity), t.parent[i]) for i in range(PROBLEMS)
+    ]
+    assert np.any(childless)  # leaves expanded with every proposal out-scored or invalid
 
 
 # ----------------------------------------------------------------------------- invariants
@@ -269,10 +300,10 @@ def check_invariants(plan, tree, cfg):
     assert parent[0] == -1 and (parent[1:] >= 0).all() and (parent[1:] < np.arange(1, n)).all()
     np.testing.assert_array_equal(depth[1:], depth[parent[1:]] + 1)
     assert depth.max() <= cfg.depth
-    # Only expanded, non-terminal nodes have children.
+    # Only expanded, non-terminal nodes have children (an expanded leaf may have none).
     parents = np.unique(parent[1:])
     assert tree.expanded[parents].all() and not tree.terminal[parents].any()
-    assert tree.expanded[:n].sum() == parents.size
+    assert not tree.expanded[n:].any() and not (tree.terminal & tree.expanded).any()
     # Backups: N(root) counts every evaluated node; W(i) sums the values of i's subtree.
     assert tree.visits[0] == n
     in_subtree = np.zeros((n, n), bool)  # [i, j]: j is in the subtree of i
@@ -295,7 +326,11 @@ def check_invariants(plan, tree, cfg):
     np.testing.assert_array_equal(plan.edges[:length], tree.edge_tokens[ids[1:]])
     assert not plan.edges[length:].any() and not plan.nodes[length + 1 :].any()
     candidates = valid & ~tree.expanded & ~tree.failure
+    complete = candidates & tree.terminal
     end = ids[-1]
+    assert bool(plan.complete) == complete.any()
+    if complete.any():
+        candidates = complete
     if candidates.any():
         assert candidates[end] and q[end] == q[candidates].max()
     else:
@@ -438,10 +473,14 @@ def _path_dict(plan, d: int) -> dict:
     return {"nodes": nodes, "edges": edges, "length": d}
 
 
-def test_chain_variant_is_one_greedy_path():
+@pytest.mark.parametrize("alpha", [0.5, 1.0])
+def test_chain_variant_is_one_greedy_path(alpha):
+    """Greedy whatever alpha: at alpha = 1, S = Q(leaf) ties every sibling."""
     rng = np.random.default_rng(2)
     params = salts(rng)
-    plans, trees = run_hash("chain", hash_roots(rng), params)
+    cfg = dataclasses.replace(CHAIN, alpha=alpha)
+    models = with_params(_JAX_MODELS["chain"], params)
+    plans, trees = run(models, hash_roots(rng), KEYS, cfg)
     propose = HASH["chain"][1].numpy(params)[0]
     for i in range(PROBLEMS):
         plan, tree = problem(plans, i), problem(trees, i)
@@ -497,6 +536,53 @@ def test_dfs_enumerates_every_path_in_preorder_whatever_the_values():
         assert plan.node_ids[3] == leaves[np.argmax(tree.value[leaves])]
 
 
+def test_dfs_default_depth_fits_its_float32_preorder_keys():
+    """M = 16, K = J = 2: depth M would need 3^16 > 2^24 keys; the default is 15."""
+    cfg = SearchConfig(iterations=16, frontier=1, width=2, node_len=NODE_LEN, edge_len=EDGE_LEN)
+    assert (
+        dfs_config(cfg).depth == 15
+        and dfs_config(dataclasses.replace(cfg, iterations=4)).depth == 4
+    )
+    root = problem(hash_roots(np.random.default_rng(0), 1), 0)
+    models = with_params(_JAX_MODELS["tree"], salts(np.random.default_rng(0)))
+    _, tree = jax.eval_shape(lambda r: dfs_search(models, r, jax.random.key(0), cfg), root)
+    assert tree.ancestors.shape == (cfg.capacity, 16)
+    with pytest.raises(ValueError, match="max_depth=16 need .*max_depth <= 15"):
+        dfs_config(dataclasses.replace(cfg, max_depth=16))
+
+
+def bandit_tables(rng, problems: int, k: int, depth: int, noise: float):
+    """Plug-shaped bandits: complete k-ary trees of `<done>`-at-depth plans, uniform
+    proposals, V = the best completion's success probability + N(0, noise^2) everywhere.
+    Returns (tables, success[problems, n]: the true success of a plan ending at node n,
+    0 for an unfinished one)."""
+    tables, _ = full_tree_tables(rng, problems, k, depth, noise=0.0)
+    sizes = [k**d for d in range(depth + 1)]
+    n = sum(sizes)
+    node_depth = np.repeat(np.arange(depth + 1), sizes)
+    best = tables["value"].astype(np.float64)  # exact (noise 0): best completion
+    noisy = best + noise * rng.standard_normal(best.shape)
+    tables["value"] = np.clip(noisy, 0.0, 1.0).astype(np.float32)
+    tables["prob"] = np.full((problems, n, k), 1.0 / k, np.float32)
+    return tables, np.where(node_depth == depth, best, 0.0)
+
+
+def test_complete_plans_first_beats_the_highest_value_leaf_on_noisy_bandits():
+    """Each unexpanded leaf has Q = V, so the highest-Q leaf is often a shallow leaf whose
+    noise flatters it; preferring `<done>` leaves finishes more tasks."""
+    cfg = SearchConfig(iterations=4, frontier=1, width=3, node_len=2, edge_len=1, max_depth=3)
+    tables, success = bandit_tables(np.random.default_rng(5), 400, k=3, depth=3, noise=0.1)
+    keys = jax.random.split(jax.random.key(2), 400)
+    plans, trees = run(TABLE_MODELS, table_roots(tables), keys, cfg)
+    t = jax.tree.map(np.asarray, trees)
+    q = np.where(t.valid & ~t.expanded & ~t.failure, t.value_sum / np.maximum(t.visits, 1), -1)
+    highest_q = t.node_tokens[np.arange(400), q.argmax(1), 0]
+    rows = np.arange(400)
+    first, other = success[rows, plan_ends(plans)].mean(), success[rows, highest_q].mean()
+    assert first > other + 0.05, (first, other)
+    assert np.asarray(plans.complete).mean() > 0.9
+
+
 # An explicit two-level tree for "keep the best": A (id 1) has high Q but unconfident
 # edges, B (id 2) low Q and confident edges.
 KEEP_TABLES = {
@@ -518,7 +604,133 @@ def test_keep_the_best_moves_budget_to_high_q_or_confident_edges(alpha, kept):
     tree = problem(trees, 0)
     np.testing.assert_array_equal(tree.node_tokens[1:5, 0], [1, 2, *kept])
     loser = 2 if alpha == 1.0 else 1  # the leaf whose proposals were all out-scored
-    assert not tree.expanded[loser] and tree.expanded[3 - loser]
+    assert tree.expanded[loser] and loser not in tree.parent  # expanded, no children
+
+
+def test_starved_leaf_leaves_the_frontier_and_ends_no_plan():
+    """At alpha = 0, A (Q 0.9) loses both its children to B's confident edges in round 2.
+    It is expanded all the same: round 3 does not reselect it, and the plan (Q 0.9 > 0.5)
+    does not stop at it."""
+    cfg = SearchConfig(
+        iterations=3, frontier=2, width=1, node_len=2, edge_len=1, proposals=2, alpha=0.0
+    )
+    roots = table_roots(jax.tree.map(lambda a: a[None], KEEP_TABLES))
+    plans, trees = run(TABLE_MODELS, roots, KEYS[:1], cfg)
+    plan, tree = problem(plans, 0), problem(trees, 0)
+    n = int(tree.cursor)
+    assert tree.expanded[1] and 1 not in tree.parent[:n]
+    np.testing.assert_array_equal(tree.parent[3:n], [2, 2, 3, 3])  # round 3: 5 and 6, not A
+    assert plan.node_ids[1] == 2
+
+
+# A root with two children whose edges the tests below make NaN, invalid or `<done>`.
+PAIR_TABLES = {
+    "children": np.array([[1, 2], [3, 4], [5, 6], *[[0, 0]] * 4], np.int32),
+    "prob": np.array([[0.5, 0.5], [0.5, 0.25], [0.5, 0.25], *[[0.5, 0.5]] * 4], np.float32),
+    "value": np.array([0.5, 0.9, 0.6, 0.5, 0.5, 0.5, 0.5], np.float32),
+    "done": np.zeros(7, bool),
+    "failure": np.zeros(7, bool),
+}
+PAIR = SearchConfig(iterations=2, frontier=1, width=2, node_len=2, edge_len=1, proposals=2)
+
+
+def pair_roots(**changes) -> SearchRoot:
+    tables = {k: np.array(v) for k, v in PAIR_TABLES.items()}
+    for name, (index, x) in changes.items():
+        tables[name][index] = x
+    return table_roots(jax.tree.map(lambda a: a[None], tables))
+
+
+def check_allocation(tree):
+    """Valid nodes are the prefix [0, cursor), each a child of an earlier node, and the
+    root counts every one of them."""
+    n = int(tree.cursor)
+    np.testing.assert_array_equal(tree.valid, np.arange(tree.valid.shape[0]) < n)
+    assert (tree.parent[1:n] >= 0).all() and (tree.parent[1:n] < np.arange(1, n)).all()
+    assert tree.visits[0] == n
+
+
+@pytest.mark.parametrize("alpha", [0.0, 0.5])
+def test_nan_probability_takes_no_slot(alpha):
+    """lax.top_k sorts NaN first: a NaN score must not take (or leave a hole in) a slot."""
+    cfg = dataclasses.replace(PAIR, alpha=alpha)
+    plans, trees = run(TABLE_MODELS, pair_roots(prob=((0, 0), np.nan)), KEYS[:1], cfg)
+    tree = problem(trees, 0)
+    check_allocation(tree)
+    assert int(tree.cursor) == 4  # root, 2, and 2's two children
+    np.testing.assert_array_equal(tree.node_tokens[1:4, 0], [2, 5, 6])
+    assert np.isfinite(tree.score).all() and np.isfinite(tree.prior).all()
+
+
+def test_values_are_clipped_to_0_1_and_nan_counts_as_no_success():
+    cfg = dataclasses.replace(PAIR, iterations=1)
+    roots = pair_roots(value=((slice(1, 3),), [np.nan, 7.0]))
+    plans, trees = run(TABLE_MODELS, roots, KEYS[:1], cfg)
+    plan, tree = problem(plans, 0), problem(trees, 0)
+    check_allocation(tree)
+    np.testing.assert_array_equal(tree.value[:3], [0.5, 0.0, 1.0])
+    np.testing.assert_array_equal(np.asarray(q_values(tree))[:3], [0.5, 0.0, 1.0])
+    assert plan.node_ids[1] == 2 and float(plan.value) == 1.0
+
+
+def _masked_propose(params, key, root, path):
+    """Table proposals with valid = prob > 0.2 (the mask, not the number, decides)."""
+    edges, prob, done = _table_propose(params, key, root, path)
+    return edges, prob, done, prob > 0.2
+
+
+MASKED_MODELS = dataclasses.replace(TABLE_MODELS, propose=_masked_propose)
+MASKED = SearchConfig(iterations=3, frontier=2, width=1, node_len=2, edge_len=1, proposals=2)
+
+
+def test_invalid_proposals_take_no_slot_or_budget():
+    """Round 2: A (node 1) has no valid proposal: its share of the B * K = 2 budget goes to
+    B (node 2), which keeps both its proposals, and A's invalid edges take no slot."""
+    roots = pair_roots(prob=((1,), [0.1, 0.1]))
+    _, trees = run(MASKED_MODELS, roots, KEYS[:1], MASKED)
+    tree = problem(trees, 0)
+    check_allocation(tree)
+    np.testing.assert_array_equal(tree.parent[1:5], [0, 0, 2, 2])
+    np.testing.assert_array_equal(tree.node_tokens[1:5, 0], [1, 2, 5, 6])
+    assert 1 not in tree.parent and tree.expanded[1]
+
+
+def test_leaf_without_valid_proposal_leaves_the_frontier():
+    """A (Q 0.9) is a dead end: after its round it is never selected again, and the
+    plan does not end at it."""
+    roots = pair_roots(prob=((1,), [0.1, 0.1]))
+    plans, trees = run(MASKED_MODELS, roots, KEYS[:1], MASKED)
+    plan, tree = problem(plans, 0), problem(trees, 0)
+    n = int(tree.cursor)
+    assert 1 not in tree.parent[:n] and int(plan.node_ids[1]) == 2
+    assert tree.expanded[3:5].all()  # round 3 took B's two children, not A again
+
+
+@pytest.mark.parametrize(
+    "valid, match",
+    [
+        (lambda p: p[:, :1] > 0, r"propose returned valid of shape \(1, 1\); expected \(1, 2\)"),
+        (lambda p: p, "propose returned valid of dtype float32; expected bool"),
+    ],
+)
+def test_propose_valid_mask_of_the_wrong_shape_or_dtype_is_a_value_error(valid, match):
+    def propose(params, key, root, path):
+        edges, prob, done = _table_propose(params, key, root, path)
+        return edges, prob, done, valid(prob)
+
+    models = dataclasses.replace(TABLE_MODELS, propose=propose)
+    root = problem(pair_roots(), 0)
+    with pytest.raises(ValueError, match=match):
+        jax.eval_shape(lambda r: search(models, r, jax.random.key(0), PAIR), root)
+
+
+@pytest.mark.parametrize("done", [False, True])
+def test_plan_prefers_a_complete_plan_over_a_higher_value_leaf(done):
+    """Node 1 (V 0.9) is unfinished; node 2 (V 0.6) is `<done>` when `done`."""
+    cfg = dataclasses.replace(PAIR, iterations=1)
+    plans, _ = run(TABLE_MODELS, pair_roots(done=((2,), done)), KEYS[:1], cfg)
+    plan = problem(plans, 0)
+    assert int(plan.node_ids[1]) == (2 if done else 1) and bool(plan.complete) == done
 
 
 # ----------------------------------------------------------------------------- bad input

@@ -30,7 +30,8 @@ class SearchConfig:
     proposals: edges proposed per leaf (the beam width); None means `width`. With
       proposals > width, S decides which B * K of the B * proposals candidates are kept.
     alpha: weight of Q(parent) against P(edge | parent) in S.
-    max_depth: D, no node deeper than D is created; None means `iterations`.
+    max_depth: D, no node deeper than D is created; None means `iterations` (for
+      `dfs_search`, at most the largest D its preorder keys can represent).
     variant: "full" (V from the value model), "tree" (V replaced by the LM confidence
       P(edge | parent) of the edge into a node), "chain" (frontier 1, width 1: one
       greedy edge per round, no branching).
@@ -126,7 +127,8 @@ class Plan:
 
     nodes: int[D + 1, L], edges: int[D, E] (zeros past `length`), length: int[] (edges),
     node_ids: int[D + 1] (-1 past length), value: float[] (Q of the last node),
-    complete: bool[] (the last edge is terminal and the last node is not a failure).
+    complete: bool[] (the last edge is `<done>` and the last node is not a failure; the
+      plan is incomplete only when the tree holds no complete candidate).
     """
 
     nodes: jax.Array
@@ -140,15 +142,18 @@ class Plan:
 # The three model calls. Each sees one problem (its `root`) and a batch of paths;
 # `jax.vmap` over problems turns each into one call for the whole problem batch.
 #
-# propose(params, key, root, path[B]) -> (edges int[B, J, E], prob float[B, J], done bool[B, J])
-#   J edge proposals for the last node of each path, with P(edge | path) in [0, 1] and
-#   whether the edge is terminal (`<done>`).
+# propose(params, key, root, path[B])
+#     -> (edges int[B, J, E], prob float[B, J], done bool[B, J][, valid bool[B, J]])
+#   J edge slots for the last node of each path, with P(edge | path) in [0, 1], whether
+#   the edge is terminal (`<done>`) and, optionally, whether the slot holds a proposal
+#   at all (constrained decoding may find fewer than J valid edges). The 3-tuple means
+#   every slot is valid.
 # predict(params, root, path[N], edge int[N, E]) -> (node int[N, L], failure bool[N])
 #   the next node after `edge` from the last node of each path (greedy world model), and
 #   whether that node is predicted to be in the failure set F.
 # value(params, root, path[N]) -> float[N] in [0, 1]
 #   V(last node | z, l, s0): the success probability of each path's last node.
-ProposeFn = Callable[[Any, jax.Array, SearchRoot, Path], tuple[jax.Array, jax.Array, jax.Array]]
+ProposeFn = Callable[[Any, jax.Array, SearchRoot, Path], tuple[jax.Array, ...]]
 PredictFn = Callable[[Any, SearchRoot, Path, jax.Array], tuple[jax.Array, jax.Array]]
 ValueFn = Callable[[Any, SearchRoot, Path], jax.Array]
 
@@ -156,7 +161,16 @@ ValueFn = Callable[[Any, SearchRoot, Path], jax.Array]
 @pytree_dataclass
 class SearchModels:
     """The System 2 model functions and their parameters (a pytree: params are traced,
-    the functions are static, so a jitted search takes models as an ordinary argument)."""
+    the functions are static, so a jitted search takes models as an ordinary argument).
+
+    Out-of-contract numbers are repaired, not raised (a jitted search cannot raise on
+    values, and one bad row must not corrupt a whole batch of trees):
+    - a proposal whose prob is not finite (NaN, +-inf) is invalid, like valid=False:
+      it takes no slot and no budget; a finite prob is clipped to [0, 1];
+    - V is clipped to [0, 1] and a non-finite V counts 0, "no success": a learned value
+      that breaks down on a node should not steer the search towards it.
+    A leaf with no valid proposal leaves the frontier with no children (a dead end).
+    """
 
     propose: ProposeFn = static_field()
     predict: PredictFn = static_field()

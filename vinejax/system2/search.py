@@ -5,13 +5,14 @@ For one problem (`search_batch` vmaps over problems; jit the caller):
     evaluate the root: N(n_0) = 1, W(n_0) = V(n_0)
     repeat M times:
         leaves <- the Top-B frontier leaves by Q = W / N              (masked lax.top_k)
+        mark the leaves expanded: they leave the frontier
         J edge proposals e per leaf with P(e | leaf)                    (one propose call, B paths)
         S(leaf, e) = alpha Q(leaf) + (1 - alpha) P(e | leaf)            (all B * J candidates)
-        keep the best B * K candidates by S                             (lax.top_k)
+        keep the best B * K valid candidates by S                       (lax.top_k)
         n' <- world model(path, e), greedy, for every kept candidate    (one predict call, B * K)
         V(n') <- value model(path to n')                                (one value call, B * K)
         back up N += 1, W += V(n') on n' and its ancestors              (one scatter-add)
-    plan <- the root-to-node path of the plan candidate of highest Q
+    plan <- the root-to-node path of the highest-Q complete candidate (else any candidate)
 
     run = jax.jit(search_batch, static_argnames="cfg")
     plans, trees = run(models, roots, jax.random.split(key, num_problems), cfg)
@@ -31,9 +32,17 @@ loop above follows DESIGN.md's account of Algorithm 1):
   confident edges wherever they are (alpha -> 0), and one leaf may receive up to
   min(J, B * K) children. With J = K (the default) every proposal is kept and S only
   orders the children: a round's children are allocated in descending S, so S breaks
-  later ties in Q. A selected leaf none of whose proposals is kept stays on the
-  frontier; proposals of an expanded leaf that were not kept are discarded, as in a
-  beam.
+  later ties in Q. A selected leaf is expanded whether or not any of its proposals
+  is kept (the paper expands every selected leaf; reselecting a starved leaf each
+  round would hold a frontier slot for nothing); proposals that were not kept are
+  discarded, as in a beam.
+- Invalid proposals: propose may mark slots invalid (`valid`), and a non-finite
+  probability makes a slot invalid too. Invalid candidates score -inf before Top-B*K,
+  so they take neither a tree slot nor budget; a leaf without a valid proposal is a
+  dead end (expanded, no children). Kept children take consecutive slots by a
+  cumulative sum of the keep mask, so no ordering of scores can leave a hole.
+  Finite probabilities are clipped to [0, 1], V to [0, 1] with non-finite V read as 0
+  (see `SearchModels`), so Q stays in [0, 1] and finite.
 - Frontier: valid nodes that are not expanded, not terminal and above the depth limit
   D. Terminal: the edge into the node is `<done>` (propose's `done`) or the world model
   predicts a failure. A predicted failure is worth 0 whatever the value model says (the
@@ -41,8 +50,12 @@ loop above follows DESIGN.md's account of Algorithm 1):
 - Backup: plain means (no discount), every evaluation counted once on every node of its
   path, the root's own evaluation included, so N(root) = number of evaluated nodes and
   Q(n) is the mean value of n's subtree.
-- Plan: the highest-Q node among valid, unexpanded, non-failure nodes (frontier leaves,
-  `<done>` leaves, leaves at the depth limit); the root alone if every child failed.
+- Plan: candidates are valid, unexpanded, non-failure nodes (frontier leaves, `<done>`
+  leaves, leaves at the depth limit). Complete candidates (`<done>` leaves) come first:
+  the plan is the highest-Q complete candidate when there is one, else the highest-Q
+  candidate (then `Plan.complete` is False); the root alone if there is none. Every
+  candidate is unexpanded, so its Q is its own V, and highest-Q alone would return a
+  shallow leaf with an optimistic V over any plan that reaches `<done>`.
 - Ties: lower index first, everywhere (`lax.top_k` and `argmax` guarantee it). Among
   leaves, the lower node id (earlier allocation); among candidates, leaf rank then
   proposal index.
@@ -51,15 +64,19 @@ loop above follows DESIGN.md's account of Algorithm 1):
   (the root counts 1), and never calls the value model. The per-edge probability, not
   the path product, so that Q has no bias towards shallow nodes and the plan (the
   highest-Q leaf) is not pulled towards short paths. "chain" is frontier 1 and width
-  1, one edge per round (with J > 1 proposals, the most probable one: greedy decoding).
+  1, one edge per round (with J > 1 proposals, the most probable valid one whatever
+  alpha: greedy decoding; at alpha = 1, S would tie every sibling).
 - DFS (`dfs_search`): the ablation baseline. Same tree and models, but leaves are taken
-  in depth-first preorder of their edge ranks and each keeps its first K proposals in
-  proposal order, so the tree it builds does not depend on Q, S or V; V only picks the
-  plan among the leaves it reached.
+  in depth-first preorder of their edge ranks and each keeps its first K valid
+  proposals in proposal order, so the tree it builds does not depend on Q, S or V; V
+  only picks the plan among the leaves it reached. Preorder keys are float32 base-(J+1)
+  numbers, exact while (J + 1)^D <= 2^24: max_depth=None means the largest such
+  D <= M rather than M.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 
 import jax
@@ -71,10 +88,11 @@ from vinejax.system2.tree import (
     Tree,
     add_children,
     backup,
+    child_slots,
     extend_paths,
     gather_paths,
     init_tree,
-    plan_candidates,
+    plan_end,
     q_values,
     trace_plan,
 )
@@ -106,16 +124,30 @@ def dfs_search(
 ) -> tuple[Plan, Tree]:
     """Fixed-order (depth-first) exhaustive expansion to depth cfg.depth, the ablation baseline.
 
-    B leaves per round in preorder, each keeping its first K proposals in proposal order.
-    With M * B >= 1 + K + ... + K^(D-1) it enumerates every path of the K-ary tree of
-    depth D. Same arguments and results as `search`; alpha and S play no part.
+    B leaves per round in preorder, each keeping its first K valid proposals in proposal
+    order. With M * B >= 1 + K + ... + K^(D-1) it enumerates every path of the K-ary
+    tree of depth D. Same arguments and results as `search`; alpha and S play no part.
+    max_depth=None means min(M, the deepest D with (J + 1)^D <= 2^24).
     """
-    if (cfg.width + 1) ** cfg.depth > _MAX_PREORDER_KEY:
+    return _search(models, root, key, dfs_config(cfg), order="dfs")
+
+
+def dfs_config(cfg: SearchConfig) -> SearchConfig:
+    """cfg with the depth `dfs_search` uses: float32 preorder keys in base J + 1 are exact
+    while (J + 1)^D <= 2^24, so max_depth=None becomes the largest such D <= M."""
+    base = cfg.num_proposals + 1
+    deepest = 1
+    while base ** (deepest + 1) <= _MAX_PREORDER_KEY:
+        deepest += 1
+    if cfg.max_depth is None:
+        return dataclasses.replace(cfg, max_depth=min(cfg.iterations, deepest))
+    if cfg.max_depth > deepest:
         raise ValueError(
-            f"dfs_search orders nodes by float32 preorder keys; width={cfg.width} and "
-            f"depth={cfg.depth} need (width + 1)^depth <= 2^24"
+            f"dfs_search orders nodes by float32 preorder keys; proposals={cfg.num_proposals} "
+            f"and max_depth={cfg.max_depth} need (proposals + 1)^max_depth <= 2^24: "
+            f"max_depth <= {deepest}"
         )
-    return _search(models, root, key, cfg, order="dfs")
+    return cfg
 
 
 def search_batch(
@@ -163,39 +195,44 @@ def _search(models, root, key, cfg, order):
     body = lambda m, tree: _round(models, root, keys[m], tree, cfg, order)
     tree = lax.fori_loop(0, cfg.iterations, body, tree, unroll=cfg.iterations if cfg.unroll else 1)
 
-    end = jnp.argmax(jnp.where(plan_candidates(tree), q_values(tree), -jnp.inf))
-    return trace_plan(tree, end), tree
+    return trace_plan(tree, plan_end(tree)), tree
 
 
 def _round(models, root, key, tree: Tree, cfg: SearchConfig, order: str) -> Tree:
     b, p, k = cfg.frontier, cfg.num_proposals, cfg.width  # B, J, K
     q = q_values(tree)
 
-    # Select: Top-B frontier leaves (by Q, or by preorder for DFS).
+    # Select: Top-B frontier leaves (by Q, or by preorder for DFS). They leave the
+    # frontier now, whether or not any of their proposals is kept.
     frontier = tree.valid & ~tree.expanded & ~tree.terminal & (tree.depth < cfg.depth)
-    priority = q if order == "q" else -_preorder_keys(tree, base=k + 1)
-    top, leaves = lax.top_k(jnp.where(frontier, priority, -jnp.inf), b)
+    priority = q if order == "q" else -_preorder_keys(tree, base=p + 1)
+    _, leaves = lax.top_k(jnp.where(frontier, priority, -jnp.inf), b)
+    selected = frontier[leaves]  # [B], False where fewer than B leaves are open
+    expanded = tree.expanded.at[jnp.where(selected, leaves, tree.capacity)].set(True, mode="drop")
+    tree = replace(tree, expanded=expanded)
     path = gather_paths(tree, leaves)
 
-    # Propose and score every (leaf, proposal) candidate; keep the best B * K.
-    edges, prob, done = _propose(models, key, root, path, cfg)
+    # Propose and score every valid (leaf, proposal) candidate; keep the best B * K.
+    edges, prob, done, valid = _propose(models, key, root, path, cfg)
+    valid = valid & selected[:, None]
     score = cfg.alpha * q[leaves][:, None] + (1.0 - cfg.alpha) * prob  # [B, J]
-    if order == "q":
-        rank_key = score
+    if order == "dfs":
+        in_order = -(jnp.arange(b)[:, None] * p + jnp.arange(p)).astype(jnp.float32)
+        rank_key = jnp.where(jnp.cumsum(valid, axis=1) <= k, in_order, -jnp.inf)
+    elif cfg.variant == "chain":
+        rank_key = prob  # greedy decoding; at alpha = 1 S ties every sibling
     else:
-        j = jnp.arange(p)
-        in_order = -(jnp.arange(b)[:, None] * p + j).astype(jnp.float32)
-        rank_key = jnp.where(j < k, in_order, -jnp.inf)
-    rank_key = jnp.where((top > -jnp.inf)[:, None], rank_key, -jnp.inf)
+        rank_key = score
+    rank_key = jnp.where(valid, rank_key, -jnp.inf)  # finite wherever valid
     best, cand = lax.top_k(rank_key.reshape(-1), b * k)
-    keep = best > -jnp.inf  # a prefix: top_k sorts -inf last
+    keep = best > -jnp.inf
     leaf, j = cand // p, cand % p
 
     # Predict the children and evaluate them: one call each over the B * K candidates.
     parent_path = jax.tree.map(lambda x: x[leaf], path)
     edge = edges[leaf, j]
     nodes, failure = _predict(models, root, parent_path, edge, cfg)
-    ids = tree.cursor + jnp.arange(b * k, dtype=jnp.int32)
+    ids = jnp.where(keep, child_slots(tree, keep), -1)
     value = _evaluate(models, root, extend_paths(parent_path, edge, nodes, ids), prob[leaf, j], cfg)
     value = jnp.where(failure, 0.0, value)
 
@@ -230,12 +267,27 @@ def _preorder_keys(tree: Tree, base: int) -> jax.Array:
 
 
 def _propose(models: SearchModels, key, root, path: Path, cfg: SearchConfig):
-    edges, prob, done = models.propose(models.params, key, root, path)
+    """(edges, prob, done, valid) with prob clipped to [0, 1] and 0 where invalid; a
+    non-finite prob marks its slot invalid."""
+    out = models.propose(models.params, key, root, path)
+    if not isinstance(out, (tuple, list)) or len(out) not in (3, 4):
+        got = f"{len(out)} outputs" if isinstance(out, (tuple, list)) else type(out).__name__
+        raise ValueError(
+            f"propose returned {got}; expected (edges, prob, done) or (edges, prob, done, valid)"
+        )
     b, p = path.length.shape[0], cfg.num_proposals
+    edges, prob, done = out[:3]
     _check_shape("propose", "edges", edges, (b, p, cfg.edge_len), integer=True)
     _check_shape("propose", "prob", prob, (b, p))
     _check_shape("propose", "done", done, (b, p))
-    return edges.astype(jnp.int32), prob.astype(jnp.float32), done.astype(bool)
+    valid = jnp.ones((b, p), bool)
+    if len(out) == 4:
+        _check_shape("propose", "valid", out[3], (b, p), boolean=True)
+        valid = out[3]
+    prob = prob.astype(jnp.float32)
+    valid = valid & jnp.isfinite(prob)
+    prob = jnp.where(valid, jnp.clip(prob, 0.0, 1.0), 0.0)
+    return edges.astype(jnp.int32), prob, done.astype(bool), valid
 
 
 def _predict(models: SearchModels, root, path: Path, edge, cfg: SearchConfig):
@@ -252,16 +304,20 @@ def _evaluate(models: SearchModels, root, path: Path, prior, cfg: SearchConfig):
         return prior
     value = models.value(models.params, root, path)
     _check_shape("value", "value", value, prior.shape)
-    return value.astype(jnp.float32)
+    value = value.astype(jnp.float32)
+    # Out of contract: clip to [0, 1]; NaN / inf means "no success" (see SearchModels).
+    return jnp.where(jnp.isfinite(value), jnp.clip(value, 0.0, 1.0), 0.0)
 
 
-def _check_shape(fn: str, name: str, x, shape: tuple, integer: bool = False):
+def _check_shape(fn: str, name: str, x, shape: tuple, integer: bool = False, boolean=False):
     if getattr(x, "shape", None) != tuple(shape):
         raise ValueError(
             f"{fn} returned {name} of shape {getattr(x, 'shape', type(x))}; expected {tuple(shape)}"
         )
     if integer and not jnp.issubdtype(x.dtype, jnp.integer):
         raise ValueError(f"{fn} returned {name} of dtype {x.dtype}; expected integer tokens")
+    if boolean and x.dtype != jnp.bool_:
+        raise ValueError(f"{fn} returned {name} of dtype {x.dtype}; expected bool")
 
 
 def _check_root(root: SearchRoot, cfg: SearchConfig):

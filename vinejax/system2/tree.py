@@ -32,7 +32,7 @@ class Tree:
     visits: jax.Array  # int32[C], N
     value_sum: jax.Array  # float32[C], W
     valid: jax.Array  # bool[C], allocated
-    expanded: jax.Array  # bool[C], has children
+    expanded: jax.Array  # bool[C], selected for expansion (off the frontier; children optional)
     terminal: jax.Array  # bool[C], ends its branch: a `<done>` edge or a predicted failure
     failure: jax.Array  # bool[C], predicted to be in the failure set F
     cursor: jax.Array  # int32[], number of allocated nodes (the next free slot)
@@ -115,6 +115,13 @@ def extend_paths(path: Path, edges: jax.Array, nodes: jax.Array, ids: jax.Array)
     )
 
 
+def child_slots(tree: Tree, keep: jax.Array) -> jax.Array:
+    """int32[n]: the slot of each kept child, cursor + (its rank among the kept), in order;
+    capacity (out of range) where keep is False. keep: bool[n], any mask."""
+    slot = tree.cursor + jnp.cumsum(keep, dtype=jnp.int32) - 1
+    return jnp.where(keep, slot, tree.capacity)
+
+
 def add_children(
     tree: Tree,
     keep: jax.Array,
@@ -130,13 +137,13 @@ def add_children(
 ) -> Tree:
     """Allocates the kept children at [cursor, cursor + sum(keep)) and backs up their values.
 
-    keep: bool[n] must be a prefix mask (kept children first). Every other argument is
-    per child: parent/rank int[n], edges int[n, E], nodes int[n, L],
-    prior/score/value float[n], terminal/failure bool[n]. Parents of kept
-    children are marked expanded.
+    keep: bool[n], any mask: kept children take consecutive slots in their order in the
+    batch (`child_slots`), so the valid nodes stay the prefix [0, cursor). Every other
+    argument is per child: parent/rank int[n], edges int[n, E], nodes int[n, L],
+    prior/score/value float[n], terminal/failure bool[n]. Marking parents expanded is
+    the caller's business (a selected leaf is expanded whether or not it keeps a child).
     """
-    n = keep.shape[0]
-    ids = jnp.where(keep, tree.cursor + jnp.arange(n, dtype=jnp.int32), tree.capacity)
+    ids = child_slots(tree, keep)
     depth = tree.depth[parent] + 1
     rows = tree.ancestors[parent]
     rows = jnp.where(jnp.arange(rows.shape[1])[None, :] == depth[:, None], ids[:, None], rows)
@@ -158,7 +165,6 @@ def add_children(
         valid=put(tree.valid, keep),
         terminal=put(tree.terminal, terminal),
         failure=put(tree.failure, failure),
-        expanded=tree.expanded.at[jnp.where(keep, parent, tree.capacity)].set(True, mode="drop"),
         cursor=tree.cursor + jnp.sum(keep, dtype=jnp.int32),
     )
     return backup(tree, ids, value)
@@ -167,6 +173,25 @@ def add_children(
 def plan_candidates(tree: Tree) -> jax.Array:
     """bool[C]: nodes a plan may end at (frontier leaves and `<done>` leaves, not failures)."""
     return tree.valid & ~tree.expanded & ~tree.failure
+
+
+def complete(tree: Tree) -> jax.Array:
+    """bool[C]: nodes that end a complete plan (a `<done>` edge into a non-failure)."""
+    return tree.valid & tree.terminal & ~tree.failure
+
+
+def plan_end(tree: Tree) -> jax.Array:
+    """int[]: the node the plan ends at: the highest-Q complete candidate if there is one,
+    else the highest-Q candidate, else the root.
+
+    Every candidate is an unexpanded leaf (N = 1, Q = V), so Q alone would rank a
+    shallow, unfinished leaf with an optimistic V above every `<done>` leaf; a plan that
+    stops short of `<done>` does not finish the task however good its V.
+    """
+    candidates = plan_candidates(tree)
+    done = candidates & complete(tree)
+    candidates = jnp.where(done.any(), done, candidates)
+    return jnp.argmax(jnp.where(candidates, q_values(tree), -jnp.inf))
 
 
 def trace_plan(tree: Tree, end: jax.Array) -> Plan:
@@ -179,5 +204,5 @@ def trace_plan(tree: Tree, end: jax.Array) -> Plan:
         length=take(path.length),
         node_ids=take(path.node_ids),
         value=q_values(tree)[end],
-        complete=tree.terminal[end] & ~tree.failure[end],
+        complete=complete(tree)[end],
     )
