@@ -41,7 +41,7 @@ from common import measure, run_info, write_result
 
 from vinejax import runtime
 from vinejax.data import collect
-from vinejax.envs import base, drawer, engine, plug
+from vinejax.envs import base, drawer, engine, plug, robot
 
 TASKS = {"plug": plug, "drawer": drawer}
 
@@ -113,10 +113,11 @@ def time_engine(task, params, batch: int, steps: int, warmup_steps: int, repeats
     }, (state, op)
 
 
-def raw_c_physics(task, params, state, steps: int, threads: int, repeats: int) -> dict:
-    """MuJoCo C alone on the same states: `mujoco.rollout` of steps x substeps with each
-    environment's control held, one MjModel per environment (its geometry), `threads`
-    threads. The ceiling of what the C engine (plus operator and task code) could reach."""
+def raw_c_physics(task, params, state, op, steps: int, threads: int, repeats: int) -> dict:
+    """MuJoCo C alone on the same episodes: `mujoco.rollout` from the same states with the
+    controls the operator gave in the timed window (recorded once), one MjModel per
+    environment (its geometry), `threads` threads. The ceiling of what the C engine, with
+    the operator and task code around it, could reach."""
     mj = task.make_model(params.sim)[0]
     info = jax.tree.map(np.asarray, state.info)
     data = jax.tree.map(np.asarray, state.data)
@@ -133,7 +134,10 @@ def raw_c_physics(task, params, state, steps: int, threads: int, repeats: int) -
     for j, i in enumerate(live):
         d.qpos[:], d.qvel[:], d.time = data.qpos[i], data.qvel[i], float(data.time[i])
         mujoco.mj_getState(mj, d, x0[j], spec)
-    ctrl = np.repeat(data.ctrl[live][:, None, :], steps * params.sim.substeps, axis=1)
+    _, traj = collect.simulate(task, params, state, op, steps, record=True)
+    actions = np.asarray(traj.action)[live]  # [n, steps, 7]
+    ctrl = np.asarray(jax.vmap(jax.vmap(robot.action_to_ctrl))(jnp.asarray(actions)))
+    ctrl = np.repeat(ctrl, params.sim.substeps, axis=1).astype(np.float64)
     datas = [mujoco.MjData(mj) for _ in range(threads)]
     warm = data.qacc_warmstart[live].astype(np.float64)
 
@@ -202,12 +206,12 @@ def bench_c(args, tasks) -> None:
             result["rows"].append(mjx_rows[-1])
             write_result(out, result)
         best_mjx = max(mjx_rows, key=lambda r: r["ctrl_steps_per_s"]) if mjx_rows else None
-        for threads in threads_list:
+        for batch, threads in [(b, t) for b in args.c_batches for t in threads_list]:
             params = task.make_params(engine="c", threads=threads)
-            row, (state, _) = time_engine(
-                task, params, args.batch, args.steps, args.warmup_steps, args.repeats
+            row, (state, op) = time_engine(
+                task, params, batch, args.steps, args.warmup_steps, args.repeats
             )
-            raw = raw_c_physics(task, params, state, args.steps, threads, args.repeats)
+            raw = raw_c_physics(task, params, state, op, args.steps, threads, args.repeats)
             row = {
                 "task": name,
                 "engine": "c",
@@ -217,6 +221,9 @@ def bench_c(args, tasks) -> None:
                 "raw_c": raw,
                 "fraction_of_raw": row["ctrl_steps_per_s"] / raw["ctrl_steps_per_s"],
             }
+            same = [r for r in mjx_rows if r["batch"] == batch]
+            if same:  # MJX on this CPU at the same batch, same protocol
+                row["vs_mjx_cpu_same_batch"] = row["ctrl_steps_per_s"] / same[0]["ctrl_steps_per_s"]
             if best_mjx:
                 row["mjx_cpu_best"] = {
                     k: best_mjx[k] for k in ("batch", "ctrl_steps_per_s", "compile_s")
@@ -274,7 +281,9 @@ def main():
     ap.add_argument("--task", default="all", choices=("plug", "drawer", "all"))
     ap.add_argument("--quick", action="store_true")
     ap.add_argument("--batches", default="1024,4096,16384", help="MJX batches (--engine mjx)")
-    ap.add_argument("--batch", type=int, default=64, help="C engine batch (--engine c)")
+    ap.add_argument(
+        "--c-batches", default="16,64", help="C engine batches (--engine c; include MJX's)"
+    )
     ap.add_argument("--c-batch", type=int, default=256, help="C reference batch (--engine mjx)")
     ap.add_argument("--mjx-batches", default="16,64", help="MJX-on-CPU batches (--engine c)")
     ap.add_argument("--steps", type=int, default=40, help="timed control steps per call")
@@ -287,8 +296,9 @@ def main():
     tasks = ("plug", "drawer") if args.task == "all" else (args.task,)
     parse = lambda s: [int(b) for b in s.split(",") if b]
     args.batches, args.mjx_batches = parse(args.batches), parse(args.mjx_batches)
+    args.c_batches = parse(args.c_batches)
     if args.quick:
-        args.batches, args.batch, args.c_batch = [4], 8, 8
+        args.batches, args.c_batches, args.c_batch = [4], [8], 8
         args.mjx_batches, args.steps, args.warmup_steps, args.repeats = [], 5, 5, 3
     (bench_c if args.engine == "c" else bench_mjx)(args, tasks)
 
