@@ -180,7 +180,7 @@ class CEngine:
 
     def _run_chunk(self, k, envs, state, fields, substeps, out, unstable) -> None:
         m, d, views = self._scratch[k]
-        model_views = [(views[name], value) for name, value in fields.items()]
+        model_views = [(getattr(m, name), value) for name, value in fields.items()]
         state_views = [(views[name], state[name]) for name in _ARRAY_STATE]
         out_views = [(views[name], out[name]) for name in _READ]
         warnings, times = views["warning"], state["time"]
@@ -244,10 +244,9 @@ def _flat_shape(shape: tuple[int, ...]) -> tuple[int, ...]:
 
 
 def _scratch(m: mujoco.MjModel):
-    """(model, data, views): numpy views of their arrays, taken once (they stay valid)."""
+    """(model, data, views): numpy views of the data's arrays, taken once (they stay valid)."""
     d = mujoco.MjData(m)
-    views = {name: getattr(m, name) for name in dir(m) if name.startswith("geom_")}
-    views |= {name: getattr(d, name) for name in _READ}
+    views = {name: getattr(d, name) for name in _READ}
     views["warning"] = d.warning.number
     return m, d, views
 
