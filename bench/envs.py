@@ -46,25 +46,9 @@ from vinejax.envs import base, drawer, engine, plug, robot
 TASKS = {"plug": plug, "drawer": drawer}
 
 
-def _loop(task, params, state, op, n_steps):
-    """`collect.simulate`'s loop (operator act -> env step until n_steps or all done),
-    returning the states, which the outcome alone drops. n_steps is traced, so warm-up
-    and timed calls share one program."""
-    tick = jax.vmap(lambda s, o: collect._tick(task, params, s, o)[:2])
-
-    def body(carry):
-        t, s, o = carry
-        s, o = tick(s, o)
-        return t + 1, s, o
-
-    def running(carry):
-        return (carry[0] < n_steps) & ~jnp.all(carry[1].done)
-
-    _, state, op = jax.lax.while_loop(running, body, (jnp.zeros((), jnp.int32), state, op))
-    return state, op
-
-
-simulate = jax.jit(_loop, static_argnums=0)
+# collect.simulate's loop returning the states (its outcome alone drops them); n_steps is
+# traced, so warm-up and timed calls share one program
+simulate = jax.jit(collect.run_episodes, static_argnums=0)
 
 
 def start_batch(task, params, batch: int, warmup_steps: int, seed: int = 0):

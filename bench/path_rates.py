@@ -18,7 +18,6 @@ import argparse
 import time
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 from common import run_info, write_result
 
@@ -60,16 +59,8 @@ def path_table(task, params, configs, per_path: int, batch: int, key) -> tuple[l
     t0 = time.perf_counter()
     for b, lo in enumerate(range(0, n, batch)):
         idx = np.arange(lo, lo + batch) % n  # the last batch padded, the repeats dropped
-        out, _ = collect.rollout(
-            task,
-            params,
-            jax.random.split(jax.random.fold_in(key, b), batch),
-            jnp.asarray(schedule.config_ids[idx]),
-            jnp.asarray(schedule.profile_ids[idx]),
-            jnp.asarray(schedule.plans[idx]),
-            jnp.asarray(schedule.plan_lens[idx]),
-            n_steps=params.max_steps,
-        )
+        inputs = schedule.rollout_inputs(jax.random.fold_in(key, b), idx)
+        out, _ = collect.rollout(task, params, *inputs, n_steps=params.max_steps)
         keep = slice(0, min(batch, n - lo))
         success.append(np.asarray(out.success)[keep])
         cause.append(np.asarray(out.cause)[keep])

@@ -9,7 +9,6 @@ from __future__ import annotations
 import dataclasses
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 
 from vinejax.data import collect, datasets, segment
@@ -31,14 +30,7 @@ class Pair:
 
 
 def run(task, params, schedule: collect.Schedule, key) -> Run:
-    n = len(schedule)
-    args = (
-        jax.random.split(key, n),
-        jnp.asarray(schedule.config_ids),
-        jnp.asarray(schedule.profile_ids),
-        jnp.asarray(schedule.plans),
-        jnp.asarray(schedule.plan_lens),
-    )
+    args = schedule.rollout_inputs(key)
     outcome, traj = collect.rollout(task, params, *args, n_steps=params.max_steps, record=True)
     meta = {
         "config_id": schedule.config_ids,

@@ -97,6 +97,24 @@ def rollout(
     return simulate(task, params, state, op, n_steps, record)
 
 
+def run_episodes(task, params, state, op, n_steps):
+    """(state [B], operator [B]) after up to n_steps control steps, or sooner once every
+    episode is done: `simulate`'s loop without the outcome. n_steps may be traced, so one
+    program serves any number of steps (benchmarks continue episodes in chunks)."""
+    tick = jax.vmap(functools.partial(_tick, task, params))
+
+    def running(carry):
+        return (carry[0] < n_steps) & ~jnp.all(carry[1].done)
+
+    def step(carry):
+        t, state, op = carry
+        state, op, _ = tick(state, op)
+        return t + 1, state, op
+
+    _, state, op = jax.lax.while_loop(running, step, (jnp.zeros((), jnp.int32), state, op))
+    return state, op
+
+
 @functools.partial(jax.jit, static_argnames=("task", "n_steps", "record"))
 def simulate(task, params, state, op, n_steps: int, record: bool = False):
     """Continues B episodes from (state [B], operator state [B]) for up to n_steps.
@@ -111,13 +129,7 @@ def simulate(task, params, state, op, n_steps: int, record: bool = False):
         return (t < n_steps) & ~jnp.all(state.done)
 
     if not record:
-
-        def step(carry):
-            t, state, op = carry
-            state, op, _ = tick(state, op)
-            return t + 1, state, op
-
-        _, state, op = jax.lax.while_loop(running, step, (jnp.zeros((), jnp.int32), state, op))
+        state, op = run_episodes(task, params, state, op, n_steps)
         return _outcome(state, op), None
 
     # record into [B, T, ...] buffers; the loop still ends when every episode has
@@ -258,6 +270,18 @@ class Schedule:
             plans=cut(self.plans),
             plan_lens=cut(self.plan_lens),
             path_ids=cut(self.path_ids),
+        )
+
+    def rollout_inputs(self, key: jax.Array, idx=None) -> tuple[jax.Array, ...]:
+        """`rollout`'s per-episode arguments for episodes idx (default: all): (keys,
+        config_ids, profile_ids, plans, plan_lens), keys split from `key`."""
+        idx = np.arange(len(self)) if idx is None else np.asarray(idx)
+        return (
+            jax.random.split(key, len(idx)),
+            jnp.asarray(self.config_ids[idx]),
+            jnp.asarray(self.profile_ids[idx]),
+            jnp.asarray(self.plans[idx]),
+            jnp.asarray(self.plan_lens[idx]),
         )
 
 

@@ -230,14 +230,7 @@ def collect_dataset(
 
     def batch_args(b, lo):
         idx = np.arange(lo, lo + batch_size) % n  # pad the last batch with repeats
-        args = (
-            jax.random.split(jax.random.fold_in(key, b), batch_size),
-            jnp.asarray(schedule.config_ids[idx]),
-            jnp.asarray(schedule.profile_ids[idx]),
-            jnp.asarray(schedule.plans[idx]),
-            jnp.asarray(schedule.plan_lens[idx]),
-        )
-        return idx, args
+        return idx, schedule.rollout_inputs(jax.random.fold_in(key, b), idx)
 
     def run_batch(b, lo, hi):
         nonlocal program
