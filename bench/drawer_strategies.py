@@ -30,7 +30,7 @@ def run(params, strategy: str, distractor: str, n: int, key, configs) -> dict:
         jnp.arange(n) % len(cfgs)
     ]
     profiles = (jnp.arange(n, dtype=jnp.int32) // len(cfgs)) % len(ops.PROFILE_NAMES)
-    plan, plan_len = ops.drawer_plan(strategy)
+    plan, plan_len = drawer.plan(strategy)
     out, _ = collect.rollout(
         drawer,
         params,
@@ -49,7 +49,7 @@ def run(params, strategy: str, distractor: str, n: int, key, configs) -> dict:
         "success_rate": float(success.mean()),
         "n": int(success.size),
         "failure_causes": {
-            c: int((cause == i).sum()) for i, c in enumerate(base.failure_causes(drawer))
+            c: int((cause == i).sum()) for i, c in enumerate(base.failure_causes(drawer.TASK))
         },
         "configs": cfgs,
     }

@@ -23,7 +23,7 @@ from common import run_info, write_result
 
 from vinejax import runtime
 from vinejax.data import collect, report
-from vinejax.envs import base, drawer, engine, plug
+from vinejax.envs import base, drawer, engine, plug, registry
 
 TASKS = {"plug": plug, "drawer": drawer}
 
@@ -67,7 +67,7 @@ def path_table(task, params, configs, per_path: int, batch: int, key) -> tuple[l
         steps.append(np.asarray(out.steps)[keep])
     wall = time.perf_counter() - t0
     success, cause = np.concatenate(success), np.concatenate(cause)
-    names = base.failure_causes(task)
+    names = base.failure_causes(registry.get(task))
     rows = report.path_rows(schedule.paths, schedule.path_ids, success, cause, names)
     return rows, {
         "episodes": n,

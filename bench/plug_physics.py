@@ -53,7 +53,7 @@ def grasp_hold(params, n: int, key) -> dict:
         configs = [
             c
             for c in plug.SEEN
-            if name in plug.config_table()[plug.CONFIG_NAMES.index(c)]["instructed"]
+            if name in plug.config_table()[plug.CONFIG_NAMES.index(c)].instructed
         ]
         plan = jnp.zeros((2, 3), jnp.int32).at[0].set(jnp.array([ops.GRASP, obj, 0]))
         inputs = _episodes(configs, plan, 1, n, jax.random.fold_in(key, obj))
@@ -75,18 +75,16 @@ def grasp_hold(params, n: int, key) -> dict:
 
 def orders(params, n: int, key, sockets: int) -> list[dict]:
     configs = [
-        c
-        for c in plug.SEEN
-        if plug.config_table()[plug.CONFIG_NAMES.index(c)]["n_sockets"] == sockets
+        c for c in plug.SEEN if plug.config_table()[plug.CONFIG_NAMES.index(c)].n_sockets == sockets
     ]
     rows = []
     groups = {}
     for c in configs:
-        instructed = plug.config_table()[plug.CONFIG_NAMES.index(c)]["instructed"]
+        instructed = plug.config_table()[plug.CONFIG_NAMES.index(c)].instructed
         for order in itertools.permutations(instructed):
             groups.setdefault(order, []).append(c)
     for order, cfgs in groups.items():
-        plan, plan_len = ops.plug_plan(order, sockets)
+        plan, plan_len = plug.plan(order, sockets)
         inputs = _episodes(
             cfgs, plan, plan_len, n, jax.random.fold_in(key, 1000 * sockets + len(rows))
         )
@@ -99,7 +97,7 @@ def orders(params, n: int, key, sockets: int) -> list[dict]:
                 "success_rate": float(succ.mean()),
                 "n": int(succ.size),
                 "failure_causes": {
-                    c: int((cause == i).sum()) for i, c in enumerate(base.failure_causes(plug))
+                    c: int((cause == i).sum()) for i, c in enumerate(base.failure_causes(plug.TASK))
                 },
                 "configs": cfgs,
             }

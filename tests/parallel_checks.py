@@ -79,7 +79,7 @@ def check_rollout():
     table = plug.config_table()
     config_ids = [0, 2, 4, 5, 7, 8, 10, 11]  # seen and unseen, 2- and 3-socket strips
     plans, plan_lens = zip(
-        *(ops.plug_plan(table[c]["instructed"], table[c]["n_sockets"]) for c in config_ids)
+        *(plug.plan(table[c].instructed, table[c].n_sockets) for c in config_ids)
     )
     n = len(config_ids)
     inputs = (

@@ -30,7 +30,7 @@ def test_unknown_configuration_lists_the_valid_ones(params):
 
 def test_unknown_strategy_is_named():
     with pytest.raises(ValueError, match="'stack'.*pick, push, leave"):
-        ops.drawer_plan("stack")
+        drawer.plan("stack")
 
 
 def test_scene_keeps_contact_slots_small():
@@ -98,7 +98,7 @@ def close_runs(params, states):
         stacked,
         states,
     )
-    close, n = ops.drawer_plan("leave")
+    close, n = drawer.plan("leave")
     close = jnp.zeros_like(close).at[0].set(close[n - 1])  # the close edge alone
     lens = jnp.zeros(N, jnp.int32).at[0].set(1).at[2].set(1)
     init = jax.vmap(

@@ -16,8 +16,7 @@ import numpy as np
 import pytest
 from engine_pairs import assert_same_edges, assert_same_layout, max_position_gap, pair
 
-from vinejax.data import segment
-from vinejax.envs import plug
+from vinejax.envs import plug, robot
 
 pytestmark = pytest.mark.timeout(1500)
 GRASP_TOL = 0.005  # m
@@ -35,8 +34,8 @@ def test_c_tracks_mjx_over_the_first_grasp_and_lift(plug_pair):
         gap = max_position_gap(
             plug.unpack_obs, plug_pair.mjx.traj.obs[e], plug_pair.c.traj.obs[e], lift_end, [0, 1, 2]
         )
-        tool = np.asarray(segment.tool_position(plug_pair.mjx.traj.obs[e, :lift_end]))
-        tool_c = np.asarray(segment.tool_position(plug_pair.c.traj.obs[e, :lift_end]))
+        tool = np.asarray(robot.tool_position(plug_pair.mjx.traj.obs[e, :lift_end]))
+        tool_c = np.asarray(robot.tool_position(plug_pair.c.traj.obs[e, :lift_end]))
         tool_gap = float(np.max(np.linalg.norm(tool - tool_c, axis=-1)))
         assert gap < GRASP_TOL and tool_gap < GRASP_TOL, (e, gap, tool_gap)
 

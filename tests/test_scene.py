@@ -360,13 +360,12 @@ def test_every_edge_round_trips_through_its_words():
 
 
 def test_operator_plans_render_as_edges():
-    from vinejax.data import operators as ops
 
-    plan, n = ops.plug_plan(("small", "round", "rectangular"))
+    plan, n = plug.plan(("small", "round", "rectangular"))
     words = [T.to_words(T.serialise_edge(e, plug, PLUG_NODE)) for e in np.asarray(plan)[:n]]
     assert words[:2] == ["<edge> grasp small </edge>", "<edge> insert small socket_0 </edge>"]
     assert words[-1] == "<edge> insert rectangular socket_2 </edge>"
-    plan, n = ops.drawer_plan("leave")
+    plan, n = drawer.plan("leave")
     node = _node(("salmon", "can", "drawer"))
     words = [T.to_words(T.serialise_edge(e, drawer, node)) for e in np.asarray(plan)[:n]]
     assert words == [
@@ -435,12 +434,12 @@ def test_every_configuration_has_an_instruction_that_parses_back():
         table = T.instructions(task)
         assert table.shape == (len(task.CONFIG_NAMES), T.INSTR_LEN)
         for i, c in enumerate(task.config_table()):
-            assert np.array_equal(T.instruction(task, c["name"]), table[i])
+            assert np.array_equal(T.instruction(task, c.name), table[i])
             got = T.parse_instruction(table[i], task)
             want = (
-                tuple(n for n in plug.CHARGERS if n in c["instructed"])
+                tuple(n for n in plug.CHARGERS if n in c.instructed)
                 if task is plug
-                else (c["target"],)
+                else (c.target,)
             )
             assert got == T.Instruction(task.NAME, want)
     assert (
@@ -733,21 +732,21 @@ def test_phi_of_every_plug_reset_round_trips_and_says_what_the_scene_is(resets):
     first = jax.tree.map(lambda a: a[0], states)
     assert G.equal(jax.jit(functools.partial(G.phi_state, plug))(first), nodes[0])
     for c, obs, g in zip(configs, states.obs, nodes):
-        assert G.equal(T.parse_node(serialise(g)), g), c["name"]
-        chargers = [n for n in plug.CHARGERS if n in c["instructed"]]
-        sockets = list(G.SOCKETS[: c["n_sockets"]])
-        assert _names(g) == chargers + ["strip"] + sockets, c["name"]
+        assert G.equal(T.parse_node(serialise(g)), g), c.name
+        chargers = [n for n in plug.CHARGERS if n in c.instructed]
+        sockets = list(G.SOCKETS[: c.n_sockets])
+        assert _names(g) == chargers + ["strip"] + sockets, c.name
         assert int(g.held) == G.NONE and bool(g.gripper_open)
         rel = _relations(g)
         supported = {r[0] for r in rel if r[1] == "on_table"}
-        assert supported == set(chargers) | {"strip"}, c["name"]
+        assert supported == set(chargers) | {"strip"}, c.name
         assert not any(r[1] in ("inside_socket", "blocks", "holding") for r in rel)
         _boxes_in_image(plug, obs)
         box = np.asarray(g.obj_box)[np.asarray(g.obj_valid)]
         assert np.all(box[:, :2] <= box[:, 2:]) and box.max() < CFG.bins
-    colours = {c["name"]: G.COLOURS[int(g.obj_colour[3])] for c, g in zip(configs, nodes)}
+    colours = {c.name: G.COLOURS[int(g.obj_colour[3])] for c, g in zip(configs, nodes)}
     assert colours["unseen/strip_colour"] == "red" and colours["seen/A/3s"] == "white"
-    sizes = {c["name"]: G.SIZES[int(g.obj_size[0])] for c, g in zip(configs, nodes)}
+    sizes = {c.name: G.SIZES[int(g.obj_size[0])] for c, g in zip(configs, nodes)}
     assert sizes["unseen/charger_shape"] == "medium" and sizes["seen/B/3s"] == "little"
 
 
@@ -761,19 +760,19 @@ def test_phi_of_every_drawer_reset_round_trips_and_says_what_the_scene_is(resets
         _nodes(drawer, states, G.GraphConfig(blocks=True)),
         np.asarray(states.info["in_drawer"]),
     ):
-        assert G.equal(T.parse_node(serialise(g)), g), c["name"]
-        assert _names(g) == [c["target"], c["distractor"], "drawer"], c["name"]
+        assert G.equal(T.parse_node(serialise(g)), g), c.name
+        assert _names(g) == [c.target, c.distractor, "drawer"], c.name
         assert int(g.held) == G.NONE and bool(g.gripper_open)
         rel = _relations(g)
         assert {
-            (c["target"], "on_table", None),
-            (c["distractor"], "in_drawer", None),
-            (c["distractor"], "blocks", "drawer"),
+            (c.target, "on_table", None),
+            (c.distractor, "in_drawer", None),
+            (c.distractor, "blocks", "drawer"),
             ("drawer", "drawer_open", None),
-        } <= rel, c["name"]
-        assert ((c["target"], "in_drawer", None) in rel) == in_drawer[0]  # as drawer.evaluate
-        assert ((c["distractor"], "in_drawer", None) in rel) == in_drawer[1]
-        assert (c["distractor"], "on_table", None) not in rel
+        } <= rel, c.name
+        assert ((c.target, "in_drawer", None) in rel) == in_drawer[0]  # as drawer.evaluate
+        assert ((c.distractor, "in_drawer", None) in rel) == in_drawer[1]
+        assert (c.distractor, "on_table", None) not in rel
         _boxes_in_image(drawer, obs)
         edge = T.serialise_edge(np.array([V["pick"], 1, 0]), drawer, g)
         assert T.to_words(edge) == f"<edge> pick {c['distractor']} </edge>"

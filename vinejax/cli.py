@@ -51,31 +51,32 @@ def _positive(text: str) -> int:
 
 
 def _tasks():
-    from vinejax.envs import drawer, plug
+    from vinejax.envs import registry
 
-    return {plug.NAME: plug, drawer.NAME: drawer}
+    return {name: registry.get(name) for name in registry.names()}
 
 
 def _config_help() -> str:
     lines = ["configurations (--configs: seen, unseen, all or a comma-separated list of names):"]
     for name, task in _tasks().items():
-        lines.append(f"  {name}: {', '.join(task.CONFIG_NAMES)}")
+        lines.append(f"  {name}: {', '.join(task.config_names)}")
     return "\n".join(lines)
 
 
 def _configs(task, spec: str) -> tuple[str, ...]:
     """--configs as configuration names of `task`."""
-    valid = f"valid: {', '.join(CONFIG_GROUPS)} or a comma-separated list of {', '.join(task.CONFIG_NAMES)}"
-    groups = {"seen": task.SEEN, "unseen": task.UNSEEN, "all": task.CONFIG_NAMES}
+    names = task.config_names
+    valid = f"valid: {', '.join(CONFIG_GROUPS)} or a comma-separated list of {', '.join(names)}"
+    groups = {"seen": task.seen, "unseen": task.unseen, "all": names}
     if spec in groups:
         return tuple(groups[spec])
-    names = tuple(c.strip() for c in spec.split(",") if c.strip())
-    if not names:
+    chosen = tuple(c.strip() for c in spec.split(",") if c.strip())
+    if not chosen:
         raise UsageError(f"--configs {spec!r} names no configuration; {valid}")
-    for c in names:
-        if c not in task.CONFIG_NAMES:
-            raise UsageError(f"--configs: unknown {task.NAME} configuration {c!r}; {valid}")
-    return names
+    for c in chosen:
+        if c not in names:
+            raise UsageError(f"--configs: unknown {task.name} configuration {c!r}; {valid}")
+    return chosen
 
 
 def _output_file(path: str | None, flag: str, suffix: str) -> None:
@@ -129,7 +130,7 @@ def _jobs(args) -> list[dict]:
         try:
             datasets.check_target(
                 out,
-                task.NAME,
+                task.name,
                 overwrite=args.overwrite,
                 append=args.append,
                 paths=schedule.paths,
@@ -187,7 +188,7 @@ def _collect(args, job: dict) -> int:
         else "seconds"
     )
     print(
-        f"{len(schedule)} {task.NAME} episodes over {len(schedule.paths)} paths into "
+        f"{len(schedule)} {task.name} episodes over {len(schedule.paths)} paths into "
         f"{job['out']}, engine {physics} ({where}); compiling first ({compile_note})",
         flush=True,
     )
@@ -210,10 +211,10 @@ def _collect(args, job: dict) -> int:
     print(_timing_line(timing))
     rows = report.dataset_rows(ds)
     if job["png"]:
-        report.plot_tree(rows, job["png"], f"{task.NAME}: {len(ds)} demonstrations")
+        report.plot_tree(rows, job["png"], f"{task.name}: {len(ds)} demonstrations")
         print(f"path tree: {job['png']}")
     if job["json"]:
-        io.atomic_write_json(job["json"], {"task": task.NAME, "paths": rows, "timing": timing})
+        io.atomic_write_json(job["json"], {"task": task.name, "paths": rows, "timing": timing})
     return 0
 
 
@@ -244,11 +245,11 @@ def _inspect(args) -> int:
 
 def _add_collect_args(p, demo: bool = False) -> None:
     if demo:
-        p.add_argument("--task", choices=("plug", "drawer", "all"), default="all")
+        p.add_argument("--task", choices=tuple(_tasks()) + ("all",), default="all")
         p.add_argument("--per-path", type=_positive, default=20, help="episodes per path")
         p.add_argument("--out", default="runs/demo", help="datasets go to OUT/TASK")
     else:
-        p.add_argument("--task", choices=("plug", "drawer"), default="plug")
+        p.add_argument("--task", choices=tuple(_tasks()), default="plug")
         p.add_argument("--episodes", type=_positive, default=16)
         p.add_argument(
             "--configs",

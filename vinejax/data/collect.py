@@ -11,14 +11,13 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-import itertools
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
 from vinejax.data import operators as ops
-from vinejax.envs import base, drawer, plug
+from vinejax.envs import base, registry
 from vinejax.types import pytree_dataclass, replace
 
 
@@ -72,6 +71,19 @@ def _outcome(state, op) -> Outcome:
     )
 
 
+def _task_first(program):
+    """`program` (jitted, task its static first argument) taking a Task, module or name;
+    `.lower` too."""
+
+    @functools.wraps(program)
+    def call(task, *args, **kwargs):
+        return program(registry.get(task), *args, **kwargs)
+
+    call.lower = lambda task, *args, **kwargs: program.lower(registry.get(task), *args, **kwargs)
+    return call
+
+
+@_task_first
 @functools.partial(jax.jit, static_argnames=("task", "n_steps", "record"))
 def rollout(
     task,
@@ -86,7 +98,7 @@ def rollout(
 ):
     """Runs B episodes in lock-step for up to n_steps control steps.
 
-    task: the task module (plug, drawer); keys: [B] PRNG keys; config_ids: int32[B];
+    task: a Task, task module or name; keys: [B] PRNG keys; config_ids: int32[B];
     profile_ids: int32[B] into operators.PROFILE_NAMES; plans: int32[B, K, 3];
     plan_lens: int32[B]. Returns (Outcome, Trajectory or None). Without `record`
     the loop stops as soon as every episode is done.
@@ -101,7 +113,7 @@ def run_episodes(task, params, state, op, n_steps):
     """(state [B], operator [B]) after up to n_steps control steps, or sooner once every
     episode is done: `simulate`'s loop without the outcome. n_steps may be traced, so one
     program serves any number of steps (benchmarks continue episodes in chunks)."""
-    tick = jax.vmap(functools.partial(_tick, task, params))
+    tick = jax.vmap(functools.partial(_tick, registry.get(task), params))
 
     def running(carry):
         return (carry[0] < n_steps) & ~jnp.all(carry[1].done)
@@ -115,6 +127,7 @@ def run_episodes(task, params, state, op, n_steps):
     return state, op
 
 
+@_task_first
 @functools.partial(jax.jit, static_argnames=("task", "n_steps", "record"))
 def simulate(task, params, state, op, n_steps: int, record: bool = False):
     """Continues B episodes from (state [B], operator state [B]) for up to n_steps.
@@ -193,7 +206,7 @@ def sharded_rollout(
 
     mesh = parallel.make_mesh() if mesh is None else mesh
     episodes = parallel.shard_batch((keys, config_ids, profile_ids, plans, plan_lens), mesh)
-    program = _sharded_rollout_program(task, n_steps, record, mesh)
+    program = _sharded_rollout_program(registry.get(task), n_steps, record, mesh)
     return program(parallel.replicate(params, mesh), *episodes)
 
 
@@ -220,27 +233,15 @@ class Path:
 
 
 def task_paths(task, configs=None) -> list[Path]:
-    """Every admissible path of a task over configurations (names; default: the seen ones)."""
-    table = task.config_table()
-    names = [c["name"] for c in table]
-    configs = task.SEEN if configs is None else tuple(configs)
-    for c in configs:
-        if c not in names:
-            raise ValueError(f"unknown {task.NAME} configuration {c!r}; valid: {', '.join(names)}")
+    """Every admissible path of a task over configurations (names; default: the seen ones):
+    the task's `paths` of each, merged by name."""
+    task = registry.get(task)
+    configs = task.seen if configs is None else tuple(configs)
     found: dict[str, tuple[list[int], object]] = {}
     for c in configs:
-        cid, rec = names.index(c), table[names.index(c)]
-        if task.NAME == plug.NAME:
-            ways = [
-                (f"{rec['n_sockets']}s/{'>'.join(order)}", ops.plug_plan(order, rec["n_sockets"]))
-                for order in itertools.permutations(rec["instructed"])
-            ]
-        elif task.NAME == drawer.NAME:
-            ways = [(f"{rec['distractor']}/{s}", ops.drawer_plan(s)) for s in drawer.STRATEGIES]
-        else:
-            raise ValueError(f"no paths for task {task.NAME!r}")
-        for name, plan in ways:
-            found.setdefault(name, ([], plan))[0].append(cid)
+        record = task.config(c)
+        for name, plan in task.paths(record):
+            found.setdefault(name, ([], plan))[0].append(task.config_names.index(record.name))
     return [
         Path(name, tuple(cids), np.asarray(plan[0], np.int32), int(plan[1]))
         for name, (cids, plan) in found.items()

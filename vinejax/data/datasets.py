@@ -40,14 +40,13 @@ import numpy as np
 
 from vinejax import io
 from vinejax.data import segment as seg
-from vinejax.envs import drawer, plug
+from vinejax.envs import registry
 from vinejax.scene import graph, text
 
 SCHEMA_VERSION = 1
 MANIFEST = "manifest.json"
 MAX_NODES = seg.MAX_SEGMENTS + 2  # n_0, a node per event, a failure node
 MAX_TUPLES = seg.MAX_SEGMENTS + 1  # edges, then <done> or the failed edge
-TASKS = {plug.NAME: plug, drawer.NAME: drawer}
 
 
 class DatasetError(ValueError):
@@ -62,9 +61,10 @@ class DatasetConfig:
 
 
 def task_module(name: str):
-    if name not in TASKS:
-        raise DatasetError(f"unknown task {name!r}; known: {', '.join(TASKS)}")
-    return TASKS[name]
+    """The registered Task of a dataset's task name."""
+    if name not in registry.names():
+        raise DatasetError(f"unknown task {name!r}; known: {', '.join(registry.names())}")
+    return registry.get(name)
 
 
 # ----------------------------------------------------------------------------- building
@@ -491,8 +491,9 @@ def read_manifest(root) -> dict:
             f"{path}: tokens were written with another vocabulary "
             f"({manifest.get('vocabulary')!r}, this vinejax: {text.vocabulary_digest()!r})"
         )
-    if manifest["task"] not in TASKS:
-        raise DatasetError(f"{path}: unknown task {manifest['task']!r}; known: {', '.join(TASKS)}")
+    if manifest["task"] not in registry.names():
+        known = ", ".join(registry.names())
+        raise DatasetError(f"{path}: unknown task {manifest['task']!r}; known: {known}")
     for key, kind in (("complete", bool), ("shards", list), ("info", dict)):
         if not isinstance(manifest[key], kind):
             raise DatasetError(

@@ -21,7 +21,8 @@ import dataclasses
 import jax
 import jax.numpy as jnp
 
-from vinejax.envs import base, drawer, plug, robot, spatial
+from vinejax.envs import base, robot, spatial
+from vinejax.envs.task import OperatorScene
 from vinejax.types import pytree_dataclass
 
 VIEW_FIELDS = ("qpos", "xpos", "xmat", "geom_xpos", "site_xpos", "site_xmat")
@@ -194,19 +195,19 @@ def _min_jerk(s: jax.Array) -> jax.Array:
     return s**3 * (10 - 15 * s + 6 * s**2)
 
 
-def _decide_yaws(scene: dict) -> tuple[jax.Array, jax.Array]:
+def _decide_yaws(scene: OperatorScene) -> tuple[jax.Array, jax.Array]:
     """(tool yaw to grasp at, object yaw to set it down at) for a grasp-like edge.
 
     Decided once at the start of the edge: recomputed every step, a near-tie between
     the two equivalent grasp yaws would flip the target by pi as the object is touched.
     Of the two (the gripper is symmetric), keep the wrist nearest neutral at both ends.
     """
-    obj_yaw, goal_yaw = scene["object_yaw"], scene["goal_yaw"]
+    obj_yaw, goal_yaw = scene.object_yaw, scene.goal_yaw
     turn = spatial.wrap_angle(goal_yaw - obj_yaw)
     cands = obj_yaw + jnp.pi / 2 + jnp.array([0.0, jnp.pi])  # close across the object's x
     cost = jnp.maximum(
-        jnp.abs(_wrist_roll(scene["object_origin"][:2], cands)),
-        jnp.abs(_wrist_roll(scene["slot"][:2], cands + turn)),
+        jnp.abs(_wrist_roll(scene.object_origin[:2], cands)),
+        jnp.abs(_wrist_roll(scene.slot[:2], cands + turn)),
     )
     return cands[jnp.argmin(cost)], goal_yaw
 
@@ -220,14 +221,14 @@ def _wrist_roll(xy: jax.Array, yaw: jax.Array) -> jax.Array:
     return spatial.wrap_angle(jnp.pi + jnp.arctan2(xy[..., 1], xy[..., 0]) - yaw)
 
 
-def _targets(op: OperatorState, scene: dict) -> tuple[jax.Array, jax.Array]:
+def _targets(op: OperatorState, scene: OperatorScene) -> tuple[jax.Array, jax.Array]:
     """Target tool positions [n_kinds, 3] and yaws [n_kinds] for the current edge."""
-    slot = scene["slot"].at[:2].add(op.place_offset)
+    slot = scene.slot.at[:2].add(op.place_offset)
     # setting down: keep the measured object-in-tool offset, turn the tool with the object
     set_yaw = op.goal_yaw - op.held_yaw
     set_pos = slot - robot.top_down_rotation(set_yaw) @ op.held_pos + jnp.array([0.0, 0.0, 0.001])
     up = lambda h: jnp.array([0.0, 0.0, h])
-    grasp = scene["grasp_point"]
+    grasp = scene.grasp_point
     pos = jnp.stack(
         [
             op.anchor_pos,  # HOLD
@@ -237,12 +238,12 @@ def _targets(op: OperatorState, scene: dict) -> tuple[jax.Array, jax.Array]:
             set_pos + up(op.approach),  # ABOVE_SLOT
             set_pos,  # AT_SLOT
             op.anchor_pos + up(RETREAT_HEIGHT),  # RETREAT
-            scene["push_start"] + up(op.approach),  # ABOVE_PUSH
-            scene["push_start"],  # AT_PUSH
-            scene["push_end"],  # PUSHED
+            scene.push_start + up(op.approach),  # ABOVE_PUSH
+            scene.push_start,  # AT_PUSH
+            scene.push_end,  # PUSHED
         ]
     )
-    a, g, i, p = op.anchor_yaw, op.grasp_yaw, set_yaw, scene["push_yaw"]
+    a, g, i, p = op.anchor_yaw, op.grasp_yaw, set_yaw, scene.push_yaw
     return pos, jnp.stack([a, g, g, a, i, i, a, p, p, p])
 
 
@@ -268,7 +269,7 @@ def act(
 ) -> tuple[OperatorState, jax.Array]:
     """One control step: (new operator state, action [7]).
 
-    task: the environment module; its `operator_scene(view, verb, obj, target)` says
+    task: a `vinejax.envs.task.Task`; its `operator_scene(view, verb, obj, target)` says
     where things are (grasp point, object pose, where it must go, push line).
     """
     kinds, grips, durs, counts = _phase_table()
@@ -300,9 +301,9 @@ def act(
     tool_pos = view["site_xpos"][TOOL_SITE]
     tool_rot = view["site_xmat"][TOOL_SITE].reshape(3, 3)
     measure = phase_over & last_phase & takes
-    held_pos = jnp.where(measure, tool_rot.T @ (scene["object_origin"] - tool_pos), op.held_pos)
+    held_pos = jnp.where(measure, tool_rot.T @ (scene.object_origin - tool_pos), op.held_pos)
     held_yaw = jnp.where(
-        measure, spatial.wrap_angle(scene["object_yaw"] - spatial.matrix_yaw(tool_rot)), op.held_yaw
+        measure, spatial.wrap_angle(scene.object_yaw - spatial.matrix_yaw(tool_rot)), op.held_yaw
     )
 
     new_phase = jnp.where(phase_over, jnp.where(last_phase, 0, op.phase + 1), op.phase)
@@ -330,40 +331,3 @@ def view_of(data, info: dict | None = None) -> dict:
     out["site_xmat"] = out["site_xmat"].reshape(-1, 9)
     out["info"] = info or {}
     return out
-
-
-MAX_EDGES = 6
-
-
-def _pad(edges) -> tuple[jax.Array, int]:
-    plan = jnp.zeros((MAX_EDGES, 3), jnp.int32).at[: len(edges)].set(jnp.array(edges, jnp.int32))
-    return plan, len(edges)
-
-
-def plug_plan(order, n_sockets: int = 3) -> tuple[jax.Array, int]:
-    """Grasp/insert edges for a charger order (names), filling sockets right to left."""
-    edges = []
-    for socket, name in enumerate(order):
-        if socket >= n_sockets:
-            raise ValueError(
-                f"order {order} has more chargers than the strip's {n_sockets} sockets"
-            )
-        if name not in plug.CHARGERS:
-            raise ValueError(f"unknown charger {name!r}; known: {', '.join(plug.CHARGERS)}")
-        obj = plug.CHARGERS.index(name)
-        edges += [(GRASP, obj, 0), (INSERT, obj, socket)]
-    return _pad(edges)
-
-
-def drawer_plan(strategy: str) -> tuple[jax.Array, int]:
-    """Edges of a drawer strategy: pick | push | leave, then put the target in and close."""
-    t, d, box = (drawer.OBJECTS.index(n) for n in ("target", "distractor", "drawer"))
-    deal = {
-        "pick": [(PICK, d, 0), (PLACE, d, 0)],
-        "push": [(PUSH, d, 0)],
-        "leave": [],
-    }
-    if strategy not in deal:
-        raise ValueError(f"unknown strategy {strategy!r}; known: {', '.join(deal)}")
-    beside = 1 if strategy == "leave" else 0  # put target: 0 drawer centre, 1 beside the distractor
-    return _pad(deal[strategy] + [(PICK, t, 0), (PUT, t, beside), (CLOSE, box, 0)])

@@ -29,7 +29,8 @@ import numpy as np
 from vinejax import parallel
 from vinejax.data import collect, datasets
 from vinejax.data import operators as ops
-from vinejax.envs import base, engine
+from vinejax.envs import base, engine, registry
+from vinejax.envs.task import Task
 
 REPORT_EVERY_S = 5.0  # progress lines to a file or pipe; a terminal's line updates twice a second
 STOP_WAIT_S = 3.0  # how long an interrupt waits for the running batch to stop
@@ -55,39 +56,35 @@ class Interrupted(Exception):
     """Raised by the worker when an interrupt asked the running batch to stop."""
 
 
-class _Counting:
-    """The task module with a `step` that also reports finished episodes to the host.
+def _counting(task: Task, progress: Progress) -> Task:
+    """The task with a `step` that also reports finished episodes to the host.
 
     Only for the C engine, whose physics already makes a host call every control
     period; the callback returns `done` unchanged (so the results are those of the plain
     task), or all true when asked to stop, which ends the rollout's loop at the next
     control period (an exception in a callback would end it too, but JAX logs it with a
-    traceback). Hashed by identity: one instance per collection, so every batch reuses
+    traceback). A new Task per collection (hashed by identity), so every batch reuses
     one compile.
     """
 
-    def __init__(self, task, progress: Progress):
-        self._task, self._progress = task, progress
+    def report(done):
+        done = np.asarray(done)
+        if progress.stop:  # every episode "done" ends the rollout's loop; the batch is discarded
+            return np.ones_like(done)
+        progress.batch_done = int(done.reshape(-1)[: progress.batch_episodes].sum())
+        return done
 
-    def __getattr__(self, name):
-        return getattr(self._task, name)
-
-    def step(self, params, state, action):
-        state = self._task.step(params, state, action)
+    def step(params, state, action):
+        state = task.step(params, state, action)
         done = jax.pure_callback(
-            self._report,
+            report,
             jax.ShapeDtypeStruct(state.done.shape, jnp.bool_),
             state.done,
             vmap_method="expand_dims",
         )
         return dataclasses.replace(state, done=done)
 
-    def _report(self, done):
-        p, done = self._progress, np.asarray(done)
-        if p.stop:  # every episode "done" ends the rollout's loop; the batch is discarded
-            return np.ones_like(done)
-        p.batch_done = int(done.reshape(-1)[: p.batch_episodes].sum())
-        return done
+    return dataclasses.replace(task, step=step)
 
 
 def significant(x: float, digits: int = 3) -> str:
@@ -202,6 +199,7 @@ def collect_dataset(
     batch and `compile_s` reports it apart. KeyboardInterrupt stops the collection within
     seconds and keeps the shards written (the manifest says `complete: false`).
     """
+    task = registry.get(task)
     params = task.make_params(engine=engine.default_engine()) if params is None else params
     n_steps = params.max_steps if n_steps is None else n_steps
     cfg = datasets.DatasetConfig() if cfg is None else cfg
@@ -215,7 +213,7 @@ def collect_dataset(
     info.update(
         paths=list(schedule.paths),
         # the configurations this schedule actually runs, not every one of the task
-        configs=[task.CONFIG_NAMES[i] for i in sorted(set(schedule.config_ids.tolist()))],
+        configs=[task.config_names[i] for i in sorted(set(schedule.config_ids.tolist()))],
         profiles=list(ops.PROFILE_NAMES),
         n_steps=n_steps,
         batch_size=batch_size,
@@ -225,7 +223,7 @@ def collect_dataset(
     state = Progress(total=n, batches=n_batches)
     report = _Reporter(progress)
     counting = mesh is None and params.engine == engine.C
-    sim_task = _Counting(task, state) if counting else task
+    sim_task = _counting(task, state) if counting else task
     program = None
 
     def batch_args(b, lo):
@@ -265,7 +263,7 @@ def collect_dataset(
         return datasets.take_episodes(record, np.arange(hi - lo))
 
     times = []
-    writer = datasets.DatasetWriter(out, task.NAME, info, overwrite=overwrite, append=append)
+    writer = datasets.DatasetWriter(out, task.name, info, overwrite=overwrite, append=append)
     try:
         for b, lo in enumerate(range(0, n, batch_size)):
             t0 = time.perf_counter()

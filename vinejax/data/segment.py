@@ -27,16 +27,13 @@ import functools
 import jax
 import jax.numpy as jnp
 
-from vinejax.data import operators as ops
-from vinejax.envs import drawer, plug, robot, spatial
-from vinejax.scene import graph
-from vinejax.types import pytree_dataclass
+from vinejax.envs import registry, robot
+from vinejax.envs import task as task_protocol
+from vinejax.types import pytree_dataclass, replace
 
-MAX_SEGMENTS = ops.MAX_EDGES + 1  # a plan's edges and a trailing, failed one
+MAX_SEGMENTS = task_protocol.MAX_EDGES + 1  # a plan's edges and a trailing, failed one
 CLOSE_EVENT, OPEN_EVENT, PASS_EVENT = range(3)
-UNLABELLED = -1  # the verb of an event a task has no edge for
-# the drawer handle in the tray frame (the tray's origin is its front-bottom centre)
-HANDLE_LOCAL = (-0.012, 0.0, 0.034)
+UNLABELLED = task_protocol.UNLABELLED
 
 
 @dataclasses.dataclass(frozen=True)
@@ -70,99 +67,49 @@ def episode_length(done: jax.Array) -> jax.Array:
     return jnp.where(jnp.any(done, -1), jnp.argmax(done, -1) + 1, t).astype(jnp.int32)
 
 
-def tool_position(obs: jax.Array) -> jax.Array:
-    """[..., 3] tool point from the arm's joint positions (the first 6 entries of obs)."""
-    fk = lambda q: robot.forward_kinematics(q)[0]
-    return jnp.vectorize(fk, signature="(n)->(k)")(obs[..., : robot.N_ARM])
-
-
-# ----------------------------------------------------------------------------- labels
-
-
-def _nearest(tool: jax.Array, centres: jax.Array, valid: jax.Array) -> jax.Array:
-    d = jnp.linalg.norm(centres - tool, axis=-1)
-    return jnp.argmin(jnp.where(valid, d, jnp.inf)).astype(jnp.int32)
-
-
-def _plug_labels(obs: jax.Array) -> dict:
-    """Edges a close / open event at this frame would label, and where a pass goes down."""
-    geo = graph.object_geometry(plug, obs)
-    n = plug.N_CHARGERS
-    tool = tool_position(obs)
-    charger = _nearest(tool, geo["centre"][:n], geo["valid"][:n])
-    sockets = geo["centre"][n + 1 :, :2]
-    socket = _nearest(geo["centre"][charger, :2], sockets, geo["valid"][n + 1 :])
-    return {
-        "close": jnp.stack([jnp.int32(ops.GRASP), charger, jnp.int32(0)]),
-        "open": jnp.stack([jnp.int32(ops.INSERT), charger, socket]),
-        "tool_x": jnp.zeros(()),  # plug has no open -> open edges
-    }
-
-
-def _drawer_labels(obs: jax.Array) -> dict:
-    """As `_plug_labels`: pick / put or place, and the tool's tray-frame x for a pass."""
-    u = drawer.unpack_obs(obs)
-    geo = graph.object_geometry(drawer, obs)
-    tool = tool_position(obs)
-    t, d = drawer.OBJECTS.index("target"), drawer.OBJECTS.index("distractor")
-    held = _nearest(tool, geo["centre"][:2], geo["valid"][:2])
-    # put: released nearer the tray's middle or the spot beside a distractor in the drawer
-    tray_pos, tray_rot = u["pos"][2], spatial.quat_matrix(u["quat"][2])
-    local = (u["pos"][:2] - tray_pos) @ tray_rot  # target, distractor in the tray frame
-    yaw = spatial.matrix_yaw(spatial.quat_matrix(u["quat"][:2])) - spatial.matrix_yaw(tray_rot)
-    half_y = jnp.abs(jnp.cos(yaw)) * u["size"][:2, 1] + jnp.abs(jnp.sin(yaw)) * u["size"][:2, 0]
-    beside_y = drawer.beside_spot(local[d, 1], half_y[d], half_y[t])
-    beside = graph.drawer_contents(u)[d] & (jnp.abs(local[t, 1] - beside_y) < jnp.abs(local[t, 1]))
-    put = jnp.stack([jnp.int32(ops.PUT), jnp.int32(t), beside.astype(jnp.int32)])
-    place = jnp.array([ops.PLACE, d, 0], jnp.int32)
-    return {
-        "close": jnp.stack([jnp.int32(ops.PICK), held, jnp.int32(0)]),
-        "open": jnp.where(held == t, put, place),
-        # a pass that goes down inside the tray pushes what is in it; in front, the drawer
-        "tool_x": ((tool - tray_pos) @ tray_rot)[0],
-    }
-
-
-def _pass_edge(task, tool_x: jax.Array) -> jax.Array:
-    """The open -> open edge from where the tool went down (tray-frame x; 0 is its front)."""
-    if task.NAME != drawer.NAME:
-        return jnp.array([UNLABELLED, 0, 0], jnp.int32)
-    push = jnp.array([ops.PUSH, drawer.OBJECTS.index("distractor"), 0], jnp.int32)
-    close = jnp.array([ops.CLOSE, drawer.OBJECTS.index("drawer"), 0], jnp.int32)
-    return jnp.where(tool_x > 0.0, push, close)
-
-
-_LABELS = {plug.NAME: _plug_labels, drawer.NAME: _drawer_labels}
-
-
 # ----------------------------------------------------------------------------- events
+
+
+@pytree_dataclass
+class _Carry:
+    """What the scan over frames remembers."""
+
+    g: jax.Array  # bool[] gripper commanded closed
+    pending: jax.Array  # bool[] a gripper event waits for the fingers to settle
+    t0: jax.Array  # int32[] frame of the last gripper command change
+    kind: jax.Array  # int32[] CLOSE_EVENT | OPEN_EVENT of the pending event
+    edge: jax.Array  # int32[3] its edge
+    clean: jax.Array  # bool[] the gripper stayed open since the last event
+    peak: jax.Array  # float32[] highest tool z since the last event
+    down: jax.Array  # bool[] an open -> open excursion has gone down
+    zmin: jax.Array  # float32[] its lowest tool z
+    down_x: jax.Array  # float32[] the task's pass coordinate where it went down
 
 
 def _events(task, obs, action, length, succeeded, cfg: SegmentConfig):
     """Per frame, three event slots (a settled gripper event, one begun at the episode's end,
     an open -> open pass): flags [T, 3], keyframes, kinds, edges."""
     n_frames = obs.shape[0]
-    labels = jax.vmap(_LABELS[task.NAME])(obs)
-    z = tool_position(obs)[:, 2]
+    labels = jax.vmap(task.event_labels)(obs)
+    z = robot.tool_position(obs)[:, 2]
     closed = action[:, robot.N_ARM] > 0.5
     finger_speed = jnp.max(jnp.abs(jnp.diff(obs[:, 12:14], axis=0, prepend=obs[:1, 12:14])), -1)
     final = jnp.minimum(length, n_frames - 1)
-    no_edge = jnp.full(3, UNLABELLED, jnp.int32)
 
-    def step(c, x):
-        t, g, zt, speed, close_edge, open_edge, tool_x = x
+    def step(c: _Carry, x):
+        t, g, zt, speed, close_edge, open_edge, pass_x = x
         live, last = t < length, t == length - 1
         # gripper: a command change starts a pending event; it fires once the fingers stop
-        change = live & (g != c["g"]) & (t > 0)
-        waited = t - c["t0"]
+        change = live & (g != c.g) & (t > 0)
+        waited = t - c.t0
         settled = (waited >= cfg.min_settle) & (
             (speed < cfg.finger_still) | (waited >= cfg.max_settle)
         )
-        fire = live & c["pending"] & (settled | change | last)
+        fire = live & c.pending & (settled | change | last)
         g_key = jnp.where(~settled & ~change & last, final, t)
-        g_event = (fire, g_key, c["kind"], c["edge"])
+        g_event = (fire, g_key, c.kind, c.edge)
         new_kind = jnp.where(g, CLOSE_EVENT, OPEN_EVENT)
-        pending = jnp.where(change, ~last, c["pending"] & ~fire)
+        pending = jnp.where(change, ~last, c.pending & ~fire)
         # the episode ends as the gripper changes, or succeeds holding (a plug seated in hand)
         end_fire = last & (change | (succeeded & g))
         end_event = (
@@ -172,66 +119,66 @@ def _events(task, obs, action, length, succeeded, cfg: SegmentConfig):
             jnp.where(change & g, close_edge, open_edge),
         )
         # open -> open: down with the gripper open, still open, back up
-        clean = jnp.where(change, ~g, c["clean"] & ~g)
-        peak = jnp.where(change, zt, c["peak"])  # highest point since the last event
-        peak = jnp.where(c["down"] & ~change, peak, jnp.maximum(peak, zt))
-        down = ~change & (c["down"] | (zt < peak - cfg.drop))
-        start_down = down & ~c["down"]
-        zmin = jnp.where(start_down, zt, jnp.minimum(c["zmin"], zt))
-        down_x = jnp.where(start_down, tool_x, c["down_x"])
+        clean = jnp.where(change, ~g, c.clean & ~g)
+        peak = jnp.where(change, zt, c.peak)  # highest point since the last event
+        peak = jnp.where(c.down & ~change, peak, jnp.maximum(peak, zt))
+        down = ~change & (c.down | (zt < peak - cfg.drop))
+        start_down = down & ~c.down
+        zmin = jnp.where(start_down, zt, jnp.minimum(c.zmin, zt))
+        down_x = jnp.where(start_down, pass_x, c.down_x)
         up = down & (zt > zmin + cfg.rise)
         p_fire = live & clean & down & (up | last)
-        p_event = (
-            p_fire,
-            jnp.where(up, t, final),
-            jnp.int32(PASS_EVENT),
-            _pass_edge(task, down_x),
-        )
+        p_event = (p_fire, jnp.where(up, t, final), jnp.int32(PASS_EVENT), task.pass_edge(down_x))
         ended = up | p_fire
-        c = {
-            "g": jnp.where(live, g, c["g"]),
-            "pending": pending & live,
-            "t0": jnp.where(change, t, c["t0"]),
-            "kind": jnp.where(change, new_kind, c["kind"]),
-            "edge": jnp.where(change, jnp.where(g, close_edge, open_edge), c["edge"]),
-            "clean": clean,
-            "peak": jnp.where(ended, zt, peak),
-            "down": down & ~ended,
-            "zmin": zmin,
-            "down_x": down_x,
-        }
+        c = replace(
+            c,
+            g=jnp.where(live, g, c.g),
+            pending=pending & live,
+            t0=jnp.where(change, t, c.t0),
+            kind=jnp.where(change, new_kind, c.kind),
+            edge=jnp.where(change, jnp.where(g, close_edge, open_edge), c.edge),
+            clean=clean,
+            peak=jnp.where(ended, zt, peak),
+            down=down & ~ended,
+            zmin=zmin,
+            down_x=down_x,
+        )
         return c, tuple(jnp.stack(e) for e in zip(g_event, end_event, p_event))
 
-    init = {
-        "g": closed[0],
-        "pending": jnp.zeros((), bool),
-        "t0": jnp.zeros((), jnp.int32),
-        "kind": jnp.int32(-1),
-        "edge": no_edge,
-        "clean": ~closed[0],
-        "peak": z[0],
-        "down": jnp.zeros((), bool),
-        "zmin": z[0],
-        "down_x": jnp.zeros(()),
-    }
+    init = _Carry(
+        g=closed[0],
+        pending=jnp.zeros((), bool),
+        t0=jnp.zeros((), jnp.int32),
+        kind=jnp.int32(-1),
+        edge=jnp.full(3, UNLABELLED, jnp.int32),
+        clean=~closed[0],
+        peak=z[0],
+        down=jnp.zeros((), bool),
+        zmin=z[0],
+        down_x=jnp.zeros(()),
+    )
     xs = (
         jnp.arange(n_frames, dtype=jnp.int32),
         closed,
         z,
         finger_speed,
-        labels["close"],
-        labels["open"],
-        labels["tool_x"],
+        labels.close,
+        labels.open,
+        labels.pass_x,
     )
     _, (flag, key, kind, edge) = jax.lax.scan(step, init, xs)
     return flag, key, kind, edge, final
 
 
-@functools.partial(jax.jit, static_argnames=("task", "cfg"))
 def segment(task, obs, action, done, success, cfg: SegmentConfig = SegmentConfig()) -> Segmentation:
-    """Segmentation of one episode: obs [T, OBS_DIM] (before each action), action [T, 7],
-    done bool[T] (episode over after action t), success bool[] (how it ended). vmap for a
-    batch."""
+    """Segmentation of one episode of task (Task, module or name): obs [T, OBS_DIM] (before
+    each action), action [T, 7], done bool[T] (episode over after action t), success bool[]
+    (how it ended). vmap for a batch."""
+    return _segment(registry.get(task), obs, action, done, success, cfg)
+
+
+@functools.partial(jax.jit, static_argnames=("task", "cfg"))
+def _segment(task, obs, action, done, success, cfg: SegmentConfig) -> Segmentation:
     if obs.ndim != 2 or action.shape != (obs.shape[0], robot.N_ARM + 1):
         raise ValueError(
             f"segment takes one episode: obs [T, D] and action [T, {robot.N_ARM + 1}]; "

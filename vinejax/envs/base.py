@@ -226,15 +226,15 @@ def physics(
     return data, jnp.zeros((), bool)
 
 
-# Failure causes every task has, after its own `FAILURE_CAUSES`: the episode's time limit
+# Failure causes every task has, after its own (`Task.failure_causes`): the episode's time limit
 # (which scales with its plan, see collect.rollout) ran out, or the physics diverged.
 COMMON_CAUSES = ("timeout", "diverged")
 
 
 def failure_causes(task) -> tuple[str, ...]:
-    """Names of a task's failure causes, in the order of `Outcome.failure_cause` columns
-    and the index `Outcome.cause` takes."""
-    return tuple(task.FAILURE_CAUSES) + COMMON_CAUSES
+    """Names of a task's (`vinejax.envs.task.Task`) failure causes, in the order of
+    `Outcome.failure_cause` columns and the index `Outcome.cause` takes."""
+    return tuple(task.failure_causes) + COMMON_CAUSES
 
 
 def episode_info(params: EnvParams) -> dict:

@@ -30,6 +30,7 @@ cylinder-box collision); a standing can rests on a thin box foot.
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import math
 
@@ -38,7 +39,7 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 
-from vinejax.envs import base, camera, robot, spatial
+from vinejax.envs import base, camera, robot, spatial, task
 from vinejax.envs.robot import BIT_BODY, BIT_FINGER, BIT_FIXTURE, BIT_TABLE
 
 NAME = "drawer"
@@ -46,7 +47,6 @@ TARGETS = ("spam", "salmon")
 DISTRACTORS = ("box", "can", "mug", "bowl")
 OBJECTS = ("target", "distractor", "drawer")
 CLASSES = ("spam", "salmon", "box", "can", "mug", "bowl", "drawer")
-STRATEGIES = ("pick", "push", "leave")
 
 BIT_HANDLE = 32  # the drawer handle: touched by the finger pads only
 
@@ -224,14 +224,26 @@ def _placements():
     }
 
 
-def config_table() -> list[dict]:
+@dataclasses.dataclass(frozen=True)
+class Config:
+    """One drawer configuration: which target and distractor, and where."""
+
+    name: str  # "seen/A/box/spam", "unseen/bowl", ...
+    seen: bool
+    placement: tuple  # distractor (x along the exposed tray, y, yaw), target (x, y, yaw)
+    target: str  # of TARGETS
+    distractor: str  # of DISTRACTORS
+    colour: tuple[float, float, float]  # the distractor's
+
+
+def config_table() -> tuple[Config, ...]:
     out = []
     pl = _placements()
     for place in ("A", "B", "C"):
         for distractor in ("box", "can"):
             for target in TARGETS:
                 out.append(
-                    dict(
+                    Config(
                         name=f"seen/{place}/{distractor}/{target}",
                         seen=True,
                         placement=pl[place],
@@ -246,20 +258,11 @@ def config_table() -> list[dict]:
         ("unseen/bowl", "bowl", COLOURS["bowl"]),
         ("unseen/mug", "mug", COLOURS["mug"]),
     ):
-        out.append(
-            dict(
-                name=name,
-                seen=False,
-                placement=pl["A"],
-                target="spam",
-                distractor=distractor,
-                colour=colour,
-            )
-        )
-    return out
+        out.append(Config(name, False, pl["A"], "spam", distractor, colour))
+    return tuple(out)
 
 
-CONFIG_NAMES = tuple(c["name"] for c in config_table())
+CONFIG_NAMES = tuple(c.name for c in config_table())
 SEEN = tuple(n for n in CONFIG_NAMES if n.startswith("seen/"))
 UNSEEN = tuple(n for n in CONFIG_NAMES if n.startswith("unseen/"))
 
@@ -318,8 +321,8 @@ def _variant_geometry(mj, lay, cfg):
     size = mj.geom_size.astype(np.float32).copy()
     pos = mj.geom_pos.astype(np.float32).copy()
     margin = mj.geom_margin.astype(np.float32).copy()
-    used = {("target", n) for n in TARGET_GEOMS[cfg["target"]]}
-    used |= {("distractor", n) for n in DISTRACTOR_GEOMS[cfg["distractor"]]}
+    used = {("target", n) for n in TARGET_GEOMS[cfg.target]}
+    used |= {("distractor", n) for n in DISTRACTOR_GEOMS[cfg.distractor]}
     for key, g in lay.variant_geom.items():
         if key not in used:
             size[g] = SPECK
@@ -339,12 +342,12 @@ def make_params(
     configs = config_table()
     sizes, poss, margins = zip(*(_variant_geometry(mj, lay, c) for c in configs))
     table = {
-        "target": np.array([TARGETS.index(c["target"]) for c in configs], np.int32),
-        "distractor": np.array([DISTRACTORS.index(c["distractor"]) for c in configs], np.int32),
-        "distractor_pose": np.array([c["placement"][0] for c in configs], np.float32),
-        "target_pose": np.array([c["placement"][1] for c in configs], np.float32),
-        "distractor_colour": np.array([c["colour"] for c in configs], np.float32),
-        "seen": np.array([c["seen"] for c in configs]),
+        "target": np.array([TARGETS.index(c.target) for c in configs], np.int32),
+        "distractor": np.array([DISTRACTORS.index(c.distractor) for c in configs], np.int32),
+        "distractor_pose": np.array([c.placement[0] for c in configs], np.float32),
+        "target_pose": np.array([c.placement[1] for c in configs], np.float32),
+        "distractor_colour": np.array([c.colour for c in configs], np.float32),
+        "seen": np.array([c.seen for c in configs]),
         "geom_size": np.stack(sizes),
         "geom_pos": np.stack(poss),
         "geom_margin": np.stack(margins),
@@ -614,85 +617,239 @@ def beside_spot(distractor_y, distractor_half_y, target_half_y, gap: float = 0.0
     return jnp.clip(spot, -inner + target_half_y, inner - target_half_y)
 
 
-def operator_scene(view: dict, verb, obj, target) -> dict:
-    """Where the operator's motions go for an edge on object obj (target, distractor, drawer).
+PICK, PLACE, PUSH, PUT, CLOSE = (task.verb_id(v) for v in ("pick", "place", "push", "put", "close"))
+T, D, TRAY = range(len(OBJECTS))  # object roles: target, distractor, drawer
+PUT_GAP = 0.004  # m the operator aims to leave between a target put beside and the distractor
 
-    put: the target's bottom centre to the exposed middle of the tray (target 0) or beside
-    the distractor, on its roomier side (target 1); place: the distractor to the table
-    spot away from the target; push: the distractor from its robot side to PUSH_TO; close:
-    the handle pushed until the drawer is shut.
-    """
-    lay = layout()
-    info = view["info"]
-    kinds = jnp.stack([info["target_kind"], info["distractor_kind"]])
-    bodies = jnp.array(lay.object_body + (lay.tray_body,))
-    origin = view["xpos"][bodies[obj]]
-    rot = view["xmat"][bodies[obj]].reshape(3, 3)
-    obj_yaw = spatial.matrix_yaw(rot)
-    tray_o = view["xpos"][lay.tray_body]
-    tray_r = view["xmat"][lay.tray_body].reshape(3, 3)
-    to_world = lambda p: tray_o + tray_r @ p
-    k = kinds[jnp.minimum(obj, 1)]
-    grasp_point = origin + rot @ jnp.array([0.0, 0.0, _GRASP_H[jnp.minimum(obj, 1), k]])
 
-    # put: middle of the exposed tray, or beside the distractor (4 mm clear of it)
+def _tray(view: dict, lay) -> tuple[jax.Array, jax.Array]:
+    return view["xpos"][lay.tray_body], view["xmat"][lay.tray_body].reshape(3, 3)
+
+
+def _put_slot(view: dict, lay, kinds, spot) -> jax.Array:
+    """Where a put sets the target's bottom centre: the exposed middle of the tray (spot 0) or
+    beside the distractor, on its roomier side (spot 1)."""
+    tray_o, tray_r = _tray(view, lay)
     d_local = (view["xpos"][lay.distractor_body] - tray_o) @ tray_r
-    hw_t, hw_d = _HALF_Y[0, kinds[0]], _HALF_Y[1, kinds[1]]
-    put_y = jnp.where(target == 1, beside_spot(d_local[1], hw_d, hw_t, gap=0.004), 0.0)
-    put = to_world(jnp.array([(WALL + OPEN) / 2, 0.0, FLOOR]).at[1].set(put_y))
-    # place: the table spot farther from the target
+    beside = beside_spot(d_local[1], _HALF_Y[1, kinds[1]], _HALF_Y[0, kinds[0]], gap=PUT_GAP)
+    y = jnp.where(spot == 1, beside, 0.0)
+    return tray_o + tray_r @ jnp.array([(WALL + OPEN) / 2, 0.0, FLOOR]).at[1].set(y)
+
+
+def _place_slot(view: dict, lay) -> jax.Array:
+    """Where a place sets the distractor down: the table spot farther from the target."""
     spots = jnp.array([[x, y, 0.0] for x, y in PLACE_SPOTS])
     t_xy = view["xpos"][lay.target_body, :2]
-    spot = spots[jnp.argmax(jnp.linalg.norm(spots[:, :2] - t_xy, axis=1))]
-    slot = jnp.where(verb == base.VERBS.index("put"), put, spot)
-    square_yaw = (
-        spatial.matrix_yaw(tray_r)
-        + jnp.round((obj_yaw - spatial.matrix_yaw(tray_r)) / jnp.pi) * jnp.pi
-    )
-    goal_yaw = jnp.where(
-        (verb == base.VERBS.index("pick")) & (obj == 0) & (kinds[0] == 0), square_yaw, obj_yaw
-    )
+    return spots[jnp.argmax(jnp.linalg.norm(spots[:, :2] - t_xy, axis=1))]
 
-    # push the distractor along the tray x from its robot side; close by the handle
+
+def _push_line(view: dict, lay, kinds) -> tuple[jax.Array, jax.Array]:
+    """(start, end) of the pads pushing the distractor along the tray x from its robot side.
+
+    Compliant pushing: the pads lead what they push by at most PUSH_LEAD, so a blocked
+    drawer or object is pressed with a bounded force, not the arm's full stiffness. The end
+    is fixed in the world (the nominal open tray), so a drawer dragged along by what is
+    pushed is not chased shut.
+    """
+    tray_o, tray_r = _tray(view, lay)
     pad = robot.PAD_HALF[0]
     push_z = FLOOR + 0.022  # pad bottoms 10 mm above the floor: they push faces, not bottom edges
-    # compliant pushing: the pusher leads what it pushes by at most PUSH_LEAD, so a blocked
-    # drawer or object is pressed with a bounded force instead of the arm's full stiffness
-    # the distractor's extent toward the robot, turned with its yaw in the tray
+    d_local = (view["xpos"][lay.distractor_body] - tray_o) @ tray_r
     d_rel_yaw = spatial.matrix_yaw(
         view["xmat"][lay.distractor_body].reshape(3, 3)
     ) - spatial.matrix_yaw(tray_r)
     reach = (
         jnp.abs(jnp.cos(d_rel_yaw)) * _HALF_X[1, kinds[1]]
         + jnp.abs(jnp.sin(d_rel_yaw)) * _HALF_Y[1, kinds[1]]
-    )
+    )  # the distractor's extent toward the robot
     near_face = d_local[0] - reach
-    d_start = jnp.array([near_face - pad - 0.006, d_local[1], push_z])  # pads clear of the handle
-    d_end = jnp.array([jnp.minimum(PUSH_TO, near_face + PUSH_LEAD) - pad, d_local[1], push_z])
+    start = jnp.array([near_face - pad - 0.006, d_local[1], push_z])  # pads clear of the handle
+    end = jnp.array([jnp.minimum(PUSH_TO, near_face + PUSH_LEAD) - pad, d_local[1], push_z])
+    nominal_tray = jnp.array([CABINET_X - OPEN, CABINET_Y, DRAWER_Z])
+    return tray_o + tray_r @ start, nominal_tray + tray_r @ end
+
+
+def _close_line(view: dict, lay) -> tuple[jax.Array, jax.Array]:
+    """(start, end) of the pads pushing the handle until the drawer is shut, leading the
+    handle by at most PUSH_LEAD."""
+    tray_o, tray_r = _tray(view, lay)
+    pad = robot.PAD_HALF[0]
     handle_face = -0.024
-    h_start = jnp.array([handle_face - pad - 0.010, 0.0, 0.034])
-    h_lead = to_world(jnp.array([handle_face + PUSH_LEAD - pad, 0.0, 0.034]))
-    closed_handle = jnp.array([CABINET_X + handle_face - pad + 0.012, CABINET_Y, DRAWER_Z + 0.034])
-    h_end = closed_handle.at[0].set(jnp.minimum(closed_handle[0], h_lead[0]))
-    is_close = verb == base.VERBS.index("close")
-    push_start = to_world(jnp.where(is_close, h_start, d_start))
-    # the push goal is fixed in the world (the nominal open tray), so a drawer dragged along
-    # by what is pushed is not chased shut
-    nominal = jnp.array([CABINET_X - OPEN, CABINET_Y, DRAWER_Z]) + tray_r @ d_end
-    push_end = jnp.where(is_close, h_end, nominal)
-    yaws = spatial.matrix_yaw(tray_r) + jnp.array([0.0, jnp.pi])
-    push_yaw = yaws[
-        jnp.argmin(
-            jnp.abs(spatial.wrap_angle(jnp.pi + jnp.arctan2(push_start[1], push_start[0]) - yaws))
-        )
-    ]
+    start = tray_o + tray_r @ jnp.array([handle_face - pad - 0.010, 0.0, 0.034])
+    lead = tray_o + tray_r @ jnp.array([handle_face + PUSH_LEAD - pad, 0.0, 0.034])
+    shut = jnp.array([CABINET_X + handle_face - pad + 0.012, CABINET_Y, DRAWER_Z + 0.034])
+    return start, shut.at[0].set(jnp.minimum(shut[0], lead[0]))
+
+
+def operator_scene(view: dict, verb, obj, target) -> task.OperatorScene:
+    """Where the operator's motions go for an edge on object obj (target, distractor, drawer):
+    pick (grasp points per variant), put (`_put_slot`), place (`_place_slot`), push
+    (`_push_line`), close (`_close_line`)."""
+    lay = layout()
+    info = view["info"]
+    kinds = jnp.stack([info["target_kind"], info["distractor_kind"]])
+    body = jnp.array(lay.object_body + (lay.tray_body,))[obj]
+    origin = view["xpos"][body]
+    rot = view["xmat"][body].reshape(3, 3)
+    obj_yaw = spatial.matrix_yaw(rot)
+    tray_yaw = spatial.matrix_yaw(_tray(view, lay)[1])
+    role = jnp.minimum(obj, D)
+    grasp_point = origin + rot @ jnp.array([0.0, 0.0, _GRASP_H[role, kinds[role]]])
+    # the spam box is set down square to the tray; cans keep their yaw
+    square_yaw = tray_yaw + jnp.round((obj_yaw - tray_yaw) / jnp.pi) * jnp.pi
+    goal_yaw = jnp.where((verb == PICK) & (obj == T) & (kinds[0] == 0), square_yaw, obj_yaw)
+    slot = jnp.where(verb == PUT, _put_slot(view, lay, kinds, target), _place_slot(view, lay))
+    push, close = _push_line(view, lay, kinds), _close_line(view, lay)
+    push_start, push_end = (jnp.where(verb == CLOSE, c, p) for p, c in zip(push, close))
+    # of the two tool yaws square to the tray, the one with the wrist nearest neutral
+    yaws = tray_yaw + jnp.array([0.0, jnp.pi])
+    roll = spatial.wrap_angle(jnp.pi + jnp.arctan2(push_start[1], push_start[0]) - yaws)
+    return task.OperatorScene(
+        object_origin=origin,
+        object_yaw=obj_yaw,
+        grasp_point=grasp_point,
+        goal_yaw=goal_yaw,
+        slot=slot,
+        push_start=push_start,
+        push_end=push_end,
+        push_yaw=yaws[jnp.argmin(jnp.abs(roll))],
+    )
+
+
+# ----------------------------------------------------------------------------- plans
+
+STRATEGIES = ("pick", "push", "leave")  # what to do with the distractor in the drawer
+
+
+def plan(strategy: str) -> tuple[np.ndarray, int]:
+    """Edges of a drawer strategy: pick | push | leave, then put the target in and close."""
+    deal = {"pick": [(PICK, D, 0), (PLACE, D, 0)], "push": [(PUSH, D, 0)], "leave": []}
+    if strategy not in deal:
+        raise ValueError(f"unknown strategy {strategy!r}; known: {', '.join(deal)}")
+    beside = 1 if strategy == "leave" else 0  # put target: 0 drawer centre, 1 beside the distractor
+    return task.pad_plan(deal[strategy] + [(PICK, T, 0), (PUT, T, beside), (CLOSE, TRAY, 0)])
+
+
+def paths(config: Config) -> list[tuple[str, tuple[np.ndarray, int]]]:
+    """One path per strategy: "box/push"."""
+    return [(f"{config.distractor}/{s}", plan(s)) for s in STRATEGIES]
+
+
+def instructed(config: Config) -> tuple[str, ...]:
+    return (config.target,)
+
+
+# ----------------------------------------------------------------------------- perception
+
+
+def scene_objects(u: dict) -> dict:
+    """Per object (target, distractor, drawer tray) from `unpack_obs`: class [3] (into
+    CLASSES), valid, centre [3, 3] (box centre), rot [3, 3, 3], half [3, 3], rgb [3, 3]."""
+    rot = spatial.quat_matrix(u["quat"])
+    half = u["size"]
+    # target and distractor origins are bottom centres; the tray's is its front-bottom centre
+    offset = half * jnp.array([[0.0, 0.0, 1.0], [0.0, 0.0, 1.0], [1.0, 0.0, 1.0]])
     return {
-        "object_origin": origin,
-        "object_yaw": obj_yaw,
-        "grasp_point": grasp_point,
-        "goal_yaw": goal_yaw,
-        "slot": slot,
-        "push_start": push_start,
-        "push_end": push_end,
-        "push_yaw": push_yaw,
+        "class": u["class_id"],
+        "valid": u["present"],
+        "centre": u["pos"] + jnp.einsum("nij,nj->ni", rot, offset),
+        "rot": rot,
+        "half": half,
+        "rgb": u["colour"],
     }
+
+
+def contents(u: dict) -> jax.Array:
+    """bool[2]: target, distractor lie in the drawer (`in_drawer`), from `unpack_obs`."""
+    tray_pos, tray_rot = u["pos"][TRAY], spatial.quat_matrix(u["quat"][TRAY])
+    return in_drawer(tray_pos, tray_rot, u["pos"][:TRAY]) & u["present"][:TRAY]
+
+
+def scene_relations(u: dict, objs: dict) -> list:
+    """in_drawer (as `evaluate`), blocks (a distractor in the exposed tray: in front of the
+    cabinet edge, at tray x = opening), drawer_open / drawer_closed."""
+    tray_pos, tray_rot = u["pos"][TRAY], spatial.quat_matrix(u["quat"][TRAY])
+    inside = contents(u)
+    rel_rot = jnp.einsum("ji,njk->nik", tray_rot, objs["rot"][:TRAY])  # object -> tray frame
+    reach_x = jnp.sum(jnp.abs(rel_rot[:, 0, :]) * objs["half"][:TRAY], axis=-1)
+    near_face = ((objs["centre"][:TRAY] - tray_pos) @ tray_rot)[:, 0] - reach_x
+    distractor = jnp.isin(objs["class"][:TRAY], jnp.array(DISTRACTOR_CLASSES))
+    blocks = inside & distractor & (near_face < u["opening"])
+    closed = u["opening"] < CLOSED_TOL
+    cls = objs["class"]
+    none = jnp.full(TRAY, task.NONE)
+    return [
+        (cls[:TRAY], "in_drawer", none, inside),
+        (cls[:TRAY], "blocks", jnp.broadcast_to(cls[TRAY], (TRAY,)), blocks),
+        (cls[TRAY:], "drawer_open", none[:1], (~closed & u["present"][TRAY])[None]),
+        (cls[TRAY:], "drawer_closed", none[:1], (closed & u["present"][TRAY])[None]),
+    ]
+
+
+def event_labels(obs: jax.Array) -> task.EventLabels:
+    """A close event picks the object nearest the tool; an open one puts the target (beside
+    the distractor if released nearer `beside_spot` than the tray's middle) or places the
+    distractor; a pass records the tool's tray-frame x (`pass_edge`)."""
+    u = unpack_obs(obs)
+    geo = scene_objects(u)
+    tool = robot.tool_position(obs)
+    held = task.nearest(tool, geo["centre"][:TRAY], geo["valid"][:TRAY])
+    tray_pos, tray_rot = u["pos"][TRAY], spatial.quat_matrix(u["quat"][TRAY])
+    local = (u["pos"][:TRAY] - tray_pos) @ tray_rot  # target, distractor in the tray frame
+    yaw = spatial.matrix_yaw(spatial.quat_matrix(u["quat"][:TRAY])) - spatial.matrix_yaw(tray_rot)
+    half_y = (
+        jnp.abs(jnp.cos(yaw)) * u["size"][:TRAY, 1] + jnp.abs(jnp.sin(yaw)) * u["size"][:TRAY, 0]
+    )
+    beside_y = beside_spot(local[D, 1], half_y[D], half_y[T])
+    beside = contents(u)[D] & (jnp.abs(local[T, 1] - beside_y) < jnp.abs(local[T, 1]))
+    put = jnp.stack([jnp.int32(PUT), jnp.int32(T), beside.astype(jnp.int32)])
+    return task.EventLabels(
+        close=jnp.stack([jnp.int32(PICK), held, jnp.int32(0)]),
+        open=jnp.where(held == T, put, jnp.array([PLACE, D, 0], jnp.int32)),
+        pass_x=((tool - tray_pos) @ tray_rot)[0],
+    )
+
+
+def pass_edge(pass_x: jax.Array) -> jax.Array:
+    """A pass that went down inside the tray (x > 0) pushes what is in it; in front, the drawer."""
+    push = jnp.array([PUSH, D, 0], jnp.int32)
+    close = jnp.array([CLOSE, TRAY, 0], jnp.int32)
+    return jnp.where(pass_x > 0.0, push, close)
+
+
+DISTRACTOR_CLASSES = tuple(CLASSES.index(d) for d in DISTRACTORS)
+
+TASK = task.Task(
+    name=NAME,
+    objects=OBJECTS,
+    classes=CLASSES,
+    roles=tuple(T if c in TARGETS else D if c in DISTRACTORS else TRAY for c in CLASSES),
+    parts=(),
+    graspable=TARGETS + DISTRACTORS,
+    # a learned planner may propose any movable object for these (the plans use fewer)
+    verbs=(
+        ("pick", (T, D)),
+        ("place", (T, D)),
+        ("push", (T, D)),
+        ("put", (T, D)),
+        ("close", (TRAY,)),
+    ),
+    configs=config_table(),
+    obs_dim=OBS_DIM,
+    failure_causes=FAILURE_CAUSES,
+    table_x=TABLE_X,
+    table_y=TABLE_Y,
+    instruction=("put", task.One(TARGETS, "a target"), "drawer", "close", "drawer"),
+    make_params=make_params,
+    reset=reset,
+    step=step,
+    home_action=home_action,
+    unpack_obs=unpack_obs,
+    paths=paths,
+    instructed=instructed,
+    operator_scene=operator_scene,
+    scene_objects=scene_objects,
+    scene_relations=scene_relations,
+    event_labels=event_labels,
+    pass_edge=pass_edge,
+)

@@ -27,7 +27,9 @@ Configurations (one compiled model for all; per-environment geometry in
 
 from __future__ import annotations
 
+import dataclasses
 import functools
+import itertools
 import math
 
 import jax
@@ -36,7 +38,7 @@ import mujoco
 import numpy as np
 from mujoco import mjx
 
-from vinejax.envs import base, camera, robot, spatial
+from vinejax.envs import base, camera, robot, spatial, task
 from vinejax.envs.robot import BIT_BASE, BIT_BODY, BIT_FINGER, BIT_FIXTURE, BIT_TABLE
 
 NAME = "plug"
@@ -188,8 +190,22 @@ def _placements():
     }
 
 
-def config_table() -> list[dict]:
-    """The 12 configurations as plain Python records (see module docstring)."""
+@dataclasses.dataclass(frozen=True)
+class Config:
+    """One plug configuration (see the module docstring)."""
+
+    name: str  # "seen/A/3s", "unseen/placement", ...
+    seen: bool
+    strip: tuple[float, float, float]  # x, y, yaw of the strip on the table
+    chargers: tuple[tuple[float, float, float], ...]  # x, y, yaw per charger (CHARGERS order)
+    n_sockets: int
+    instructed: tuple[str, ...]  # chargers the instruction asks for
+    strip_colour: tuple[float, float, float]
+    tall_small: bool  # the unseen taller small charger
+
+
+def config_table() -> tuple[Config, ...]:
+    """The 12 configurations (see module docstring)."""
     pl = _placements()
     out = []
     pairs = {"A": "small", "B": "round", "C": "small"}
@@ -197,52 +213,41 @@ def config_table() -> list[dict]:
         strip, chargers = pl[place]
         for variant in ("3s", "3s_flipped", "2s"):
             yaw = strip[2] + (math.pi if variant == "3s_flipped" else 0.0)
-            instructed = CHARGERS if variant != "2s" else (pairs[place], "rectangular")
             out.append(
-                dict(
+                Config(
                     name=f"seen/{place}/{variant}",
                     seen=True,
                     strip=(strip[0], strip[1], yaw),
                     chargers=chargers,
                     n_sockets=2 if variant == "2s" else 3,
-                    instructed=instructed,
+                    instructed=CHARGERS if variant != "2s" else (pairs[place], "rectangular"),
                     strip_colour=COLOURS["strip"],
                     tall_small=False,
                 )
             )
-    base_a = dict(seen=False, n_sockets=3, instructed=CHARGERS, tall_small=False)
-    out.append(
-        dict(
-            base_a,
-            name="unseen/placement",
-            strip=pl["novel"][0],
-            chargers=pl["novel"][1],
-            strip_colour=COLOURS["strip"],
-        )
+    unseen = (
+        ("unseen/placement", "novel", "strip", False),
+        ("unseen/strip_colour", "A", "strip_unseen", False),
+        ("unseen/charger_shape", "B", "strip", True),
     )
-    out.append(
-        dict(
-            base_a,
-            name="unseen/strip_colour",
-            strip=pl["A"][0],
-            chargers=pl["A"][1],
-            strip_colour=COLOURS["strip_unseen"],
+    for name, place, colour, tall in unseen:
+        strip, chargers = pl[place]
+        out.append(
+            Config(
+                name=name,
+                seen=False,
+                strip=strip,
+                chargers=chargers,
+                n_sockets=3,
+                instructed=CHARGERS,
+                strip_colour=COLOURS[colour],
+                tall_small=tall,
+            )
         )
-    )
-    out.append(
-        dict(
-            base_a,
-            name="unseen/charger_shape",
-            strip=pl["B"][0],
-            chargers=pl["B"][1],
-            strip_colour=COLOURS["strip"],
-            tall_small=True,
-        )
-    )
-    return out
+    return tuple(out)
 
 
-CONFIG_NAMES = tuple(c["name"] for c in config_table())
+CONFIG_NAMES = tuple(c.name for c in config_table())
 SEEN = tuple(n for n in CONFIG_NAMES if n.startswith("seen/"))
 UNSEEN = tuple(n for n in CONFIG_NAMES if n.startswith("unseen/"))
 
@@ -294,16 +299,16 @@ def make_params(
     geom_size = np.repeat(mj.geom_size[None].astype(np.float32), len(configs), 0)
     geom_pos = np.repeat(mj.geom_pos[None].astype(np.float32), len(configs), 0)
     for i, c in enumerate(configs):
-        small = TALL_SMALL_BODY if c["tall_small"] else SMALL_BODY
+        small = TALL_SMALL_BODY if c.tall_small else SMALL_BODY
         geom_size[i, layout.small_body_geom], geom_pos[i, layout.small_body_geom] = small
-        geom_pos[i, layout.cap_geom] = CAP_IN_SOCKET2 if c["n_sockets"] == 2 else CAP_BURIED
+        geom_pos[i, layout.cap_geom] = CAP_IN_SOCKET2 if c.n_sockets == 2 else CAP_BURIED
     table = {
-        "n_sockets": np.array([c["n_sockets"] for c in configs], np.int32),
-        "instructed": np.array([[n in c["instructed"] for n in CHARGERS] for c in configs]),
-        "strip_pose": np.array([c["strip"] for c in configs], np.float32),
-        "charger_pose": np.array([c["chargers"] for c in configs], np.float32),
-        "strip_colour": np.array([c["strip_colour"] for c in configs], np.float32),
-        "seen": np.array([c["seen"] for c in configs]),
+        "n_sockets": np.array([c.n_sockets for c in configs], np.int32),
+        "instructed": np.array([[n in c.instructed for n in CHARGERS] for c in configs]),
+        "strip_pose": np.array([c.strip for c in configs], np.float32),
+        "charger_pose": np.array([c.chargers for c in configs], np.float32),
+        "strip_colour": np.array([c.strip_colour for c in configs], np.float32),
+        "seen": np.array([c.seen for c in configs]),
         "geom_size": geom_size,
         "geom_pos": geom_pos,
     }
@@ -587,7 +592,7 @@ def step(params: base.EnvParams, state: base.EnvState, action: jax.Array) -> bas
     return base.advance(params, state, action, evaluate)
 
 
-def operator_scene(view: dict, verb, obj, target) -> dict:
+def operator_scene(view: dict, verb, obj, target) -> task.OperatorScene:
     """Where the operator's motions go for edge (verb, charger obj, socket target).
 
     The plug's bottom centre goes to the pocket floor; the square plug keeps its nearest
@@ -606,13 +611,149 @@ def operator_scene(view: dict, verb, obj, target) -> dict:
         [strip_yaw + jnp.round((obj_yaw - strip_yaw) / quarter) * quarter, obj_yaw, strip_yaw]
     )[obj]
     del verb  # grasp and insert share the geometry
+    return task.OperatorScene(
+        object_origin=origin,
+        object_yaw=obj_yaw,
+        grasp_point=view["geom_xpos"][jnp.array(lay.body_geom)[obj]],
+        goal_yaw=goal_yaw,
+        slot=slot,
+        **task.no_push(origin, obj_yaw),
+    )
+
+
+# ----------------------------------------------------------------------------- plans
+
+GRASP, INSERT = task.verb_id("grasp"), task.verb_id("insert")
+
+
+def plan(order, n_sockets: int = 3) -> tuple[np.ndarray, int]:
+    """Grasp/insert edges for a charger order (names), filling sockets right to left."""
+    edges = []
+    for socket, name in enumerate(order):
+        if socket >= n_sockets:
+            raise ValueError(
+                f"order {order} has more chargers than the strip's {n_sockets} sockets"
+            )
+        if name not in CHARGERS:
+            raise ValueError(f"unknown charger {name!r}; known: {', '.join(CHARGERS)}")
+        edges += [(GRASP, CHARGERS.index(name), 0), (INSERT, CHARGERS.index(name), socket)]
+    return task.pad_plan(edges)
+
+
+def paths(config: Config) -> list[tuple[str, tuple[np.ndarray, int]]]:
+    """Every order of the instructed chargers: "3s/small>round>rectangular"."""
+    return [
+        (f"{config.n_sockets}s/{'>'.join(order)}", plan(order, config.n_sockets))
+        for order in itertools.permutations(config.instructed)
+    ]
+
+
+def instructed(config: Config) -> tuple[str, ...]:
+    return tuple(n for n in CHARGERS if n in config.instructed)
+
+
+# ----------------------------------------------------------------------------- perception
+
+SOCKETS = tuple(f"socket_{k}" for k in range(MAX_SOCKETS))
+CLASSES = OBJECTS + SOCKETS  # the scene graph's objects: chargers, strip, its sockets
+SOCKET_CLASSES = tuple(CLASSES.index(s) for s in SOCKETS)
+
+
+def scene_objects(u: dict) -> dict:
+    """Per scene object (CLASSES order: chargers, strip, sockets) from `unpack_obs`: class
+    [7] (into CLASSES), valid, centre [7, 3] (box centre), rot [7, 3, 3], half [7, 3], rgb."""
+    n = N_CHARGERS
+    rot = spatial.quat_matrix(u["quat"])  # [4, 3, 3]
+    # charger origins are the plug bottoms, SUNK below the body; the strip's is its base
+    lift = jnp.array(SUNK + (0.0,), jnp.float32) + u["size"][:, 2]
+    centre = u["pos"] + rot[..., :, 2] * lift[:, None]
+    strip_pos, strip_rot = u["pos"][n], rot[n]
+    wall = (STRIP_TOP - POCKET_FLOOR) / 2
+    pocket_local = jnp.stack(
+        [jnp.zeros(MAX_SOCKETS), socket_y(), jnp.full(MAX_SOCKETS, POCKET_FLOOR + wall)], axis=1
+    )
+    pocket_centre = strip_pos + pocket_local @ strip_rot.T
+    pocket_half = jnp.array([POCKET_HALF, POCKET_HALF, wall], jnp.float32)
     return {
-        "object_origin": origin,
-        "object_yaw": obj_yaw,
-        "grasp_point": view["geom_xpos"][jnp.array(lay.body_geom)[obj]],
-        "goal_yaw": goal_yaw,
-        "slot": slot,
-        "push_start": origin,  # the plug task has no pushes
-        "push_end": origin,
-        "push_yaw": obj_yaw,
+        "class": jnp.concatenate([u["class_id"], jnp.array(SOCKET_CLASSES)]),
+        "valid": jnp.concatenate([u["present"], jnp.arange(MAX_SOCKETS) < u["n_sockets"]]),
+        "centre": jnp.concatenate([centre, pocket_centre]),
+        "rot": jnp.concatenate([rot, jnp.broadcast_to(strip_rot, (MAX_SOCKETS, 3, 3))]),
+        "half": jnp.concatenate([u["size"], jnp.broadcast_to(pocket_half, (MAX_SOCKETS, 3))]),
+        "rgb": jnp.concatenate([u["colour"], jnp.broadcast_to(u["colour"][n], (MAX_SOCKETS, 3))]),
     }
+
+
+def scene_relations(u: dict, objs: dict) -> list:
+    """inside_socket (`seated` on the observed poses) and blocks: a seated charger blocks a
+    free socket whose pocket its body covers in plan view."""
+    n = N_CHARGERS
+    rot = spatial.quat_matrix(u["quat"][:n])
+    strip_pos, strip_rot = u["pos"][n], spatial.quat_matrix(u["quat"][n])
+    strip_yaw = spatial.matrix_yaw(strip_rot)
+    is_seated = seated(u["pos"][:n], rot, strip_pos, strip_yaw, u["n_sockets"])
+    is_seated = is_seated & u["present"][:n, None]
+    dyaw = spatial.wrap_angle(spatial.matrix_yaw(rot) - strip_yaw)
+    body = (objs["centre"][:n] - strip_pos) @ strip_rot
+    c, s = jnp.abs(jnp.cos(dyaw)), jnp.abs(jnp.sin(dyaw))
+    hx, hy = u["size"][:n, 0], u["size"][:n, 1]
+    reach_x, reach_y = c * hx + s * hy, s * hx + c * hy
+    covers = (
+        jnp.abs(body[:, None, 1] - socket_y()[None, :]) < (reach_y + POCKET_HALF)[:, None]
+    ) & (jnp.abs(body[:, 0]) < reach_x + POCKET_HALF)[:, None]
+    free = (jnp.arange(MAX_SOCKETS) < u["n_sockets"]) & ~jnp.any(is_seated, axis=0)
+    blocks = jnp.any(is_seated, axis=1)[:, None] & covers & free[None, :]
+    subject = jnp.broadcast_to(objs["class"][:n, None], (n, MAX_SOCKETS))
+    socket = jnp.broadcast_to(jnp.array(SOCKET_CLASSES)[None, :], (n, MAX_SOCKETS))
+    return [(subject, "inside_socket", socket, is_seated), (subject, "blocks", socket, blocks)]
+
+
+def event_labels(obs: jax.Array) -> task.EventLabels:
+    """A close event grasps the charger nearest the tool; an open one inserts it in the
+    socket nearest it."""
+    geo = scene_objects(unpack_obs(obs))
+    n = N_CHARGERS
+    charger = task.nearest(robot.tool_position(obs), geo["centre"][:n], geo["valid"][:n])
+    socket = task.nearest(
+        geo["centre"][charger, :2], geo["centre"][n + 1 :, :2], geo["valid"][n + 1 :]
+    )
+    return task.EventLabels(
+        close=jnp.stack([jnp.int32(GRASP), charger, jnp.int32(0)]),
+        open=jnp.stack([jnp.int32(INSERT), charger, socket]),
+        pass_x=jnp.zeros(()),
+    )
+
+
+def pass_edge(pass_x: jax.Array) -> jax.Array:
+    """The plug task has no open -> open edges."""
+    del pass_x
+    return jnp.array([task.UNLABELLED, 0, 0], jnp.int32)
+
+
+TASK = task.Task(
+    name=NAME,
+    objects=OBJECTS,
+    classes=CLASSES,
+    roles=tuple(CHARGERS.index(c) if c in CHARGERS else -1 for c in CLASSES),
+    parts=SOCKETS,
+    graspable=CHARGERS,
+    verbs=(("grasp", (0, 1, 2)), ("insert", (0, 1, 2))),
+    configs=config_table(),
+    obs_dim=OBS_DIM,
+    failure_causes=FAILURE_CAUSES,
+    table_x=TABLE_X,
+    table_y=TABLE_Y,
+    instruction=("insert", task.Many(CHARGERS, "a charger")),
+    make_params=make_params,
+    reset=reset,
+    step=step,
+    home_action=home_action,
+    unpack_obs=unpack_obs,
+    paths=paths,
+    instructed=instructed,
+    operator_scene=operator_scene,
+    scene_objects=scene_objects,
+    scene_relations=scene_relations,
+    event_labels=event_labels,
+    pass_edge=pass_edge,
+)

@@ -258,6 +258,13 @@ def forward_kinematics(q: jax.Array, base_pos=(0.0, 0.0, 0.0)) -> tuple[jax.Arra
     return p, r
 
 
+def tool_position(obs: jax.Array) -> jax.Array:
+    """[..., 3] tool point of observations [..., D] whose first N_ARM entries are the arm's
+    joint positions (every task's observation starts so)."""
+    fk = lambda q: forward_kinematics(q)[0]
+    return jnp.vectorize(fk, signature="(n)->(k)")(obs[..., :N_ARM])
+
+
 def top_down_rotation(yaw: jax.Array) -> jax.Array:
     """Tool rotation pointing straight down with the fingers opening along yaw + 90 deg.
 

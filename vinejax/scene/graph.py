@@ -1,7 +1,7 @@
 """phi: observation -> SceneGraph, the 2D scene graph a node of a plan is made of.
 
 phi stands in for the paper's detector + VLM: it reads an environment observation
-vector (`plug.unpack_obs` / `drawer.unpack_obs`) and the task's static geometry,
+vector (its task's `unpack_obs` and `scene_objects`, `vinejax.envs.task`),
 projects every object through the calibrated pinhole camera (`envs.camera`), and
 derives relations from the same geometric tests the environments use for success
 and failure. Working from observations (not `mjx.Data`) means a stored dataset of
@@ -32,16 +32,17 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from vinejax.envs import base, camera, drawer, plug, robot, spatial
+from vinejax.envs import base, camera, plug, registry, robot
+from vinejax.envs import task as task_protocol
 from vinejax.types import pytree_dataclass, replace
 
 # ----------------------------------------------------------------------------- words
 
-SOCKETS = tuple(f"socket_{k}" for k in range(plug.MAX_SOCKETS))
-CLASSES = plug.OBJECTS + SOCKETS + drawer.CLASSES  # global class ids, both tasks
+# global class ids: every registered family's classes, in registry order
+CLASSES = tuple(dict.fromkeys(c for t in registry.families() for c in t.classes))
 GRIPPER = len(CLASSES)  # referent id of the gripper (the subject of `holding`)
 REFERENTS = CLASSES + ("gripper",)
-NONE = -1  # no held object; the object of a unary relation
+NONE = task_protocol.NONE  # no held object; the object of a unary relation
 
 # Nearest-colour palette (RGB in [0, 1]); every task colour, seen or unseen, maps to the
 # word a person would use (tests pin the table).
@@ -88,20 +89,11 @@ ON_TABLE, IN_DRAWER, INSIDE_SOCKET, BLOCKS, HOLDING, LEFT_OF, DRAWER_OPEN, DRAWE
     len(PREDICATES)
 )
 
+SOCKETS = plug.SOCKETS  # the targets of "insert" (the verb grammar of vinejax.scene.text)
 SOCKET_CLASSES = tuple(CLASSES.index(s) for s in SOCKETS)
-DISTRACTOR_CLASSES = tuple(CLASSES.index(d) for d in drawer.DISTRACTORS)
 DRAWER_CLASS = CLASSES.index("drawer")
 # objects the arm can pick up (fixtures and sockets never count as held)
-GRASPABLE = tuple(CLASSES.index(n) for n in plug.CHARGERS + drawer.TARGETS + drawer.DISTRACTORS)
-TASK_CLASSES = {
-    plug.NAME: tuple(CLASSES.index(n) for n in plug.OBJECTS + SOCKETS),
-    drawer.NAME: tuple(CLASSES.index(n) for n in drawer.CLASSES),
-}
-# the table top both tasks share (leaving it is a failure in both)
-TABLE_X, TABLE_Y = plug.TABLE_X, plug.TABLE_Y
-if (drawer.TABLE_X, drawer.TABLE_Y) != (TABLE_X, TABLE_Y):
-    raise RuntimeError("plug and drawer table extents differ; phi assumes one table")
-# the environments' own thresholds, so relations agree with success and failure
+GRASPABLE = tuple(CLASSES.index(c) for t in registry.families() for c in t.graspable)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -295,154 +287,61 @@ def _vertical_extent(rot: jax.Array, half: jax.Array) -> jax.Array:
     return jnp.sum(jnp.abs(rot[..., 2, :]) * half, axis=-1)
 
 
-def _plug_objects(u: dict) -> dict:
-    """Per-object geometry of the plug scene: small, round, rectangular, strip, socket_0..2."""
-    n = plug.N_CHARGERS
-    rot = spatial.quat_matrix(u["quat"])  # [4, 3, 3]
-    # charger origins are the plug bottoms, SUNK below the body; the strip's is its base
-    lift = jnp.array(plug.SUNK + (0.0,), jnp.float32) + u["size"][:, 2]
-    centre = u["pos"] + rot[..., :, 2] * lift[:, None]
-    strip_pos, strip_rot = u["pos"][n], rot[n]
-    wall = (plug.STRIP_TOP - plug.POCKET_FLOOR) / 2
-    pocket_local = jnp.stack(
-        [
-            jnp.zeros(plug.MAX_SOCKETS),
-            plug.socket_y(),
-            jnp.full(plug.MAX_SOCKETS, plug.POCKET_FLOOR + wall),
-        ],
-        axis=1,
-    )
-    pocket_centre = strip_pos + pocket_local @ strip_rot.T
-    pocket_half = jnp.array([plug.POCKET_HALF, plug.POCKET_HALF, wall], jnp.float32)
-    sockets_valid = jnp.arange(plug.MAX_SOCKETS) < u["n_sockets"]
-    return {
-        "class": jnp.concatenate(
-            [jnp.array(TASK_CLASSES[plug.NAME][: n + 1])[u["class_id"]], jnp.array(SOCKET_CLASSES)]
-        ),
-        "valid": jnp.concatenate([u["present"], sockets_valid]),
-        "centre": jnp.concatenate([centre, pocket_centre]),
-        "rot": jnp.concatenate([rot, jnp.broadcast_to(strip_rot, (plug.MAX_SOCKETS, 3, 3))]),
-        "half": jnp.concatenate([u["size"], jnp.broadcast_to(pocket_half, (plug.MAX_SOCKETS, 3))]),
-        "rgb": jnp.concatenate(
-            [u["colour"], jnp.broadcast_to(u["colour"][n], (plug.MAX_SOCKETS, 3))]
-        ),
-    }
+def _global_classes(task: task_protocol.Task) -> jax.Array:
+    """int32[len(task.classes)]: global class id of each of the task's local class ids."""
+    missing = [c for c in task.classes if c not in CLASSES]
+    if missing:
+        raise ValueError(
+            f"task {task.name!r} has classes {missing} outside the vocabulary; a family's "
+            "classes join it through vinejax.envs.registry"
+        )
+    return jnp.array([CLASSES.index(c) for c in task.classes], jnp.int32)
 
 
-def _plug_relations(u: dict, objs: dict) -> list:
-    """inside_socket (`plug.seated` on the observed poses) and blocks."""
-    n = plug.N_CHARGERS
-    rot = spatial.quat_matrix(u["quat"][:n])
-    strip_pos, strip_rot = u["pos"][n], spatial.quat_matrix(u["quat"][n])
-    strip_yaw = spatial.matrix_yaw(strip_rot)
-    sy = plug.socket_y()
-    seated = plug.seated(u["pos"][:n], rot, strip_pos, strip_yaw, u["n_sockets"])
-    seated = seated & u["present"][:n, None]
-    socket_ok = jnp.arange(plug.MAX_SOCKETS) < u["n_sockets"]
-    dyaw = spatial.wrap_angle(spatial.matrix_yaw(rot) - strip_yaw)
-    # a seated charger blocks a free socket whose pocket its body covers in plan view
-    body = (objs["centre"][:n] - strip_pos) @ strip_rot
-    c, s = jnp.abs(jnp.cos(dyaw)), jnp.abs(jnp.sin(dyaw))
-    hx, hy = u["size"][:n, 0], u["size"][:n, 1]
-    reach_x, reach_y = c * hx + s * hy, s * hx + c * hy
-    covers = (jnp.abs(body[:, None, 1] - sy[None, :]) < (reach_y + plug.POCKET_HALF)[:, None]) & (
-        jnp.abs(body[:, 0]) < reach_x + plug.POCKET_HALF
-    )[:, None]
-    free = socket_ok & ~jnp.any(seated, axis=0)
-    blocks = jnp.any(seated, axis=1)[:, None] & covers & free[None, :]
-    subject = jnp.broadcast_to(objs["class"][:n, None], (n, plug.MAX_SOCKETS))
-    socket = jnp.broadcast_to(jnp.array(SOCKET_CLASSES)[None, :], (n, plug.MAX_SOCKETS))
-    return [(subject, INSIDE_SOCKET, socket, seated), (subject, BLOCKS, socket, blocks)]
+def _referents(ids, classes: jax.Array) -> jax.Array:
+    """Local class ids (or NONE) -> global ones."""
+    ids = jnp.asarray(ids, jnp.int32)
+    return jnp.where(ids >= 0, classes[jnp.maximum(ids, 0)], NONE)
 
 
-def _drawer_objects(u: dict) -> dict:
-    """Per-object geometry of the drawer scene: target, distractor, drawer tray."""
-    rot = spatial.quat_matrix(u["quat"])
-    half = u["size"]
-    # target and distractor origins are bottom centres; the tray's is its front-bottom centre
-    offset = half * jnp.array([[0.0, 0.0, 1.0], [0.0, 0.0, 1.0], [1.0, 0.0, 1.0]])
-    centre = u["pos"] + jnp.einsum("nij,nj->ni", rot, offset)
-    return {
-        "class": jnp.array(TASK_CLASSES[drawer.NAME])[u["class_id"]],
-        "valid": u["present"],
-        "centre": centre,
-        "rot": rot,
-        "half": half,
-        "rgb": u["colour"],
-    }
-
-
-def drawer_contents(u: dict) -> jax.Array:
-    """bool[2]: target, distractor lie in the drawer (`drawer.in_drawer`), from unpack_obs."""
-    tray_pos, tray_rot = u["pos"][2], spatial.quat_matrix(u["quat"][2])
-    return drawer.in_drawer(tray_pos, tray_rot, u["pos"][:2]) & u["present"][:2]
-
-
-def _drawer_relations(u: dict, objs: dict) -> list:
-    """in_drawer (as drawer.evaluate), blocks (a distractor in the exposed tray), open/closed."""
-    tray_pos, tray_rot = u["pos"][2], spatial.quat_matrix(u["quat"][2])
-    in_drawer = drawer_contents(u)
-    # exposed part of the tray: in front of the cabinet edge, at tray x = opening
-    rel_rot = jnp.einsum("ji,njk->nik", tray_rot, objs["rot"][:2])  # object -> tray frame
-    reach_x = jnp.sum(jnp.abs(rel_rot[:, 0, :]) * objs["half"][:2], axis=-1)
-    near_face = ((objs["centre"][:2] - tray_pos) @ tray_rot)[:, 0] - reach_x
-    distractor = jnp.isin(objs["class"][:2], jnp.array(DISTRACTOR_CLASSES))
-    blocks = in_drawer & distractor & (near_face < u["opening"])
-    closed = u["opening"] < drawer.CLOSED_TOL
-    cls = objs["class"]
-    none = jnp.full(2, NONE)
-    return [
-        (cls[:2], IN_DRAWER, none, in_drawer),
-        (cls[:2], BLOCKS, jnp.broadcast_to(cls[2], (2,)), blocks),
-        (cls[2:], DRAWER_OPEN, none[:1], (~closed & u["present"][2])[None]),
-        (cls[2:], DRAWER_CLOSED, none[:1], (closed & u["present"][2])[None]),
-    ]
-
-
-_TASKS = {
-    plug.NAME: (plug, _plug_objects, _plug_relations),
-    drawer.NAME: (drawer, _drawer_objects, _drawer_relations),
-}
-
-
-def _task_entry(task):
-    name = getattr(task, "NAME", task)
-    if name not in _TASKS:
-        raise ValueError(f"unknown task {name!r}; known: {', '.join(_TASKS)}")
-    return _TASKS[name]
+def _geometry(task: task_protocol.Task, obs: jax.Array) -> tuple[dict, dict]:
+    """(unpacked obs, per-object geometry with local class ids) of one observation."""
+    if obs.shape[-1] != task.obs_dim:
+        raise ValueError(
+            f"observation of size {obs.shape[-1]} for task {task.name!r}; expected {task.obs_dim}"
+        )
+    u = task.unpack_obs(obs)
+    return u, task.scene_objects(u)
 
 
 def object_geometry(task, obs: jax.Array) -> dict:
-    """World geometry phi sees, per task object (plug: 7, drawer: 3), from obs [OBS_DIM].
-
-    class [N] (CLASSES ids), valid [N], centre [N, 3] (box centre), rot [N, 3, 3], half [N, 3]
-    (box half extents), rgb [N, 3].
-    """
-    module, objects, _ = _task_entry(task)
-    return objects(module.unpack_obs(obs))
+    """World geometry phi sees, per scene object of the task (plug: 7, drawer: 3), from obs
+    [OBS_DIM]: class [N] (CLASSES ids), valid [N], centre [N, 3] (box centre), rot [N, 3, 3],
+    half [N, 3] (box half extents), rgb [N, 3]."""
+    task = registry.get(task)
+    _, objs = _geometry(task, obs)
+    return {**objs, "class": _global_classes(task)[objs["class"]]}
 
 
 def phi(task, obs: jax.Array, cfg: GraphConfig = GraphConfig(), cam=None) -> SceneGraph:
-    """The canonical scene graph of one observation obs [OBS_DIM] of task (module or name).
+    """The canonical scene graph of one observation obs [OBS_DIM] of task (Task, module or name).
 
     Pure and jit/vmap-friendly: `jax.vmap(functools.partial(phi, plug))(obs [B, OBS_DIM])`.
     cam defaults to `camera.default_camera()` (the scene camera of both tasks).
     """
-    module, objects, task_relations = _task_entry(task)
-    if obs.shape[-1] != module.OBS_DIM:
-        raise ValueError(
-            f"observation of size {obs.shape[-1]} for task {module.NAME!r}; expected {module.OBS_DIM}"
-        )
+    task = registry.get(task)
+    classes = _global_classes(task)
     cam = camera.default_camera() if cam is None else cam
-    u = module.unpack_obs(obs)
-    objs = objects(u)
+    u, local = _geometry(task, obs)
+    objs = {**local, "class": classes[local["class"]]}
     n = objs["class"].shape[0]
     if n > cfg.max_objects:
         raise ValueError(
-            f"task {module.NAME!r} has {n} objects; GraphConfig.max_objects={cfg.max_objects}"
+            f"task {task.name!r} has {n} objects; GraphConfig.max_objects={cfg.max_objects}"
         )
     cls, valid = objs["class"], objs["valid"]
-    is_socket = jnp.isin(cls, jnp.array(SOCKET_CLASSES))
+    parts = [CLASSES.index(c) for c in task.parts]
+    is_part = jnp.isin(cls, jnp.array(parts, jnp.int32)) if parts else jnp.zeros(n, bool)
 
     pixels = camera.project_box(cam, objs["centre"], objs["rot"], objs["half"])  # [N, 4]
     box = _quantise(pixels, cam, cfg.bins)
@@ -464,22 +363,25 @@ def phi(task, obs: jax.Array, cfg: GraphConfig = GraphConfig(), cam=None) -> Sce
     xy = objs["centre"][:, :2]
     on_table = (
         valid
-        & ~is_socket
+        & ~is_part
         & ~is_held
         & (jnp.abs(bottom) < cfg.table_tol)
-        & (xy[:, 0] > TABLE_X[0])
-        & (xy[:, 0] < TABLE_X[1])
-        & (xy[:, 1] > TABLE_Y[0])
-        & (xy[:, 1] < TABLE_Y[1])
+        & (xy[:, 0] > task.table_x[0])
+        & (xy[:, 0] < task.table_x[1])
+        & (xy[:, 1] > task.table_y[0])
+        & (xy[:, 1] < task.table_y[1])
     )
     u_centre = (pixels[:, 0] + pixels[:, 2]) / 2
-    seen = valid & ~is_socket
+    seen = valid & ~is_part
     left = seen[:, None] & seen[None, :] & (u_centre[:, None] + cfg.left_margin < u_centre[None, :])
     rels = [
         (cls, ON_TABLE, jnp.full(n, NONE), on_table),
         (jnp.full((), GRIPPER), HOLDING, held, held != NONE),
         (jnp.broadcast_to(cls[:, None], (n, n)), LEFT_OF, jnp.broadcast_to(cls, (n, n)), left),
-    ] + task_relations(u, objs)
+    ] + [
+        (_referents(subj, classes), PREDICATES.index(pred), _referents(obj, classes), v)
+        for subj, pred, obj, v in task.scene_relations(u, local)
+    ]
     if not cfg.blocks:
         rels = [r for r in rels if r[1] != BLOCKS]
     flat = [

@@ -37,7 +37,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from vinejax.envs import base, drawer, plug
+from vinejax.envs import base, registry
+from vinejax.envs.task import Many, One, Task
 from vinejax.scene import graph as G
 
 SPECIALS = (
@@ -107,46 +108,15 @@ NODE_LEN = node_len()
 DONE = len(base.VERBS)  # the verb id of the terminal edge <done>
 EDGE_LEN = 6  # <edge> put spam drawer beside </edge>
 INSTR_LEN = 7  # <instr> put spam drawer close drawer </instr>
-TASK_VERBS = {
-    plug.NAME: tuple(base.VERBS.index(v) for v in ("grasp", "insert")),
-    drawer.NAME: tuple(base.VERBS.index(v) for v in ("pick", "place", "push", "put", "close")),
-}
 _GRASP, _INSERT, _PICK, _PLACE, _PUSH, _PUT, _CLOSE = range(len(base.VERBS))
 # arguments after the object per verb (and <done>): insert socket, place table, put drawer spot
 EXTRA_ARGS = np.array([0, 1, 0, 1, 0, 2, 0, 0], np.int32)
-# task object index of each class (-1: not an object an edge of that task can name)
-ROLE = {
-    plug.NAME: np.array([plug.CHARGERS.index(c) if c in plug.CHARGERS else -1 for c in G.CLASSES]),
-    drawer.NAME: np.array(
-        [
-            0
-            if c in drawer.TARGETS
-            else 1
-            if c in drawer.DISTRACTORS
-            else 2
-            if c == "drawer"
-            else -1
-            for c in G.CLASSES
-        ]
-    ),
-}
-# task objects each verb may take
-VERB_OBJECTS = {
-    _GRASP: (0, 1, 2),
-    _INSERT: (0, 1, 2),
-    _PICK: (0, 1),
-    _PLACE: (0, 1),
-    _PUSH: (0, 1),
-    _PUT: (0, 1),
-    _CLOSE: (2,),
-}
 
 
-def _task_name(task) -> str:
-    name = getattr(task, "NAME", task)
-    if name not in TASK_VERBS:
-        raise ValueError(f"unknown task {name!r}; known: {', '.join(TASK_VERBS)}")
-    return name
+def _roles(task: Task) -> np.ndarray:
+    """int32[len(CLASSES)]: the task object role each class plays (-1: none an edge names)."""
+    local = dict(zip(task.classes, task.roles))
+    return np.array([local.get(c, -1) for c in G.CLASSES], np.int32)
 
 
 def _compact(tokens: jax.Array, mask: jax.Array, length: int) -> jax.Array:
@@ -438,33 +408,32 @@ def _graph(cfg, gripper_xy, gripper_open, held, objects, relations) -> G.SceneGr
 
 def edge_object_class(edge, task, node: G.SceneGraph) -> jax.Array:
     """int32[]: the class of the node object an edge names (-1 if the node lacks it)."""
-    role = jnp.asarray(ROLE[_task_name(task)])[node.obj_class]
+    role = jnp.asarray(_roles(registry.get(task)))[node.obj_class]
     hit = node.obj_valid & (role == jnp.asarray(edge)[1])
     return jnp.where(jnp.any(hit), node.obj_class[jnp.argmax(hit)], -1)
 
 
 def check_edge(edge, task, node: G.SceneGraph) -> None:
     """Host-side: raise ValueError naming the bad verb, object or target of an edge."""
-    name = _task_name(task)
+    task = registry.get(task)
     verb, obj, target = (int(x) for x in np.asarray(edge))
     if verb == DONE:
         return
-    if verb not in TASK_VERBS[name]:
-        known = ", ".join(base.VERBS[v] for v in TASK_VERBS[name])
+    if verb not in task.verb_ids:
+        known = ", ".join(v for v, _ in task.verbs)
         raise ValueError(
-            f"verb {verb} in edge {(verb, obj, target)} is not a {name} verb ({known})"
+            f"verb {verb} in edge {(verb, obj, target)} is not a {task.name} verb ({known})"
         )
     vname = base.VERBS[verb]
-    module = plug if name == plug.NAME else drawer
-    objects = module.CHARGERS if name == plug.NAME else module.OBJECTS
-    if obj not in VERB_OBJECTS[verb] or obj >= len(objects):
-        allowed = ", ".join(f"{i} ({objects[i]})" for i in VERB_OBJECTS[verb])
+    takes = task.verb_objects(verb)
+    if obj not in takes:
+        allowed = ", ".join(f"{i} ({task.objects[i]})" for i in takes)
         raise ValueError(f"object {obj} of edge {(verb, obj, target)}; {vname} takes {allowed}")
     if int(edge_object_class(edge, task, node)) < 0:
         raise ValueError(
-            f"object {obj} ({objects[obj]}) of edge {(verb, obj, target)} is not in the node"
+            f"object {obj} ({task.objects[obj]}) of edge {(verb, obj, target)} is not in the node"
         )
-    targets = {_INSERT: range(plug.MAX_SOCKETS), _PUT: range(len(SPOTS))}.get(verb, range(1))
+    targets = {_INSERT: range(len(G.SOCKETS)), _PUT: range(len(SPOTS))}.get(verb, range(1))
     if target not in targets:
         raise ValueError(
             f"target {target} of edge {(verb, obj, target)}; {vname} takes {list(targets)}"
@@ -517,19 +486,21 @@ def parse_edge(tokens, task, node: G.SceneGraph) -> np.ndarray:
     Raises ValueError naming the token and position for an unknown or foreign verb, an
     object not in the node or not one the verb takes, a wrong argument, a missing </edge>.
     """
-    name = _task_name(task)
+    task = registry.get(task)
     t = _text(tokens, "edge")
     _take(t, 0, ("<edge>",), "'<edge>'")
-    verbs = tuple(base.VERBS[v] for v in TASK_VERBS[name])
-    verb_word = _take(t, 1, verbs + ("<done>",), f"a {name} verb ({', '.join(verbs)}) or '<done>'")
+    verbs = tuple(v for v, _ in task.verbs)
+    verb_word = _take(
+        t, 1, verbs + ("<done>",), f"a {task.name} verb ({', '.join(verbs)}) or '<done>'"
+    )
     if verb_word == "<done>":
         _take(t, 2, ("</edge>",), "'</edge>'", "missing </edge>")
         _end(t, 3, "</edge>")
         return np.array([DONE, 0, 0], np.int32)
     verb = base.VERBS.index(verb_word)
     classes = np.asarray(node.obj_class)[np.asarray(node.obj_valid)]
-    role = ROLE[name]
-    allowed = tuple(G.CLASSES[c] for c in classes if role[c] in VERB_OBJECTS[verb])
+    role = _roles(task)
+    allowed = tuple(G.CLASSES[c] for c in classes if role[c] in task.verb_objects(verb))
     present = ", ".join(G.CLASSES[c] for c in classes)
     obj_word = _take(t, 2, G.CLASSES, f"an object of the node ({present})")
     if G.CLASSES.index(obj_word) not in classes:
@@ -567,60 +538,52 @@ class Instruction:
     objects: tuple[str, ...]
 
 
-def _config_record(task, config) -> dict:
-    name = _task_name(task)
-    module = plug if name == plug.NAME else drawer
-    table = module.config_table()
-    names = [c["name"] for c in table]
-    if isinstance(config, str):
-        if config not in names:
-            raise ValueError(f"unknown {name} configuration {config!r}; valid: {', '.join(names)}")
-        return table[names.index(config)]
-    i = int(config)
-    if not 0 <= i < len(table):
-        raise ValueError(f"{name} configuration id {i} out of range 0..{len(table) - 1}")
-    return table[i]
-
-
 def instruction(task, config) -> np.ndarray:
-    """int32[INSTR_LEN] instruction tokens of a configuration (name or id) of task."""
-    name = _task_name(task)
-    c = _config_record(task, config)
-    if name == plug.NAME:
-        words = ["insert"] + [n for n in plug.CHARGERS if n in c["instructed"]]
-    else:
-        words = ["put", c["target"], "drawer", "close", "drawer"]
+    """int32[INSTR_LEN] instruction tokens of a configuration (name or id) of task: its
+    instruction grammar (`Task.instruction`) with the slots filled by `Task.instructed`."""
+    task = registry.get(task)
+    fill = iter(task.instructed(task.config(config)))
+    words = []
+    for slot in task.instruction:
+        if isinstance(slot, One):
+            words.append(next(fill))
+        elif isinstance(slot, Many):
+            words.extend(fill)
+        else:
+            words.append(slot)
     ids = _ids(["<instr>"] + words + ["</instr>"])
+    if len(ids) > INSTR_LEN:
+        raise ValueError(f"instruction {words} is longer than INSTR_LEN={INSTR_LEN}")
     return np.concatenate([ids, np.full(INSTR_LEN - len(ids), PAD, np.int32)])
 
 
 def instructions(task) -> np.ndarray:
     """int32[n_configs, INSTR_LEN]: instruction tokens per configuration id (index under jit)."""
-    module = plug if _task_name(task) == plug.NAME else drawer
-    return np.stack([instruction(task, i) for i in range(len(module.CONFIG_NAMES))])
+    task = registry.get(task)
+    return np.stack([instruction(task, i) for i in range(len(task.configs))])
 
 
 def parse_instruction(tokens, task) -> Instruction:
     """The Instruction of an instruction string; ValueError names a bad token and position."""
-    name = _task_name(task)
+    task = registry.get(task)
     t = _text(tokens, "instruction")
     _take(t, 0, ("<instr>",), "'<instr>'")
-    if name == plug.NAME:
-        _take(t, 1, ("insert",), "'insert'")
-        chargers, pos = [], 2
-        while _word(t, pos) != "</instr>" or not chargers:
-            w = _take(t, pos, plug.CHARGERS, "a charger (small, round, rectangular)")
-            if chargers and plug.CHARGERS.index(w) <= plug.CHARGERS.index(chargers[-1]):
-                _fail(t, pos, f"a charger after {chargers[-1]!r} in CHARGERS order", "out of order")
-            chargers.append(w)
+    named, pos = [], 1
+    for slot in task.instruction:
+        if isinstance(slot, One):
+            named.append(_take(t, pos, slot.words, f"{slot.noun} ({', '.join(slot.words)})"))
             pos += 1
-        _end(t, pos + 1, "</instr>")
-        return Instruction(task=name, objects=tuple(chargers))
-    _take(t, 1, ("put",), "'put'")
-    target = _take(t, 2, drawer.TARGETS, f"a target ({', '.join(drawer.TARGETS)})")
-    _take(t, 3, ("drawer",), "'drawer'")
-    _take(t, 4, ("close",), "'close'")
-    _take(t, 5, ("drawer",), "'drawer'")
-    _take(t, 6, ("</instr>",), "'</instr>'", "missing </instr>")
-    _end(t, 7, "</instr>")
-    return Instruction(task=name, objects=(target,))
+        elif isinstance(slot, Many):
+            first = len(named)
+            while _word(t, pos) != "</instr>" or len(named) == first:
+                w = _take(t, pos, slot.words, f"{slot.noun} ({', '.join(slot.words)})")
+                if len(named) > first and slot.words.index(w) <= slot.words.index(named[-1]):
+                    _fail(t, pos, f"{slot.noun} after {named[-1]!r} in their order", "out of order")
+                named.append(w)
+                pos += 1
+        else:
+            _take(t, pos, (slot,), f"{slot!r}")
+            pos += 1
+    _take(t, pos, ("</instr>",), "'</instr>'", "missing </instr>")
+    _end(t, pos + 1, "</instr>")
+    return Instruction(task=task.name, objects=tuple(named))
