@@ -18,7 +18,7 @@ from vinejax.data import collect, datasets, segment
 class Run:
     outcome: collect.Outcome
     traj: collect.Trajectory
-    record: dict  # datasets.episodes_from_rollout
+    record: datasets.EpisodeRecord
     seg: segment.Segmentation
 
 
@@ -51,13 +51,9 @@ def pair(task, n: int, configs, key=jax.random.key(0)) -> Pair:
     return Pair(schedule, mjx, c)
 
 
-def layout(record: dict) -> dict:
+def layout(record: datasets.EpisodeRecord) -> dict:
     """{group/key: (dtype, shape without the episode or frame axis)}."""
-    return {
-        f"{group}/{k}": (str(v.dtype), v.shape[1:])
-        for group, fields in record.items()
-        for k, v in fields.items()
-    }
+    return {k: (str(v.dtype), v.shape[1:]) for k, v in datasets.named_arrays(record).items()}
 
 
 def assert_same_edges(p: Pair) -> None:

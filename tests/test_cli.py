@@ -275,6 +275,28 @@ def test_a_truncated_shard_with_a_matching_manifest_is_an_unreadable_archive(dat
         datasets.load(root)
 
 
+@pytest.mark.parametrize(
+    "drop, add, message",
+    [
+        ("episodes/cause", None, "lacks the array episodes/cause"),
+        (None, "frames/depth", "array frames/depth is not in schema 1"),
+    ],
+)
+def test_a_shard_lacking_an_array_or_holding_another_names_it(dataset, drop, add, message):
+    root, _ = dataset
+    shard = root / "shard-00000.npz"
+    with np.load(shard) as z:
+        arrays = {k: z[k] for k in z.files if k != drop}
+    if add:
+        arrays[add] = np.zeros(len(arrays["frames/obs"]), np.float32)
+    np.savez(shard, **arrays)
+    data = shard.read_bytes()
+    sha = hashlib.sha256(data).hexdigest()
+    _edit_manifest(root, lambda m: m["shards"][0].update(bytes=len(data), sha256=sha))
+    with pytest.raises(datasets.DatasetError, match=f"shard-00000.npz: {message}"):
+        datasets.load(root)
+
+
 @pytest.mark.parametrize("key", ["complete", "shards", "task", "info"])
 def test_a_manifest_missing_a_key_names_it(dataset, key):
     root, _ = dataset

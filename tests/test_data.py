@@ -95,26 +95,26 @@ def test_schedule_names_an_unknown_configuration():
 def test_segmentation_recovers_the_commanded_edges(collected):
     task, schedule, ds, _ = collected
     ep = ds.episodes
-    ok = ep["success"]
+    ok = ep.success
     assert ok.any(), f"no successful {task.NAME} episode in the tiny set"
-    assert ep["plan_recovered"][ok].mean() >= 0.99
+    assert ep.plan_recovered[ok].mean() >= 0.99
     # keyframes are increasing and inside the episode
     for e in range(len(ds)):
-        n = ep["n_edges"][e]
-        keys = ep["keyframe"][e, : n + 1]
+        n = ep.n_edges[e]
+        keys = ep.keyframe[e, : n + 1]
         assert np.all(np.diff(keys) > 0), keys
-        assert keys[-1] <= ep["length"][e]
+        assert keys[-1] <= ep.length[e]
 
 
 def test_no_failed_chain_ends_with_a_repeated_edge(collected):
     task, _, ds, _ = collected
     ep = ds.episodes
-    failed = np.flatnonzero(ep["failure"])
+    failed = np.flatnonzero(ep.failure)
     assert failed.size, f"no failed {task.NAME} episode in the tiny set"
     for e in failed:
-        n = int(ep["n_tuples"][e])
+        n = int(ep.n_tuples[e])
         if n >= 2:
-            assert not np.array_equal(ep["edge"][e, n - 1], ep["edge"][e, n - 2]), ep["edge"][e]
+            assert not np.array_equal(ep.edge[e, n - 1], ep.edge[e, n - 2]), ep.edge[e]
 
 
 def test_segment_rejects_a_batch_without_vmap():
@@ -130,10 +130,10 @@ def test_frames_carry_their_segment_and_done_labels(collected):
     ep, fr = ds.episodes, ds.frames
     starts = datasets.frame_start(ds.record)
     for e in range(len(ds)):
-        rows = slice(starts[e], starts[e] + ep["length"][e])
-        segs, done = fr["segment"][rows], fr["done_label"][rows]
-        for k in range(ep["n_edges"][e]):
-            lo, hi = ep["keyframe"][e, k], ep["keyframe"][e, k + 1]
+        rows = slice(starts[e], starts[e] + ep.length[e])
+        segs, done = fr.segment[rows], fr.done_label[rows]
+        for k in range(ep.n_edges[e]):
+            lo, hi = ep.keyframe[e, k], ep.keyframe[e, k + 1]
             assert np.all(segs[lo:hi] == k)
             assert done[hi - 1] and not done[lo]
 
@@ -150,19 +150,17 @@ def test_every_node_round_trips_through_text(collected):
     ep = ds.episodes
     starts = datasets.frame_start(ds.record)
     for e in range(len(ds)):
-        for k in range(ep["n_nodes"][e]):
-            tokens = ep["node_tokens"][e, k]
+        for k in range(ep.n_nodes[e]):
+            tokens = ep.node_tokens[e, k]
             node = text.parse_node(tokens)
             np.testing.assert_array_equal(np.asarray(text.serialise_node(node)), tokens)
-            frame = ep["node_frame"][e, k]
-            if frame < ep["length"][e]:  # (the final state after the last action is not stored)
-                assert graph.equal(
-                    node, _phi(task, jnp.asarray(ds.frames["obs"][starts[e] + frame]))
-                )
-        for k in range(ep["n_tuples"][e]):
-            node = text.parse_node(ep["node_tokens"][e, k])
-            edge = text.parse_edge(ep["edge_tokens"][e, k], task, node)
-            np.testing.assert_array_equal(edge, ep["edge"][e, k])
+            frame = ep.node_frame[e, k]
+            if frame < ep.length[e]:  # (the final state after the last action is not stored)
+                assert graph.equal(node, _phi(task, jnp.asarray(ds.frames.obs[starts[e] + frame])))
+        for k in range(ep.n_tuples[e]):
+            node = text.parse_node(ep.node_tokens[e, k])
+            edge = text.parse_edge(ep.edge_tokens[e, k], task, node)
+            np.testing.assert_array_equal(edge, ep.edge[e, k])
 
 
 @functools.partial(jax.jit, static_argnames="task")
@@ -174,7 +172,7 @@ def _node_tokens(task, obs):
 @given(st.data())
 def test_equal_states_give_equal_tokens(collected, data):
     task, _, ds, _ = collected
-    frames = ds.frames["obs"]
+    frames = ds.frames.obs
     f, g = (data.draw(st.integers(0, len(frames) - 1)) for _ in range(2))
     a = _node_tokens(task, jnp.asarray(frames[[f, g]]))
     b = _node_tokens(task, jnp.asarray(frames[[g, f]]))  # batch mates do not matter
@@ -188,43 +186,43 @@ def test_stored_nodes_are_phi_of_their_keyframes(collected):
     ep = ds.episodes
     starts = datasets.frame_start(ds.record)
     for e in range(len(ds)):
-        n = ep["n_nodes"][e]
+        n = ep.n_nodes[e]
         # node frames index the episode's frames; the last may be the state after the last action
-        rows = np.minimum(starts[e] + ep["node_frame"][e, :n], starts[e] + ep["length"][e] - 1)
-        inside = ep["node_frame"][e, :n] < ep["length"][e]
-        tokens = np.asarray(_node_tokens(task, jnp.asarray(ds.frames["obs"][rows])))
-        np.testing.assert_array_equal(tokens[inside], ep["node_tokens"][e, :n][inside])
+        rows = np.minimum(starts[e] + ep.node_frame[e, :n], starts[e] + ep.length[e] - 1)
+        inside = ep.node_frame[e, :n] < ep.length[e]
+        tokens = np.asarray(_node_tokens(task, jnp.asarray(ds.frames.obs[rows])))
+        np.testing.assert_array_equal(tokens[inside], ep.node_tokens[e, :n][inside])
 
 
 def test_tuples_end_in_done_or_failure(collected):
     _, _, ds, _ = collected
     ep = ds.episodes
     for e in range(len(ds)):
-        n = ep["n_tuples"][e]
-        term, reward = ep["terminal"][e, :n], ep["reward"][e, :n]
+        n = ep.n_tuples[e]
+        term, reward = ep.terminal[e, :n], ep.reward[e, :n]
         assert not term[:-1].any() and not reward[:-1].any()
-        if ep["success"][e]:
-            assert term[-1] and reward[-1] == 1 and ep["edge"][e, n - 1, 0] == text.DONE
-            assert ep["next_node"][e, n - 1] == n - 1  # <done> stays at n_K
-        elif ep["failure"][e]:
+        if ep.success[e]:
+            assert term[-1] and reward[-1] == 1 and ep.edge[e, n - 1, 0] == text.DONE
+            assert ep.next_node[e, n - 1] == n - 1  # <done> stays at n_K
+        elif ep.failure[e]:
             assert term[-1] and reward[-1] == 0
-        assert np.all(ep["edge"][e, n:] == -1)
+        assert np.all(ep.edge[e, n:] == -1)
 
 
 def test_sys2_and_sys1_batches_have_fixed_shapes(collected):
     _, _, ds, _ = collected
     t2 = datasets.sys2_table(ds)
     n2 = len(t2["episode"])
-    assert n2 == int(ds.episodes["n_tuples"].sum())
+    assert n2 == int(ds.episodes.n_tuples.sum())
     rows = next(datasets.batches(n2, min(4, n2), jax.random.key(0)))
     b = datasets.sys2_batch(t2, rows)
     assert b["node"].shape == (len(rows), text.NODE_LEN)
     assert b["edge"].shape == (len(rows), text.EDGE_LEN)
     assert b["nodes"].shape == (len(rows), datasets.MAX_NODES, text.NODE_LEN)
     e, k = np.asarray(t2["episode"])[rows], np.asarray(t2["k"])[rows]
-    np.testing.assert_array_equal(np.asarray(b["reward"]), ds.episodes["reward"][e, k])
+    np.testing.assert_array_equal(np.asarray(b["reward"]), ds.episodes.reward[e, k])
     np.testing.assert_array_equal(
-        np.asarray(b["s0"]), ds.frames["obs"][datasets.frame_start(ds.record)[e]]
+        np.asarray(b["s0"]), ds.frames.obs[datasets.frame_start(ds.record)[e]]
     )
 
     t1 = datasets.sys1_table(ds, successful_only=False)
@@ -233,16 +231,16 @@ def test_sys2_and_sys1_batches_have_fixed_shapes(collected):
     b = datasets.sys1_batch(t1, jnp.asarray(rows))
     assert b["actions"].shape == (8, datasets.DatasetConfig().chunk, 7)
     f = np.asarray(t1["frame"])[rows]
-    np.testing.assert_array_equal(np.asarray(b["state"]), ds.frames["obs"][f])
+    np.testing.assert_array_equal(np.asarray(b["state"]), ds.frames.obs[f])
     # a chunk never crosses its segment's end: padding repeats the segment's last action
     end = np.asarray(t1["segment_end"])[f]
     for i in range(8):
         n_valid = int(np.asarray(b["action_valid"][i]).sum())
         assert n_valid == min(datasets.DatasetConfig().chunk, end[i] - f[i])
         np.testing.assert_array_equal(
-            np.asarray(b["actions"][i, :n_valid]), ds.frames["action"][f[i] : f[i] + n_valid]
+            np.asarray(b["actions"][i, :n_valid]), ds.frames.action[f[i] : f[i] + n_valid]
         )
-        assert np.all(np.asarray(b["actions"][i, n_valid:]) == ds.frames["action"][end[i] - 1])
+        assert np.all(np.asarray(b["actions"][i, n_valid:]) == ds.frames.action[end[i] - 1])
 
 
 def test_split_is_by_episode_and_covers_all():
@@ -267,9 +265,9 @@ def test_round_trip_is_exact(collected, tmp_path):
     datasets.write(tmp_path / "copy", task.NAME, ds.record, ds.manifest["info"], shard_episodes=2)
     back = datasets.load(tmp_path / "copy")
     assert len(back.manifest["shards"]) == -(-len(ds) // 2)
-    for part in ("episodes", "frames"):
-        for k, v in ds.record[part].items():
-            np.testing.assert_array_equal(back.record[part][k], v, err_msg=k)
+    stored = datasets.named_arrays(back.record)
+    for k, v in datasets.named_arrays(ds.record).items():
+        np.testing.assert_array_equal(stored[k], v, err_msg=k)
 
 
 def test_corrupt_shard_wrong_schema_and_missing_files_are_named(collected, tmp_path):
@@ -331,9 +329,9 @@ def test_lerobot_export_reads_back_with_its_schema(collected, tmp_path):
     _, _, ds, _ = collected
     info = lerobot.export(ds, tmp_path / "lr")
     table = pq.read_table(tmp_path / "lr/data/chunk-000/file-000.parquet")
-    state_dim = ds.frames["obs"].shape[1]
+    state_dim = ds.frames.obs.shape[1]
     assert table.schema.equals(lerobot.frame_schema(state_dim, 7))
-    assert table.num_rows == info["total_frames"] == len(ds.frames["obs"])
+    assert table.num_rows == info["total_frames"] == len(ds.frames.obs)
     episodes = pq.read_table(tmp_path / "lr/meta/episodes/chunk-000/file-000.parquet")
     assert episodes.num_rows == info["total_episodes"] == len(ds)
     assert episodes.column("length").to_numpy().sum() == table.num_rows
@@ -341,14 +339,14 @@ def test_lerobot_export_reads_back_with_its_schema(collected, tmp_path):
     state = np.stack(table.column("observation.state").to_numpy(zero_copy_only=False))
     np.testing.assert_allclose(
         stats["observation.state"]["mean"],
-        ds.frames["obs"].astype(np.float64).mean(0),
+        ds.frames.obs.astype(np.float64).mean(0),
         rtol=1e-6,
         atol=1e-9,
     )
     np.testing.assert_allclose(
-        stats["action"]["std"], ds.frames["action"].astype(np.float64).std(0), rtol=1e-6, atol=1e-9
+        stats["action"]["std"], ds.frames.action.astype(np.float64).std(0), rtol=1e-6, atol=1e-9
     )
-    np.testing.assert_array_equal(state, ds.frames["obs"])
+    np.testing.assert_array_equal(state, ds.frames.obs)
     meta = json.loads((tmp_path / "lr/meta/info.json").read_text())
     assert meta["codebase_version"] == "v3.0" and set(meta["features"]) == set(table.schema.names)
 
@@ -357,7 +355,7 @@ def test_path_tree_counts_and_figure(collected, tmp_path):
     _, schedule, ds, _ = collected
     rows = report.dataset_rows(ds)
     tree = report.tree(rows)
-    assert tree[()] == (len(ds), int(ds.episodes["success"].sum()))
+    assert tree[()] == (len(ds), int(ds.episodes.success.sum()))
     for r in rows:
         assert tree[report.steps(r["path"])] == (r["n"], r["successes"])
     report.plot_tree(rows, tmp_path / "tree.png")

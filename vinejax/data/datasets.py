@@ -1,11 +1,11 @@
 """Demonstrations as data: episodes -> nodes and edges -> D_sys2 tuples and D_sys1 samples.
 
 Storage is episode-major. `episodes_from_rollout` turns a recorded rollout into an
-*episode record*: frame arrays (obs, action, segment, done label) cut to each
-episode's length and concatenated, and per-episode arrays (outcome, plan, keyframes,
-node and edge tokens). D_sys2 and D_sys1 are index tables over these records
-(`sys2_table`, `sys1_table`) gathered into fixed-shape batches (`sys2_batch`,
-`sys1_batch`, jit-friendly), so nothing is stored twice.
+`EpisodeRecord`: `Frames` (obs, action, segment, done label) cut to each episode's
+length and concatenated, and `Episodes` (outcome, plan, keyframes, node and edge
+tokens). D_sys2 and D_sys1 are index tables over these records (`sys2_table`,
+`sys1_table`) gathered into fixed-shape batches (`sys2_batch`, `sys1_batch`,
+jit-friendly), so nothing is stored twice.
 
 The chain of an episode (`segment.py` gives the edges):
     n_0 --e_0--> n_1 --e_1--> ... n_K
@@ -42,6 +42,7 @@ from vinejax import io
 from vinejax.data import segment as seg
 from vinejax.envs import drawer, plug
 from vinejax.scene import graph, text
+from vinejax.types import pytree_dataclass
 
 SCHEMA_VERSION = 1
 MANIFEST = "manifest.json"
@@ -65,6 +66,64 @@ def task_module(name: str):
     if name not in TASKS:
         raise DatasetError(f"unknown task {name!r}; known: {', '.join(TASKS)}")
     return TASKS[name]
+
+
+# ----------------------------------------------------------------------------- records
+
+# Shapes: E episodes, F frames (all episodes' frames, concatenated in episode order),
+# K = operators.MAX_EDGES plan edges, n_causes = len(base.failure_causes(task)).
+# Episode and frame records hold numpy arrays (host side, what a shard stores); they
+# are pytrees so that one tree.map slices or concatenates every field.
+
+
+@pytree_dataclass
+class Episodes:
+    """Per-episode arrays of an episode record."""
+
+    # outcome
+    length: np.ndarray  # int32[E] frames stored (up to and including the first done)
+    success: np.ndarray  # bool[E]
+    failure: np.ndarray  # bool[E]
+    cause: np.ndarray  # int8[E] index into base.failure_causes(task), -1: none
+    failure_cause: np.ndarray  # bool[E, n_causes] flags at the end, same columns
+    # what the rollout was given
+    config_id: np.ndarray  # int32[E] into task.CONFIG_NAMES
+    profile_id: np.ndarray  # int32[E] into operators.PROFILE_NAMES
+    path_id: np.ndarray  # int32[E] into the manifest's info["paths"]
+    plan: np.ndarray  # int32[E, K, 3] commanded edges (verb, object, target)
+    plan_len: np.ndarray  # int32[E]
+    instruction: np.ndarray  # int32[E, INSTR_LEN] tokens of l
+    # segmentation
+    n_edges: np.ndarray  # int32[E] segments found
+    keyframe: np.ndarray  # int32[E, MAX_SEGMENTS + 1] segment k spans [keyframe[k], keyframe[k+1])
+    segment_overflow: np.ndarray  # bool[E] more events than MAX_SEGMENTS (the rest dropped)
+    plan_recovered: np.ndarray  # bool[E] the segmented edges are exactly the plan
+    # the chain n_0 --e_0--> n_1 ... (D_sys2 tuples k < n_tuples)
+    n_nodes: np.ndarray  # int32[E]
+    node_frame: np.ndarray  # int32[E, MAX_NODES] frame of each node (may be `length`: the end)
+    node_tokens: np.ndarray  # int16[E, MAX_NODES, NODE_LEN] tokens of n_k (PAD past n_nodes)
+    n_tuples: np.ndarray  # int32[E]
+    edge: np.ndarray  # int32[E, MAX_TUPLES, 3] e_k (verb, object, target; -1 past n_tuples)
+    edge_tokens: np.ndarray  # int16[E, MAX_TUPLES, EDGE_LEN] tokens of e_k
+    next_node: np.ndarray  # int32[E, MAX_TUPLES] node index of n_k+1 (k itself after <done>)
+    terminal: np.ndarray  # bool[E, MAX_TUPLES]
+    reward: np.ndarray  # bool[E, MAX_TUPLES] r_k: 1 on a success's terminal tuple
+
+
+@pytree_dataclass
+class Frames:
+    """Per-frame arrays of an episode record (episode e's rows start at frame_start[e])."""
+
+    obs: np.ndarray  # float32[F, OBS_DIM] s_t, the observation before the action
+    action: np.ndarray  # float32[F, 7]
+    segment: np.ndarray  # int16[F] segment k the frame belongs to, -1 after the last
+    done_label: np.ndarray  # bool[F] within done_window frames of its segment's end
+
+
+@pytree_dataclass
+class EpisodeRecord:
+    episodes: Episodes
+    frames: Frames
 
 
 # ----------------------------------------------------------------------------- building
@@ -135,10 +194,10 @@ def _chains(task, obs, action, done, success, failure, op_edge, plans, plan_lens
         "keyframe": s.keyframe,
         "node_frame": node_frame,
         "n_nodes": n_nodes,
-        "node_tokens": node_tokens,
+        "node_tokens": node_tokens.astype(jnp.int16),  # VOCAB_SIZE fits: half the bytes
         "n_tuples": n_tuples,
         "edge": edge,
-        "edge_tokens": edge_tokens,
+        "edge_tokens": edge_tokens.astype(jnp.int16),
         "next_node": next_node,
         "terminal": terminal,
         "reward": reward,
@@ -147,8 +206,10 @@ def _chains(task, obs, action, done, success, failure, op_edge, plans, plan_lens
     }
 
 
-def episodes_from_rollout(task, traj, outcome, meta: dict, cfg: DatasetConfig = DatasetConfig()):
-    """An episode record (dict of numpy arrays) from `collect.rollout(..., record=True)`.
+def episodes_from_rollout(
+    task, traj, outcome, meta: dict, cfg: DatasetConfig = DatasetConfig()
+) -> EpisodeRecord:
+    """An episode record from `collect.rollout(..., record=True)`.
 
     meta: per-episode int arrays [B] config_id, profile_id, path_id and plan [B, K, 3],
     plan_len [B] (what the rollout was given). Frames are cut to each episode's length.
@@ -169,52 +230,50 @@ def episodes_from_rollout(task, traj, outcome, meta: dict, cfg: DatasetConfig = 
         cfg,
     )
     c = jax.tree.map(np.asarray, c)
-    length = c["length"]
-    keep = np.arange(traj.obs.shape[1])[None, :] < length[:, None]
-    frames = {
-        "obs": np.asarray(traj.obs)[keep],
-        "action": np.asarray(traj.action)[keep],
-        "segment": c.pop("frame_segment")[keep].astype(np.int16),
-        "done_label": c.pop("frame_done")[keep],
-    }
-    episodes = dict(c)
-    episodes["failure_cause"] = np.asarray(outcome.failure_cause)  # [E, n_causes]
-    episodes["cause"] = np.asarray(outcome.cause, np.int8)  # base.failure_causes, -1: none
-    episodes["instruction"] = text.instructions(task)[np.asarray(meta["config_id"])]
-    episodes["node_tokens"] = episodes["node_tokens"].astype(np.int16)
-    episodes["edge_tokens"] = episodes["edge_tokens"].astype(np.int16)
-    for key in ("config_id", "profile_id", "path_id", "plan_len"):
-        episodes[key] = np.asarray(meta[key], np.int32)
-    episodes["plan"] = np.asarray(meta["plan"], np.int32)
-    return {"episodes": episodes, "frames": frames}
+    keep = np.arange(traj.obs.shape[1])[None, :] < c["length"][:, None]
+    frames = Frames(
+        obs=np.asarray(traj.obs)[keep],
+        action=np.asarray(traj.action)[keep],
+        segment=c.pop("frame_segment")[keep].astype(np.int16),
+        done_label=c.pop("frame_done")[keep],
+    )
+    episodes = Episodes(
+        **c,
+        cause=np.asarray(outcome.cause, np.int8),
+        failure_cause=np.asarray(outcome.failure_cause),
+        instruction=text.instructions(task)[np.asarray(meta["config_id"])],
+        config_id=np.asarray(meta["config_id"], np.int32),
+        profile_id=np.asarray(meta["profile_id"], np.int32),
+        path_id=np.asarray(meta["path_id"], np.int32),
+        plan=np.asarray(meta["plan"], np.int32),
+        plan_len=np.asarray(meta["plan_len"], np.int32),
+    )
+    return EpisodeRecord(episodes, frames)
 
 
-def concatenate(records: list[dict]) -> dict:
+def concatenate(records: list[EpisodeRecord]) -> EpisodeRecord:
     """One record of several (episodes in order)."""
     if not records:
         raise ValueError("no records to concatenate")
-    return {
-        part: {k: np.concatenate([r[part][k] for r in records]) for k in records[0][part]}
-        for part in ("episodes", "frames")
-    }
+    return jax.tree.map(lambda *parts: np.concatenate(parts), *records)
 
 
-def take_episodes(record: dict, episodes) -> dict:
+def take_episodes(record: EpisodeRecord, episodes) -> EpisodeRecord:
     """The record of some of its episodes (indices, in the given order)."""
     episodes = np.asarray(episodes, np.int64)
-    starts, length = frame_start(record), record["episodes"]["length"]
+    starts, length = frame_start(record), record.episodes.length
     rows = np.concatenate(
         [np.arange(starts[e], starts[e] + length[e]) for e in episodes] or [np.zeros(0, np.int64)]
     )
-    return {
-        "episodes": {k: v[episodes] for k, v in record["episodes"].items()},
-        "frames": {k: v[rows] for k, v in record["frames"].items()},
-    }
+    return EpisodeRecord(
+        episodes=jax.tree.map(lambda v: v[episodes], record.episodes),
+        frames=jax.tree.map(lambda v: v[rows], record.frames),
+    )
 
 
-def frame_start(record: dict) -> np.ndarray:
+def frame_start(record: EpisodeRecord) -> np.ndarray:
     """int64[E]: each episode's first row in the frame arrays."""
-    length = record["episodes"]["length"].astype(np.int64)
+    length = record.episodes.length.astype(np.int64)
     return np.concatenate([[0], np.cumsum(length)[:-1]])
 
 
@@ -222,12 +281,22 @@ def frame_start(record: dict) -> np.ndarray:
 
 _SHARD_KEYS = ("file", "episodes", "frames", "bytes", "sha256")
 _MANIFEST_KEYS = ("task", "vocabulary", "complete", "episodes", "frames", "shards", "info")
+_PARTS = {"episodes": Episodes, "frames": Frames}  # EpisodeRecord's fields and their types
 
 
-def _shard_bytes(record: dict) -> bytes:
+def named_arrays(record: EpisodeRecord) -> dict[str, np.ndarray]:
+    """The record's arrays by the names a shard stores them under: "episodes/length", ...,
+    "frames/obs", ... (in field order)."""
+    return {
+        f"{part}/{f.name}": getattr(getattr(record, part), f.name)
+        for part, cls in _PARTS.items()
+        for f in dataclasses.fields(cls)
+    }
+
+
+def _shard_bytes(record: EpisodeRecord) -> bytes:
     buf = _io.BytesIO()
-    flat = {f"{part}/{k}": v for part in ("episodes", "frames") for k, v in record[part].items()}
-    np.savez(buf, **flat)
+    np.savez(buf, **named_arrays(record))
     return buf.getvalue()
 
 
@@ -360,12 +429,12 @@ class DatasetWriter:
         self._next = max([i for i in taken if i is not None], default=-1) + 1
         self.added = 0  # shards this writer wrote
 
-    def add(self, record: dict) -> None:
+    def add(self, record: EpisodeRecord) -> None:
         name = f"shard-{self._next:05d}.npz"
         self._next += 1
         data = _shard_bytes(record)
         io.atomic_write_bytes(self.dir / name, data)
-        e, f = len(record["episodes"]["length"]), len(record["frames"]["obs"])
+        e, f = len(record.episodes.length), len(record.frames.obs)
         self.manifest["shards"].append(
             {
                 "file": name,
@@ -418,7 +487,7 @@ def _shard_index(name: str) -> int | None:
 def write(
     root,
     task: str,
-    record: dict,
+    record: EpisodeRecord,
     info: dict | None = None,
     shard_episodes: int = 4096,
     overwrite: bool = True,
@@ -426,40 +495,31 @@ def write(
     """Writes a whole record as a complete dataset (shards of shard_episodes episodes);
     a dataset already at `root` is replaced once the new one is complete."""
     with DatasetWriter(root, task, info, overwrite=overwrite) as w:
-        starts = frame_start(record)
-        n = len(starts)
+        n = len(record.episodes.length)
         for lo in range(0, n, shard_episodes):
-            hi = min(lo + shard_episodes, n)
-            f_lo = starts[lo]
-            f_hi = starts[hi] if hi < n else len(record["frames"]["obs"])
-            w.add(
-                {
-                    "episodes": {k: v[lo:hi] for k, v in record["episodes"].items()},
-                    "frames": {k: v[f_lo:f_hi] for k, v in record["frames"].items()},
-                }
-            )
+            w.add(take_episodes(record, np.arange(lo, min(lo + shard_episodes, n))))
 
 
 @dataclasses.dataclass(frozen=True)
 class Dataset:
     root: Path
     manifest: dict
-    record: dict  # {"episodes": {...}, "frames": {...}} numpy arrays
+    record: EpisodeRecord
 
     @property
     def task(self):
         return task_module(self.manifest["task"])
 
     @property
-    def episodes(self) -> dict:
-        return self.record["episodes"]
+    def episodes(self) -> Episodes:
+        return self.record.episodes
 
     @property
-    def frames(self) -> dict:
-        return self.record["frames"]
+    def frames(self) -> Frames:
+        return self.record.frames
 
     def __len__(self) -> int:
-        return len(self.episodes["length"])
+        return len(self.episodes.length)
 
 
 def read_manifest(root) -> dict:
@@ -513,7 +573,7 @@ def read_manifest(root) -> dict:
     return manifest
 
 
-def _read_shard(root: Path, entry: dict) -> dict:
+def _read_shard(root: Path, entry: dict) -> EpisodeRecord:
     path = root / entry["file"]
     if not path.exists():
         raise DatasetError(f"{path}: shard listed in the manifest is missing")
@@ -533,16 +593,25 @@ def _read_shard(root: Path, entry: dict) -> dict:
             flat = {k: z[k] for k in z.files}
     except Exception as e:  # zipfile.BadZipFile, a truncated member, pickled objects, ...
         raise DatasetError(f"{path}: not a readable .npz archive ({type(e).__name__}: {e})") from e
-    record = {"episodes": {}, "frames": {}}
+    parts = {part: {} for part in _PARTS}
     for key, value in flat.items():
         part, _, name = key.partition("/")
-        if part not in record or not name:
+        if part not in parts or not name:
             raise DatasetError(f"{path}: array {key!r} is neither episodes/... nor frames/...")
-        record[part][name] = value
-    for part, name in (("episodes", "length"), ("frames", "obs")):
-        if name not in record[part]:
-            raise DatasetError(f"{path}: lacks the array {part}/{name}")
-    e, f = len(record["episodes"]["length"]), len(record["frames"]["obs"])
+        parts[part][name] = value
+    for part, cls in _PARTS.items():
+        names = [f.name for f in dataclasses.fields(cls)]
+        for name in names:
+            if name not in parts[part]:
+                raise DatasetError(f"{path}: lacks the array {part}/{name}")
+        for name in parts[part]:
+            if name not in names:
+                raise DatasetError(
+                    f"{path}: array {part}/{name} is not in schema {SCHEMA_VERSION} (its {part} "
+                    f"arrays: {', '.join(names)})"
+                )
+    record = EpisodeRecord(**{part: cls(**parts[part]) for part, cls in _PARTS.items()})
+    e, f = len(record.episodes.length), len(record.frames.obs)
     if (e, f) != (entry["episodes"], entry["frames"]):
         raise DatasetError(
             f"{path}: {e} episodes / {f} frames, manifest says {entry['episodes']} / {entry['frames']}"
@@ -587,19 +656,19 @@ def sys2_table(ds: Dataset, episodes: np.ndarray | None = None) -> dict:
     ep = ds.episodes
     idx = np.arange(len(ds)) if episodes is None else np.asarray(episodes)
     k = np.arange(MAX_TUPLES)
-    ok = k[None] < ep["n_tuples"][idx, None]
+    ok = k[None] < ep.n_tuples[idx, None]
     rows_e, rows_k = np.nonzero(ok)
     starts = frame_start(ds.record)
     return {
         "episode": jnp.asarray(idx[rows_e], jnp.int32),
         "k": jnp.asarray(rows_k, jnp.int32),
-        "node_tokens": jnp.asarray(ep["node_tokens"], jnp.int32),
-        "edge_tokens": jnp.asarray(ep["edge_tokens"], jnp.int32),
-        "next_node": jnp.asarray(ep["next_node"], jnp.int32),
-        "terminal": jnp.asarray(ep["terminal"]),
-        "reward": jnp.asarray(ep["reward"], jnp.float32),
-        "instruction": jnp.asarray(ep["instruction"], jnp.int32),
-        "s0": jnp.asarray(ds.frames["obs"][starts]),
+        "node_tokens": jnp.asarray(ep.node_tokens, jnp.int32),
+        "edge_tokens": jnp.asarray(ep.edge_tokens, jnp.int32),
+        "next_node": jnp.asarray(ep.next_node, jnp.int32),
+        "terminal": jnp.asarray(ep.terminal),
+        "reward": jnp.asarray(ep.reward, jnp.float32),
+        "instruction": jnp.asarray(ep.instruction, jnp.int32),
+        "s0": jnp.asarray(ds.frames.obs[starts]),
     }
 
 
@@ -640,25 +709,25 @@ def sys1_table(
     chosen = np.zeros(len(ds), bool)
     chosen[idx] = True
     if successful_only:
-        chosen &= ep["success"]
-    episode_of = np.repeat(np.arange(len(ds)), ep["length"])
-    segment = fr["segment"].astype(np.int64)
-    completed = (segment >= 0) & (segment < ep["n_edges"][episode_of])
+        chosen &= ep.success
+    episode_of = np.repeat(np.arange(len(ds)), ep.length)
+    segment = fr.segment.astype(np.int64)
+    completed = (segment >= 0) & (segment < ep.n_edges[episode_of])
     rows = np.nonzero(chosen[episode_of] & completed)[0]
     starts = frame_start(ds.record)
     # segment end (exclusive) per frame, for chunks that stop at the segment
-    key = ep["keyframe"][episode_of, np.maximum(segment, 0) + 1] + starts[episode_of]
+    key = ep.keyframe[episode_of, np.maximum(segment, 0) + 1] + starts[episode_of]
     return {
         "frame": jnp.asarray(rows, jnp.int32),
         "episode": jnp.asarray(episode_of, jnp.int32),
         "segment": jnp.asarray(segment, jnp.int32),
         "segment_end": jnp.asarray(key, jnp.int32),
-        "obs": jnp.asarray(fr["obs"]),
-        "action": jnp.asarray(fr["action"]),
-        "done_label": jnp.asarray(fr["done_label"]),
-        "instruction": jnp.asarray(ep["instruction"], jnp.int32),
-        "edge_tokens": jnp.asarray(ep["edge_tokens"], jnp.int32),
-        "node_tokens": jnp.asarray(ep["node_tokens"], jnp.int32),
+        "obs": jnp.asarray(fr.obs),
+        "action": jnp.asarray(fr.action),
+        "done_label": jnp.asarray(fr.done_label),
+        "instruction": jnp.asarray(ep.instruction, jnp.int32),
+        "edge_tokens": jnp.asarray(ep.edge_tokens, jnp.int32),
+        "node_tokens": jnp.asarray(ep.node_tokens, jnp.int32),
         "chunk": cfg.chunk,
     }
 
@@ -706,8 +775,8 @@ def batches(n_rows: int, batch_size: int, key: jax.Array, epochs: int = 1):
 def normalisation_stats(ds: Dataset) -> dict:
     """Mean, std (floored), min, max of states and actions over all frames."""
     out = {}
-    for name in ("obs", "action"):
-        x = ds.frames[name].astype(np.float64)
+    for name, values in (("obs", ds.frames.obs), ("action", ds.frames.action)):
+        x = values.astype(np.float64)
         out[name] = {
             "mean": x.mean(0).astype(np.float32),
             "std": np.maximum(x.std(0), 1e-6).astype(np.float32),
@@ -717,7 +786,7 @@ def normalisation_stats(ds: Dataset) -> dict:
     return out
 
 
-def edge_text(record: dict, e: int, k: int) -> str:
+def edge_text(record: EpisodeRecord, e: int, k: int) -> str:
     """Words of edge k of episode e (empty for no edge)."""
-    tokens = record["episodes"]["edge_tokens"][e, k]
+    tokens = record.episodes.edge_tokens[e, k]
     return text.to_words(tokens[tokens != text.PAD]) if np.any(tokens != text.PAD) else ""

@@ -81,41 +81,41 @@ def export(ds: datasets.Dataset, out, robot_type: str = "vinejax_arm6") -> dict:
     pa, pq = _pyarrow()
     out = Path(out)
     ep, fr = ds.episodes, ds.frames
-    n_ep, n_fr = len(ds), len(fr["obs"])
+    n_ep, n_fr = len(ds), len(fr.obs)
     starts = datasets.frame_start(ds.record)
-    length = ep["length"].astype(np.int64)
+    length = ep.length.astype(np.int64)
     episode_index = np.repeat(np.arange(n_ep), length)
     frame_index = np.arange(n_fr) - starts[episode_index]
     last = frame_index == length[episode_index] - 1
 
     # tasks: the distinct instructions
-    words = [text.to_words(t[t != text.PAD]) for t in ep["instruction"]]
+    words = [text.to_words(t[t != text.PAD]) for t in ep.instruction]
     tasks = sorted(set(words))
     task_of_episode = np.array([tasks.index(w) for w in words], np.int64)
     edge_words = {}
-    segment = fr["segment"].astype(np.int64)
+    segment = fr.segment.astype(np.int64)
     subtask_edge = []
     for e, k in zip(episode_index, segment):
         if (e, k) not in edge_words:
             edge_words[(e, k)] = datasets.edge_text(ds.record, e, k) if k >= 0 else ""
         subtask_edge.append(edge_words[(e, k)])
 
-    state_dim, action_dim = fr["obs"].shape[1], fr["action"].shape[1]
+    state_dim, action_dim = fr.obs.shape[1], fr.action.shape[1]
     schema = frame_schema(state_dim, action_dim)
     columns = {
-        "observation.state": fr["obs"].astype(np.float32),
-        "action": fr["action"].astype(np.float32),
+        "observation.state": fr.obs.astype(np.float32),
+        "action": fr.action.astype(np.float32),
         "timestamp": (frame_index / FPS).astype(np.float32),
         "frame_index": frame_index,
         "episode_index": episode_index,
         "index": np.arange(n_fr, dtype=np.int64),
         "task_index": task_of_episode[episode_index],
         "next.done": last,
-        "next.success": last & ep["success"][episode_index],
-        "next.failure": last & ep["failure"][episode_index],
+        "next.success": last & ep.success[episode_index],
+        "next.failure": last & ep.failure[episode_index],
         "subtask.index": segment,
         "subtask.edge": np.array(subtask_edge, object),
-        "subtask.done": fr["done_label"].astype(bool),
+        "subtask.done": fr.done_label.astype(bool),
     }
     file_of_frame = np.arange(n_fr) // FRAMES_PER_FILE
     for f in range(int(file_of_frame.max()) + 1 if n_fr else 0):
@@ -148,18 +148,18 @@ def export(ds: datasets.Dataset, out, robot_type: str = "vinejax_arm6") -> dict:
             "dataset_to_index": pa.array(starts + length, pa.int64()),
             "data/chunk_index": pa.array(np.zeros(n_ep, np.int64)),
             "data/file_index": pa.array(starts // FRAMES_PER_FILE, pa.int64()),
-            "path": pa.array([name(paths, int(i)) for i in ep["path_id"]], pa.string()),
-            "config": pa.array([name(configs, int(i)) for i in ep["config_id"]], pa.string()),
-            "profile": pa.array([name(profiles, int(i)) for i in ep["profile_id"]], pa.string()),
-            "success": pa.array(ep["success"].astype(bool)),
-            "failure": pa.array(ep["failure"].astype(bool)),
+            "path": pa.array([name(paths, int(i)) for i in ep.path_id], pa.string()),
+            "config": pa.array([name(configs, int(i)) for i in ep.config_id], pa.string()),
+            "profile": pa.array([name(profiles, int(i)) for i in ep.profile_id], pa.string()),
+            "success": pa.array(ep.success.astype(bool)),
+            "failure": pa.array(ep.failure.astype(bool)),
             # what ended a failed episode (base.failure_causes), "" for a success
             "failure_cause": pa.array(
-                [causes[c] if c >= 0 else "" for c in ep["cause"].astype(int)], pa.string()
+                [causes[c] if c >= 0 else "" for c in ep.cause.astype(int)], pa.string()
             ),
             "edges": pa.array(
                 [
-                    [datasets.edge_text(ds.record, e, k) for k in range(int(ep["n_tuples"][e]))]
+                    [datasets.edge_text(ds.record, e, k) for k in range(int(ep.n_tuples[e]))]
                     for e in range(n_ep)
                 ],
                 pa.list_(pa.string()),

@@ -138,21 +138,20 @@ def dataset_rows(ds) -> list[dict]:
     from vinejax.envs import base
 
     ep = ds.episodes
-    cause = ep.get("cause")
     names = base.failure_causes(ds.task)
-    return path_rows(ds.manifest["info"]["paths"], ep["path_id"], ep["success"], cause, names)
+    return path_rows(ds.manifest["info"]["paths"], ep.path_id, ep.success, ep.cause, names)
 
 
 def summary(ds, timing: dict | None = None) -> str:
     """The per-path table, segmentation check and sizes of a dataset (what collection prints)."""
     ep = ds.episodes
-    ok = ep["success"]
-    recovered = float(ep["plan_recovered"][ok].mean()) if ok.any() else float("nan")
+    ok = ep.success
+    recovered = float(ep.plan_recovered[ok].mean()) if ok.any() else float("nan")
     lines = [
         format_table(dataset_rows(ds), f"{ds.manifest['task']}: per-path success ({ds.root})"),
         f"segmentation recovers the commanded edges in {recovered:.3f} of successful episodes",
-        f"{len(ds)} episodes, {len(ds.frames['obs'])} frames, "
-        f"{int(ep['n_tuples'].sum())} D_sys2 tuples, {int((ds.frames['segment'] >= 0).sum())} "
+        f"{len(ds)} episodes, {len(ds.frames.obs)} frames, "
+        f"{int(ep.n_tuples.sum())} D_sys2 tuples, {int((ds.frames.segment >= 0).sum())} "
         "segment frames",
     ]
     if timing:
@@ -167,15 +166,15 @@ def summary(ds, timing: dict | None = None) -> str:
 def dataset_row(ds, timing: dict, scale: str) -> dict:
     """One `families[]` row of bench/results/datasets.json for a collected dataset."""
     ep = ds.episodes
-    ok = ep["success"]
+    ok = ep.success
     return {
         "family": ds.manifest["task"],
         "scale": scale,
         "episodes": len(ds),
-        "frames": int(len(ds.frames["obs"])),
-        "sys2_tuples": int(ep["n_tuples"].sum()),
+        "frames": int(len(ds.frames.obs)),
+        "sys2_tuples": int(ep.n_tuples.sum()),
         "success_rate": float(ok.mean()),
-        "segmentation_recovered": float(ep["plan_recovered"][ok].mean()) if ok.any() else None,
+        "segmentation_recovered": float(ep.plan_recovered[ok].mean()) if ok.any() else None,
         "paths": [
             {k: r[k] for k in ("path", "n", "successes", "success_rate", "ci_low", "ci_high")}
             | {"causes": r.get("causes", {})}
