@@ -212,17 +212,17 @@ def test_tuples_end_in_done_or_failure(collected):
 def test_sys2_and_sys1_batches_have_fixed_shapes(collected):
     _, _, ds, _ = collected
     t2 = datasets.sys2_table(ds)
-    n2 = len(t2["episode"])
+    n2 = len(t2.episode)
     assert n2 == int(ds.episodes.n_tuples.sum())
     rows = next(datasets.batches(n2, min(4, n2), jax.random.key(0)))
     b = datasets.sys2_batch(t2, rows)
-    assert b["node"].shape == (len(rows), text.NODE_LEN)
-    assert b["edge"].shape == (len(rows), text.EDGE_LEN)
-    assert b["nodes"].shape == (len(rows), datasets.MAX_NODES, text.NODE_LEN)
-    e, k = np.asarray(t2["episode"])[rows], np.asarray(t2["k"])[rows]
-    np.testing.assert_array_equal(np.asarray(b["reward"]), ds.episodes.reward[e, k])
+    assert b.node.shape == (len(rows), text.NODE_LEN)
+    assert b.edge.shape == (len(rows), text.EDGE_LEN)
+    assert b.nodes.shape == (len(rows), datasets.MAX_NODES, text.NODE_LEN)
+    e, k = np.asarray(t2.episode)[rows], np.asarray(t2.k)[rows]
+    np.testing.assert_array_equal(np.asarray(b.reward), ds.episodes.reward[e, k])
     np.testing.assert_array_equal(
-        np.asarray(b["s0"]), ds.frames.obs[datasets.frame_start(ds.record)[e]]
+        np.asarray(b.s0), ds.frames.obs[datasets.frame_start(ds.record)[e]]
     )
 
     t1 = datasets.sys1_table(ds, successful_only=False)

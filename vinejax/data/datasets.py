@@ -650,47 +650,79 @@ def split(n_episodes: int, val_fraction: float, key: jax.Array) -> tuple[np.ndar
 
 # ----------------------------------------------------------------------------- D_sys2
 
+# Tables keep per-episode arrays whole (E: every episode of the dataset, so rows index
+# episodes by their dataset index) and add one row per sample (N); batches gather B rows.
 
-def sys2_table(ds: Dataset, episodes: np.ndarray | None = None) -> dict:
-    """Device arrays for D_sys2 batches: one row per (episode, k) tuple of the episodes."""
+
+@pytree_dataclass
+class Sys2Table:
+    """Device arrays of D_sys2: one row per (episode, k) tuple."""
+
+    episode: jax.Array  # int32[N] episode of the row
+    k: jax.Array  # int32[N] its tuple index
+    node_tokens: jax.Array  # int32[E, MAX_NODES, NODE_LEN]
+    edge_tokens: jax.Array  # int32[E, MAX_TUPLES, EDGE_LEN]
+    next_node: jax.Array  # int32[E, MAX_TUPLES] node index of n_k+1
+    terminal: jax.Array  # bool[E, MAX_TUPLES]
+    reward: jax.Array  # float32[E, MAX_TUPLES]
+    instruction: jax.Array  # int32[E, INSTR_LEN]
+    s0: jax.Array  # float32[E, OBS_DIM] the episode's first observation
+
+
+@pytree_dataclass
+class Sys2Batch:
+    """D_sys2 tuples (n_k, e_k, n_k+1, history, l, s0, r_k, terminal). History: the
+    episode's whole chain with k; only nodes 0..k and edges 0..k-1 precede n_k."""
+
+    node: jax.Array  # int32[B, NODE_LEN] tokens of n_k
+    edge: jax.Array  # int32[B, EDGE_LEN] tokens of e_k
+    next_node: jax.Array  # int32[B, NODE_LEN] tokens of n_k+1
+    nodes: jax.Array  # int32[B, MAX_NODES, NODE_LEN] the episode's nodes
+    edges: jax.Array  # int32[B, MAX_TUPLES, EDGE_LEN] the episode's edges
+    k: jax.Array  # int32[B]
+    instruction: jax.Array  # int32[B, INSTR_LEN] tokens of l
+    s0: jax.Array  # float32[B, OBS_DIM]
+    reward: jax.Array  # float32[B] r_k
+    terminal: jax.Array  # bool[B]
+
+
+def sys2_table(ds: Dataset, episodes: np.ndarray | None = None) -> Sys2Table:
+    """The D_sys2 table of the episodes (default: all)."""
     ep = ds.episodes
     idx = np.arange(len(ds)) if episodes is None else np.asarray(episodes)
     k = np.arange(MAX_TUPLES)
     ok = k[None] < ep.n_tuples[idx, None]
     rows_e, rows_k = np.nonzero(ok)
     starts = frame_start(ds.record)
-    return {
-        "episode": jnp.asarray(idx[rows_e], jnp.int32),
-        "k": jnp.asarray(rows_k, jnp.int32),
-        "node_tokens": jnp.asarray(ep.node_tokens, jnp.int32),
-        "edge_tokens": jnp.asarray(ep.edge_tokens, jnp.int32),
-        "next_node": jnp.asarray(ep.next_node, jnp.int32),
-        "terminal": jnp.asarray(ep.terminal),
-        "reward": jnp.asarray(ep.reward, jnp.float32),
-        "instruction": jnp.asarray(ep.instruction, jnp.int32),
-        "s0": jnp.asarray(ds.frames.obs[starts]),
-    }
+    return Sys2Table(
+        episode=jnp.asarray(idx[rows_e], jnp.int32),
+        k=jnp.asarray(rows_k, jnp.int32),
+        node_tokens=jnp.asarray(ep.node_tokens, jnp.int32),
+        edge_tokens=jnp.asarray(ep.edge_tokens, jnp.int32),
+        next_node=jnp.asarray(ep.next_node, jnp.int32),
+        terminal=jnp.asarray(ep.terminal),
+        reward=jnp.asarray(ep.reward, jnp.float32),
+        instruction=jnp.asarray(ep.instruction, jnp.int32),
+        s0=jnp.asarray(ds.frames.obs[starts]),
+    )
 
 
 @jax.jit
-def sys2_batch(table: dict, rows: jax.Array) -> dict:
-    """A D_sys2 batch for row indices [B] of `sys2_table`: (n_k, e_k, n_k+1, history, l, s0,
-    r_k, terminal). History: the episode's nodes [B, MAX_NODES, L] and edges
-    [B, MAX_TUPLES, EDGE_LEN] with k (only nodes 0..k and edges 0..k-1 precede n_k)."""
-    e, k = table["episode"][rows], table["k"][rows]
-    nxt = table["next_node"][e, k]
-    return {
-        "node": table["node_tokens"][e, k],
-        "edge": table["edge_tokens"][e, k],
-        "next_node": table["node_tokens"][e, nxt],
-        "nodes": table["node_tokens"][e],
-        "edges": table["edge_tokens"][e],
-        "k": k,
-        "instruction": table["instruction"][e],
-        "s0": table["s0"][e],
-        "reward": table["reward"][e, k],
-        "terminal": table["terminal"][e, k],
-    }
+def sys2_batch(table: Sys2Table, rows: jax.Array) -> Sys2Batch:
+    """The D_sys2 batch of row indices int32[B] of the table."""
+    e, k = table.episode[rows], table.k[rows]
+    return Sys2Batch(
+        node=table.node_tokens[e, k],
+        edge=table.edge_tokens[e, k],
+        next_node=table.node_tokens[e, table.next_node[e, k]],
+        nodes=table.node_tokens[e],
+        edges=table.edge_tokens[e],
+        k=k,
+        instruction=table.instruction[e],
+        s0=table.s0[e],
+        reward=table.reward[e, k],
+        terminal=table.terminal[e, k],
+    )
 
 
 # ----------------------------------------------------------------------------- D_sys1
