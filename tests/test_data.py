@@ -226,21 +226,21 @@ def test_sys2_and_sys1_batches_have_fixed_shapes(collected):
     )
 
     t1 = datasets.sys1_table(ds, successful_only=False)
-    n1 = len(t1["frame"])
+    n1 = len(t1.frame)
     rows = np.asarray(next(datasets.batches(n1, 8, jax.random.key(1))))
     b = datasets.sys1_batch(t1, jnp.asarray(rows))
-    assert b["actions"].shape == (8, datasets.DatasetConfig().chunk, 7)
-    f = np.asarray(t1["frame"])[rows]
-    np.testing.assert_array_equal(np.asarray(b["state"]), ds.frames.obs[f])
+    assert b.actions.shape == (8, datasets.DatasetConfig().chunk, 7)
+    f = np.asarray(t1.frame)[rows]
+    np.testing.assert_array_equal(np.asarray(b.state), ds.frames.obs[f])
     # a chunk never crosses its segment's end: padding repeats the segment's last action
-    end = np.asarray(t1["segment_end"])[f]
+    end = np.asarray(t1.segment_end)[f]
     for i in range(8):
-        n_valid = int(np.asarray(b["action_valid"][i]).sum())
+        n_valid = int(np.asarray(b.action_valid[i]).sum())
         assert n_valid == min(datasets.DatasetConfig().chunk, end[i] - f[i])
         np.testing.assert_array_equal(
-            np.asarray(b["actions"][i, :n_valid]), ds.frames.action[f[i] : f[i] + n_valid]
+            np.asarray(b.actions[i, :n_valid]), ds.frames.action[f[i] : f[i] + n_valid]
         )
-        assert np.all(np.asarray(b["actions"][i, n_valid:]) == ds.frames.action[end[i] - 1])
+        assert np.all(np.asarray(b.actions[i, n_valid:]) == ds.frames.action[end[i] - 1])
 
 
 def test_split_is_by_episode_and_covers_all():

@@ -3,9 +3,9 @@
 Storage is episode-major. `episodes_from_rollout` turns a recorded rollout into an
 `EpisodeRecord`: `Frames` (obs, action, segment, done label) cut to each episode's
 length and concatenated, and `Episodes` (outcome, plan, keyframes, node and edge
-tokens). D_sys2 and D_sys1 are index tables over these records (`sys2_table`,
-`sys1_table`) gathered into fixed-shape batches (`sys2_batch`, `sys1_batch`,
-jit-friendly), so nothing is stored twice.
+tokens). D_sys2 and D_sys1 are index tables over these records (`Sys2Table`,
+`Sys1Table`) gathered into fixed-shape batches (`Sys2Batch`, `Sys1Batch`, jitted), so
+nothing is stored twice.
 
 The chain of an episode (`segment.py` gives the edges):
     n_0 --e_0--> n_1 --e_1--> ... n_K
@@ -42,7 +42,7 @@ from vinejax import io
 from vinejax.data import segment as seg
 from vinejax.envs import drawer, plug
 from vinejax.scene import graph, text
-from vinejax.types import pytree_dataclass
+from vinejax.types import pytree_dataclass, static_field
 
 SCHEMA_VERSION = 1
 MANIFEST = "manifest.json"
@@ -728,14 +728,45 @@ def sys2_batch(table: Sys2Table, rows: jax.Array) -> Sys2Batch:
 # ----------------------------------------------------------------------------- D_sys1
 
 
+@pytree_dataclass
+class Sys1Table:
+    """Device arrays of D_sys1: one row per frame of a completed segment (F: every frame of
+    the dataset, so rows index frames by their dataset index)."""
+
+    frame: jax.Array  # int32[N] frame of the row
+    episode: jax.Array  # int32[F] episode of each frame
+    segment: jax.Array  # int32[F] segment k of each frame (-1 outside)
+    segment_end: jax.Array  # int32[F] first frame after its segment
+    obs: jax.Array  # float32[F, OBS_DIM]
+    action: jax.Array  # float32[F, 7]
+    done_label: jax.Array  # bool[F]
+    instruction: jax.Array  # int32[E, INSTR_LEN]
+    edge_tokens: jax.Array  # int32[E, MAX_TUPLES, EDGE_LEN]
+    node_tokens: jax.Array  # int32[E, MAX_NODES, NODE_LEN]
+    chunk: int = static_field()  # H: actions per sample (a compile-time size of the batch)
+
+
+@pytree_dataclass
+class Sys1Batch:
+    """D_sys1 samples (s_t, A_t, l, e_k, n_k+1, done)."""
+
+    state: jax.Array  # float32[B, OBS_DIM] s_t
+    actions: jax.Array  # float32[B, H, 7] A_t, padded past the segment end with its last action
+    action_valid: jax.Array  # bool[B, H] the real actions of A_t
+    instruction: jax.Array  # int32[B, INSTR_LEN] tokens of l
+    edge: jax.Array  # int32[B, EDGE_LEN] tokens of e_k, the segment's edge
+    next_node: jax.Array  # int32[B, NODE_LEN] tokens of n_k+1, where e_k leads
+    done: jax.Array  # bool[B] done label of s_t
+
+
 def sys1_table(
     ds: Dataset,
     episodes: np.ndarray | None = None,
     successful_only: bool = True,
     cfg: DatasetConfig = DatasetConfig(),
-) -> dict:
-    """Device arrays for D_sys1 batches: one row per frame of a completed segment (of the
-    successful episodes by default, as the paper trains System 1)."""
+) -> Sys1Table:
+    """The D_sys1 table of the episodes (default: all; only the successful ones by default,
+    as the paper trains System 1)."""
     ep, fr = ds.episodes, ds.frames
     idx = np.arange(len(ds)) if episodes is None else np.asarray(episodes)
     chosen = np.zeros(len(ds), bool)
@@ -749,45 +780,37 @@ def sys1_table(
     starts = frame_start(ds.record)
     # segment end (exclusive) per frame, for chunks that stop at the segment
     key = ep.keyframe[episode_of, np.maximum(segment, 0) + 1] + starts[episode_of]
-    return {
-        "frame": jnp.asarray(rows, jnp.int32),
-        "episode": jnp.asarray(episode_of, jnp.int32),
-        "segment": jnp.asarray(segment, jnp.int32),
-        "segment_end": jnp.asarray(key, jnp.int32),
-        "obs": jnp.asarray(fr.obs),
-        "action": jnp.asarray(fr.action),
-        "done_label": jnp.asarray(fr.done_label),
-        "instruction": jnp.asarray(ep.instruction, jnp.int32),
-        "edge_tokens": jnp.asarray(ep.edge_tokens, jnp.int32),
-        "node_tokens": jnp.asarray(ep.node_tokens, jnp.int32),
-        "chunk": cfg.chunk,
-    }
+    return Sys1Table(
+        frame=jnp.asarray(rows, jnp.int32),
+        episode=jnp.asarray(episode_of, jnp.int32),
+        segment=jnp.asarray(segment, jnp.int32),
+        segment_end=jnp.asarray(key, jnp.int32),
+        obs=jnp.asarray(fr.obs),
+        action=jnp.asarray(fr.action),
+        done_label=jnp.asarray(fr.done_label),
+        instruction=jnp.asarray(ep.instruction, jnp.int32),
+        edge_tokens=jnp.asarray(ep.edge_tokens, jnp.int32),
+        node_tokens=jnp.asarray(ep.node_tokens, jnp.int32),
+        chunk=cfg.chunk,
+    )
 
 
-@functools.partial(jax.jit, static_argnames=("chunk",))
-def _sys1_gather(table, rows, chunk: int):
-    f = table["frame"][rows]
-    e, k = table["episode"][f], table["segment"][f]
-    t = f[:, None] + jnp.arange(chunk)[None]
-    valid = t < table["segment_end"][f][:, None]
-    t = jnp.minimum(t, table["segment_end"][f][:, None] - 1)  # pad with the segment's last action
-    return {
-        "state": table["obs"][f],
-        "actions": table["action"][t],
-        "action_valid": valid,
-        "instruction": table["instruction"][e],
-        "edge": table["edge_tokens"][e, k],
-        "next_node": table["node_tokens"][e, k + 1],
-        "done": table["done_label"][f],
-    }
-
-
-def sys1_batch(table: dict, rows: jax.Array) -> dict:
-    """A D_sys1 batch for row indices [B] of `sys1_table`: state s_t, action chunk A_t [B, H, 7]
-    (padded past the segment end with its last action; action_valid marks real ones),
-    instruction, e_k, n_k+1 tokens and the done label."""
-    arrays = {k: v for k, v in table.items() if k != "chunk"}
-    return _sys1_gather(arrays, rows, table["chunk"])
+@jax.jit
+def sys1_batch(table: Sys1Table, rows: jax.Array) -> Sys1Batch:
+    """The D_sys1 batch of row indices int32[B] of the table."""
+    f = table.frame[rows]
+    e, k = table.episode[f], table.segment[f]
+    end = table.segment_end[f][:, None]
+    t = f[:, None] + jnp.arange(table.chunk)[None]
+    return Sys1Batch(
+        state=table.obs[f],
+        actions=table.action[jnp.minimum(t, end - 1)],  # pad with the segment's last action
+        action_valid=t < end,
+        instruction=table.instruction[e],
+        edge=table.edge_tokens[e, k],
+        next_node=table.node_tokens[e, k + 1],
+        done=table.done_label[f],
+    )
 
 
 # ----------------------------------------------------------------------------- batching
