@@ -7,6 +7,7 @@ agree on these sets is tests/test_engines_*.py's business.
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import json
 from pathlib import Path
@@ -22,6 +23,7 @@ from vinejax.data import collect, datasets, lerobot, pipeline, report, segment
 from vinejax.data import operators as ops
 from vinejax.envs import drawer, plug
 from vinejax.scene import graph, text
+from vinejax.types import replace
 
 pytestmark = pytest.mark.timeout(1500)
 
@@ -241,6 +243,53 @@ def test_sys2_and_sys1_batches_have_fixed_shapes(collected):
             np.asarray(b.actions[i, :n_valid]), ds.frames.action[f[i] : f[i] + n_valid]
         )
         assert np.all(np.asarray(b.actions[i, n_valid:]) == ds.frames.action[end[i] - 1])
+
+
+def test_batches_are_records_that_pass_through_jit(collected):
+    """Sys2Batch and Sys1Batch are pytrees: jit takes and returns them whole, every field
+    with the shape and dtype its record declares; Sys1Table's chunk is static (H)."""
+    _, _, ds, _ = collected
+    t2, t1 = datasets.sys2_table(ds), datasets.sys1_table(ds, successful_only=False)
+    b2 = datasets.sys2_batch(t2, jnp.arange(3) % len(t2.episode))
+    b1 = datasets.sys1_batch(t1, jnp.arange(3) % len(t1.frame))
+    h = datasets.DatasetConfig().chunk
+    node, edge, instr = text.NODE_LEN, text.EDGE_LEN, text.INSTR_LEN
+    obs = ds.frames.obs.shape[1]
+    expected = {
+        datasets.Sys2Batch: {
+            "node": ((3, node), jnp.int32),
+            "edge": ((3, edge), jnp.int32),
+            "next_node": ((3, node), jnp.int32),
+            "nodes": ((3, datasets.MAX_NODES, node), jnp.int32),
+            "edges": ((3, datasets.MAX_TUPLES, edge), jnp.int32),
+            "k": ((3,), jnp.int32),
+            "instruction": ((3, instr), jnp.int32),
+            "s0": ((3, obs), jnp.float32),
+            "reward": ((3,), jnp.float32),
+            "terminal": ((3,), jnp.bool_),
+        },
+        datasets.Sys1Batch: {
+            "state": ((3, obs), jnp.float32),
+            "actions": ((3, h, 7), jnp.float32),
+            "action_valid": ((3, h), jnp.bool_),
+            "instruction": ((3, instr), jnp.int32),
+            "edge": ((3, edge), jnp.int32),
+            "next_node": ((3, node), jnp.int32),
+            "done": ((3,), jnp.bool_),
+        },
+    }
+    for batch in (b2, b1):
+        back = jax.jit(lambda b: b)(batch)
+        assert type(back) is type(batch)
+        fields = expected[type(batch)]
+        assert [f.name for f in dataclasses.fields(batch)] == list(fields)
+        for name, (shape, dtype) in fields.items():
+            value = getattr(back, name)
+            assert value.shape == shape and value.dtype == dtype, (name, value.shape, value.dtype)
+            np.testing.assert_array_equal(value, getattr(batch, name), err_msg=name)
+    assert len(jax.tree.leaves(t1)) == len(dataclasses.fields(t1)) - 1  # chunk is no leaf
+    rows = jnp.zeros(2, jnp.int32)
+    assert datasets.sys1_batch(replace(t1, chunk=4), rows).actions.shape == (2, 4, 7)
 
 
 def test_split_is_by_episode_and_covers_all():
