@@ -1,5 +1,5 @@
 """Every task family by name. A new family is its module (building a `task.Task`) and one
-line in `_FAMILIES`; the scene-graph vocabulary is made of the classes of these.
+entry in `FAMILIES`; the scene-graph and text vocabularies are made of their classes.
 
     from vinejax.envs import registry
     plug = registry.get("plug")
@@ -7,40 +7,39 @@ line in `_FAMILIES`; the scene-graph vocabulary is made of the classes of these.
 
 from __future__ import annotations
 
-from types import ModuleType
+from collections.abc import Mapping
+from types import MappingProxyType, ModuleType
 
 from vinejax.envs import drawer, plug
 from vinejax.envs.task import Task
 
-_FAMILIES = (plug.TASK, drawer.TASK)
-
-_TASKS: dict[str, Task] = {}
+FAMILIES = (plug.TASK, drawer.TASK)
 
 
-def register(task: Task) -> Task:
-    """Add a task family (a second one of the same name is an error)."""
-    if not isinstance(task, Task):
-        raise TypeError(f"register takes a task.Task, got {type(task).__name__}")
-    if task.name in _TASKS and _TASKS[task.name] is not task:
-        raise ValueError(f"a task named {task.name!r} is already registered")
-    first = next(iter(_TASKS.values()), None)
-    if first is not None and (task.table_x, task.table_y) != (first.table_x, first.table_y):
-        raise ValueError(f"task {task.name!r}'s table differs from {first.name!r}'s: one table")
-    _TASKS[task.name] = task
-    return task
+def index(families: tuple[Task, ...]) -> Mapping[str, Task]:
+    """Families by name, checked: names unique, one table top for all (phi's on_table)."""
+    by_name: dict[str, Task] = {}
+    for task in families:
+        if not isinstance(task, Task):
+            raise TypeError(f"a task family is a task.Task, got {type(task).__name__}")
+        if task.name in by_name:
+            raise ValueError(f"two task families are named {task.name!r}")
+        first = families[0]
+        if (task.table_x, task.table_y) != (first.table_x, first.table_y):
+            raise ValueError(f"task {task.name!r}'s table differs from {first.name!r}'s")
+        by_name[task.name] = task
+    return MappingProxyType(by_name)
 
 
-for _task in _FAMILIES:
-    register(_task)
+_BY_NAME = index(FAMILIES)
 
 
 def names() -> tuple[str, ...]:
-    return tuple(_TASKS)
+    return tuple(_BY_NAME)
 
 
 def families() -> tuple[Task, ...]:
-    """The families of the vocabulary, in its order (tasks registered later are not in it)."""
-    return _FAMILIES
+    return tuple(_BY_NAME.values())
 
 
 def get(task: str | Task | ModuleType) -> Task:
@@ -50,7 +49,7 @@ def get(task: str | Task | ModuleType) -> Task:
     if isinstance(task, ModuleType) and isinstance(getattr(task, "TASK", None), Task):
         return task.TASK
     if isinstance(task, str):
-        if task not in _TASKS:
-            raise ValueError(f"unknown task {task!r}; known: {', '.join(_TASKS)}")
-        return _TASKS[task]
+        if task not in _BY_NAME:
+            raise ValueError(f"unknown task {task!r}; known: {', '.join(_BY_NAME)}")
+        return _BY_NAME[task]
     raise TypeError(f"not a task: {task!r}")

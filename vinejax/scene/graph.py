@@ -32,7 +32,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from vinejax.envs import base, camera, plug, registry, robot
+from vinejax.envs import base, camera, registry, robot
 from vinejax.envs import task as task_protocol
 from vinejax.types import pytree_dataclass, replace
 
@@ -89,7 +89,8 @@ ON_TABLE, IN_DRAWER, INSIDE_SOCKET, BLOCKS, HOLDING, LEFT_OF, DRAWER_OPEN, DRAWE
     len(PREDICATES)
 )
 
-SOCKETS = plug.SOCKETS  # the targets of "insert" (the verb grammar of vinejax.scene.text)
+# receptacles, the targets of "insert" (the verb grammar of vinejax.scene.text)
+SOCKETS = tuple(dict.fromkeys(p for t in registry.families() for p in t.parts))
 SOCKET_CLASSES = tuple(CLASSES.index(s) for s in SOCKETS)
 DRAWER_CLASS = CLASSES.index("drawer")
 # objects the arm can pick up (fixtures and sockets never count as held)
