@@ -57,11 +57,9 @@ class Layout:
     def __init__(self, mj):
         self.block_body = mj.body("block").id
         self.block_qpos = int(mj.jnt_qposadr[mj.joint("block").id])
-        self.arm_qpos = tuple(int(mj.jnt_qposadr[mj.joint(f"arm/{j.name}").id]) for j in robot.ARM)
-        self.arm_qvel = tuple(int(mj.jnt_dofadr[mj.joint(f"arm/{j.name}").id]) for j in robot.ARM)
-        self.finger_qpos = tuple(
-            int(mj.jnt_qposadr[mj.joint(f"arm/finger_{s}").id]) for s in ("left", "right")
-        )
+        arm = robot.arm_addresses(mj)
+        self.arm_qpos, self.arm_qvel, self.finger_qpos = arm.arm_qpos, arm.arm_qvel, arm.finger_qpos
+        self.tool_site = arm.tool_site
 
 
 @functools.cache
@@ -85,7 +83,7 @@ def make_params(sim=base.SimConfig(), max_steps=300, engine="c", threads=None) -
     )
 
 
-PROPRIO_DIM = 14
+PROPRIO_DIM = robot.PROPRIO_DIM
 OBS_DIM = PROPRIO_DIM + 3 + 4 + 3 + 3
 
 
@@ -93,9 +91,7 @@ def observe(params, data, info) -> jax.Array:
     lay = layout()
     return jnp.concatenate(
         [
-            data.qpos[jnp.array(lay.arm_qpos)],
-            data.qvel[jnp.array(lay.arm_qvel)],
-            data.qpos[jnp.array(lay.finger_qpos)],
+            robot.proprio(data, lay),
             data.xpos[lay.block_body],
             data.xquat[lay.block_body],
             jnp.array(HALF),
@@ -107,9 +103,7 @@ def observe(params, data, info) -> jax.Array:
 def unpack_obs(obs: jax.Array) -> dict:
     o = PROPRIO_DIM
     return {
-        "arm_q": obs[..., :6],
-        "arm_qd": obs[..., 6:12],
-        "fingers": obs[..., 12:14],
+        **robot.unpack_proprio(obs),
         "pos": obs[..., None, o : o + 3],
         "quat": obs[..., None, o + 3 : o + 7],
         "size": obs[..., None, o + 7 : o + 10],
@@ -145,16 +139,7 @@ def reset(params, key, config_id) -> base.EnvState:
         "block_x0": xy[0],
         "failure_cause": jnp.zeros(len(FAILURE_CAUSES), bool),
     }
-    data = base.forward(
-        params, base.make_data(params, qpos, robot.action_to_ctrl(home_action())), info
-    )
-    obs, _, _, info = evaluate(params, data, info)
-    false = jnp.zeros((), bool)
-    return base.EnvState(data, obs, jnp.zeros((), jnp.int32), false, false, false, info)
-
-
-def home_action() -> jax.Array:
-    return jnp.concatenate([jnp.array(robot.HOME_Q), jnp.zeros(1)])
+    return base.initial_state(params, qpos, info, evaluate)
 
 
 def step(params, state, action):
@@ -215,7 +200,7 @@ TASK = task.Task(
     make_params=make_params,
     reset=reset,
     step=step,
-    home_action=home_action,
+    home_action=base.home_action,
     unpack_obs=unpack_obs,
     paths=lambda config: [("push", task.pad_plan([(PUSH, 0, 0)]))],
     instructed=lambda config: CLASSES,

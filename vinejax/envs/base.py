@@ -301,6 +301,20 @@ def advance(
     return jax.tree.map(lambda old, nxt: jnp.where(state.done, old, nxt), state, new)
 
 
+def home_action() -> jax.Array:
+    """The action that holds the arm at its home pose with the gripper open."""
+    return jnp.concatenate([jnp.array(robot.HOME_Q), jnp.zeros(1)])
+
+
+def initial_state(params: EnvParams, qpos: jax.Array, info: dict, evaluate) -> EnvState:
+    """The EnvState of a reset: qpos at rest under the home action, evaluated (see
+    `advance` for evaluate); info holds `episode_info` and the task's fields."""
+    data = forward(params, make_data(params, qpos, robot.action_to_ctrl(home_action())), info)
+    obs, _, _, info = evaluate(params, data, info)
+    false = jnp.zeros((), bool)
+    return EnvState(data, obs, jnp.zeros((), jnp.int32), false, false, false, info)
+
+
 def auto_reset(reset, step):
     """Wraps a task's (reset, step) into step_auto(params, state, stats, action, key).
 

@@ -289,12 +289,9 @@ class Layout:
         self.drawer_qvel = int(mj.jnt_dofadr[mj.joint("drawer").id])
         self.drawer_body = mj.body("drawer").id
         self.tray_body = mj.body("drawer/tray").id
-        self.tool_site = mj.site("arm/tool").id
-        self.arm_qpos = tuple(int(mj.jnt_qposadr[mj.joint(f"arm/{j.name}").id]) for j in robot.ARM)
-        self.arm_qvel = tuple(int(mj.jnt_dofadr[mj.joint(f"arm/{j.name}").id]) for j in robot.ARM)
-        self.finger_qpos = tuple(
-            int(mj.jnt_qposadr[mj.joint(f"arm/finger_{s}").id]) for s in ("left", "right")
-        )
+        arm = robot.arm_addresses(mj)
+        self.arm_qpos, self.arm_qvel, self.finger_qpos = arm.arm_qpos, arm.arm_qvel, arm.finger_qpos
+        self.tool_site = arm.tool_site
         self.variant_geom = {
             ("target", n): mj.geom(f"target/{n}").id for g in TARGET_GEOMS.values() for n in g
         } | {
@@ -404,19 +401,13 @@ def observe(params, data, info) -> jax.Array:
     )
     classes = jax.nn.one_hot(_class_ids(info), len(CLASSES))
     per_object = jnp.concatenate([pos, quat, object_half_extents(info), colour, classes], axis=1)
-    proprio = jnp.concatenate(
-        [
-            data.qpos[jnp.array(lay.arm_qpos)],
-            data.qvel[jnp.array(lay.arm_qvel)],
-            data.qpos[jnp.array(lay.finger_qpos)],
-        ]
-    )
+    proprio = robot.proprio(data, lay)
     return jnp.concatenate([proprio, per_object.reshape(-1), opening(data)[None]]).astype(
         jnp.float32
     )
 
 
-PROPRIO_DIM = 14
+PROPRIO_DIM = robot.PROPRIO_DIM
 OBJECT_DIM = 3 + 4 + 3 + 3 + len(CLASSES)
 OBS_DIM = PROPRIO_DIM + len(OBJECTS) * OBJECT_DIM + 1
 
@@ -432,9 +423,7 @@ def unpack_obs(obs: jax.Array) -> dict:
     per = obs[..., PROPRIO_DIM : PROPRIO_DIM + len(OBJECTS) * OBJECT_DIM]
     per = per.reshape(per.shape[:-1] + (len(OBJECTS), OBJECT_DIM))
     return {
-        "arm_q": obs[..., :6],
-        "arm_qd": obs[..., 6:12],
-        "fingers": obs[..., 12:14],
+        **robot.unpack_proprio(obs),
         "pos": per[..., 0:3],
         "quat": per[..., 3:7],
         "size": per[..., 7:10],
@@ -566,23 +555,10 @@ def reset(params, key, config_id) -> base.EnvState:
         spatial.yaw_quat(d_local[2]),
     )
     qpos = qpos.at[adr_d + 3 : adr_d + 7].set(d_quat)
-    data = base.make_data(params, qpos, robot.action_to_ctrl(home_action()))
-    data = base.forward(params, data, info)
-    obs, _, _, info = evaluate(params, data, info)
-    false = jnp.zeros((), bool)
-    return base.EnvState(
-        data=data,
-        obs=obs,
-        step=jnp.zeros((), jnp.int32),
-        success=false,
-        failure=false,
-        done=false,
-        info=info,
-    )
+    return base.initial_state(params, qpos, info, evaluate)
 
 
-def home_action() -> jax.Array:
-    return jnp.concatenate([jnp.array(robot.HOME_Q), jnp.zeros(1)])
+home_action = base.home_action
 
 
 def step(params, state, action):

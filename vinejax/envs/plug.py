@@ -265,12 +265,9 @@ class Layout:
         self.strip_qpos = tuple(
             int(mj.jnt_qposadr[mj.joint(f"strip/{a}").id]) for a in ("x", "y", "yaw")
         )
-        self.arm_qpos = tuple(int(mj.jnt_qposadr[mj.joint(f"arm/{j.name}").id]) for j in robot.ARM)
-        self.arm_qvel = tuple(int(mj.jnt_dofadr[mj.joint(f"arm/{j.name}").id]) for j in robot.ARM)
-        self.finger_qpos = tuple(
-            int(mj.jnt_qposadr[mj.joint(f"arm/finger_{s}").id]) for s in ("left", "right")
-        )
-        self.tool_site = mj.site("arm/tool").id
+        arm = robot.arm_addresses(mj)
+        self.arm_qpos, self.arm_qvel, self.finger_qpos = arm.arm_qpos, arm.arm_qvel, arm.finger_qpos
+        self.tool_site = arm.tool_site
         self.small_body_geom = mj.geom("small/body").id
         self.body_geom = tuple(mj.geom(f"{n}/body").id for n in CHARGERS)
         self.cap_geom = mj.geom("strip/cap").id
@@ -379,18 +376,12 @@ def observe(params: base.EnvParams, data: mjx.Data, info: dict) -> jax.Array:
         ],
         axis=1,
     )
-    proprio = jnp.concatenate(
-        [
-            data.qpos[jnp.array(lay.arm_qpos)],
-            data.qvel[jnp.array(lay.arm_qvel)],
-            data.qpos[jnp.array(lay.finger_qpos)],
-        ]
-    )
+    proprio = robot.proprio(data, lay)
     n_sockets = params.configs["n_sockets"][info["config_id"]].astype(jnp.float32)
     return jnp.concatenate([proprio, per_object.reshape(-1), n_sockets[None]]).astype(jnp.float32)
 
 
-PROPRIO_DIM = 6 + 6 + 2
+PROPRIO_DIM = robot.PROPRIO_DIM
 OBJECT_DIM = 3 + 4 + 3 + 3 + len(OBJECTS) + 1
 OBS_DIM = PROPRIO_DIM + len(OBJECTS) * OBJECT_DIM + 1
 
@@ -410,9 +401,7 @@ def unpack_obs(obs: jax.Array) -> dict:
     per = obs[..., PROPRIO_DIM : PROPRIO_DIM + len(OBJECTS) * OBJECT_DIM]
     per = per.reshape(per.shape[:-1] + (len(OBJECTS), OBJECT_DIM))
     return {
-        "arm_q": obs[..., :6],
-        "arm_qd": obs[..., 6:12],
-        "fingers": obs[..., 12:14],
+        **robot.unpack_proprio(obs),
         "pos": per[..., 0:3],
         "quat": per[..., 3:7],
         "size": per[..., 7:10],
@@ -568,23 +557,10 @@ def reset(params: base.EnvParams, key: jax.Array, config_id: jax.Array) -> base.
         "held": jnp.zeros(N_CHARGERS, bool),
         "failure_cause": jnp.zeros(len(FAILURE_CAUSES), bool),
     }
-    data = base.make_data(params, qpos, robot.action_to_ctrl(home_action()))
-    data = base.forward(params, data, info)
-    obs, _, _, info = evaluate(params, data, info)
-    false = jnp.zeros((), bool)
-    return base.EnvState(
-        data=data,
-        obs=obs,
-        step=jnp.zeros((), jnp.int32),
-        success=false,
-        failure=false,
-        done=false,
-        info=info,
-    )
+    return base.initial_state(params, qpos, info, evaluate)
 
 
-def home_action() -> jax.Array:
-    return jnp.concatenate([jnp.array(robot.HOME_Q), jnp.zeros(1)])
+home_action = base.home_action
 
 
 def step(params: base.EnvParams, state: base.EnvState, action: jax.Array) -> base.EnvState:

@@ -258,6 +258,50 @@ def forward_kinematics(q: jax.Array, base_pos=(0.0, 0.0, 0.0)) -> tuple[jax.Arra
     return p, r
 
 
+@dataclasses.dataclass(frozen=True)
+class ArmAddresses:
+    """Where the arm sits in a compiled scene (Python ints)."""
+
+    arm_qpos: tuple[int, ...]  # the N_ARM joints
+    arm_qvel: tuple[int, ...]
+    finger_qpos: tuple[int, int]  # left, right finger slides
+    tool_site: int
+
+
+def arm_addresses(mj) -> ArmAddresses:
+    """The arm's qpos / qvel addresses and tool site in MjModel mj (from `arm_mjcf`)."""
+    joint = lambda name: mj.joint(f"arm/{name}").id
+    return ArmAddresses(
+        arm_qpos=tuple(int(mj.jnt_qposadr[joint(j.name)]) for j in ARM),
+        arm_qvel=tuple(int(mj.jnt_dofadr[joint(j.name)]) for j in ARM),
+        finger_qpos=tuple(int(mj.jnt_qposadr[joint(f"finger_{s}")]) for s in ("left", "right")),
+        tool_site=mj.site("arm/tool").id,
+    )
+
+
+PROPRIO_DIM = 2 * N_ARM + 2  # every observation starts with joint angles, speeds, fingers
+
+
+def proprio(data, arm: ArmAddresses) -> jax.Array:
+    """float32[PROPRIO_DIM]: arm joint angles, joint speeds, finger slides."""
+    return jnp.concatenate(
+        [
+            data.qpos[jnp.array(arm.arm_qpos)],
+            data.qvel[jnp.array(arm.arm_qvel)],
+            data.qpos[jnp.array(arm.finger_qpos)],
+        ]
+    )
+
+
+def unpack_proprio(obs: jax.Array) -> dict:
+    """arm_q [..., 6], arm_qd [..., 6], fingers [..., 2] (each pad's slide, 0 = closed)."""
+    return {
+        "arm_q": obs[..., :N_ARM],
+        "arm_qd": obs[..., N_ARM : 2 * N_ARM],
+        "fingers": obs[..., 2 * N_ARM : PROPRIO_DIM],
+    }
+
+
 def tool_position(obs: jax.Array) -> jax.Array:
     """[..., 3] tool point of observations [..., D] whose first N_ARM entries are the arm's
     joint positions (every task's observation starts so)."""
