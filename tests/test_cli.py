@@ -337,13 +337,13 @@ def test_progress_counts_episodes_within_a_batch_with_meaningful_digits():
 
 def test_the_step_callback_counts_real_episodes_and_ends_the_loop_on_request():
     p = pipeline.Progress(total=3, batches=1, batch=1, batch_episodes=2)
-    counting = pipeline._Counting(plug, p)
-    assert counting.NAME == plug.NAME
+    counting = pipeline._counting(plug.TASK, p)
+    assert counting.name == plug.NAME and counting.step is not plug.TASK.step
     done = np.array([True, False, True])  # the third is padding
-    np.testing.assert_array_equal(counting._report(done), done)
+    np.testing.assert_array_equal(pipeline._report_done(p, done), done)
     assert p.batch_done == 1
     p.stop = True  # every episode reads as done: the rollout's loop ends at the next step
-    np.testing.assert_array_equal(counting._report(done), [True, True, True])
+    np.testing.assert_array_equal(pipeline._report_done(p, done), [True, True, True])
 
 
 def test_one_batch_reports_its_rate_without_claiming_a_first_batch(original, tmp_path):

@@ -56,6 +56,16 @@ class Interrupted(Exception):
     """Raised by the worker when an interrupt asked the running batch to stop."""
 
 
+def _report_done(progress: Progress, done) -> np.ndarray:
+    """The host side of `_counting`: counts the batch's real episodes that are done, and
+    answers all done once asked to stop (the rollout's loop ends; the batch is discarded)."""
+    done = np.asarray(done)
+    if progress.stop:
+        return np.ones_like(done)
+    progress.batch_done = int(done.reshape(-1)[: progress.batch_episodes].sum())
+    return done
+
+
 def _counting(task: Task, progress: Progress) -> Task:
     """The task with a `step` that also reports finished episodes to the host.
 
@@ -67,17 +77,10 @@ def _counting(task: Task, progress: Progress) -> Task:
     one compile.
     """
 
-    def report(done):
-        done = np.asarray(done)
-        if progress.stop:  # every episode "done" ends the rollout's loop; the batch is discarded
-            return np.ones_like(done)
-        progress.batch_done = int(done.reshape(-1)[: progress.batch_episodes].sum())
-        return done
-
     def step(params, state, action):
         state = task.step(params, state, action)
         done = jax.pure_callback(
-            report,
+            lambda done: _report_done(progress, done),
             jax.ShapeDtypeStruct(state.done.shape, jnp.bool_),
             state.done,
             vmap_method="expand_dims",
