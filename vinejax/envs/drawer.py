@@ -7,11 +7,12 @@ Pick (lift the distractor out onto the table), Push (shove it back, under the
 cabinet top) and Leave (put the target in beside it). Which is reliable depends on
 the distractor, for physical reasons:
 
-- an open drawer droops: its tray tilts 2.5 deg down toward the robot (the slide's
-  play), too little to slide a box (tan 2.5 deg = 0.04 << mu) but enough to roll a
-  can lying on its side back to the front wall after it is pushed;
-- the distractor box is 64 mm across, so the 72 mm gripper clears it by 4 mm a side
-  (awkward to pick), but it slides where it is pushed;
+- an open drawer droops: its tray tilts 0.5-2 deg down toward the robot (the slide's
+  play, drawn per episode), too little to slide a box (tan 2 deg = 0.03 << mu) but on
+  the steeper trays enough to roll a can lying on its side back to the front wall after
+  it is pushed;
+- the distractor box is 69-73 mm across (per episode), so the 72 mm gripper clears it
+  by at most 1.5 mm a side (awkward to pick), but it slides where it is pushed;
 - the exposed part of the drawer holds one object: left in place, a distractor
   leaves the target resting on it, and an object that rises above the tray walls
   hits the cabinet top when the drawer closes.
@@ -32,7 +33,6 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-import math
 
 import jax
 import jax.numpy as jnp
@@ -53,7 +53,7 @@ BIT_HANDLE = 32  # the drawer handle: touched by the finger pads only
 # drawer tray, in its own frame: x from the front wall into the cabinet, z up from the floor
 TRAY_DEPTH, TRAY_HALF_WIDTH, WALL_TOP, WALL = 0.28, 0.09, 0.055, 0.005
 FLOOR = 0.01  # floor top
-TILT_DEG = 2.5
+TILT_DEG = 2.5  # nominal droop (the MJCF's); each episode draws its own, see HIDDEN
 OPEN = 0.11  # how far the drawer is pulled out (m): its exposed length
 CLOSED_TOL = 0.005  # drawer position within this of closed = closed
 IN_DRAWER_HEIGHT = 0.03  # m: an object bottom at most this above the tray floor is in it
@@ -65,7 +65,9 @@ SPECK = 1e-4  # size of an unused geom
 SPAM = ("box", (0.026, 0.045, 0.017), (0.0, 0.0, 0.017))
 SALMON = ("capsule", (0.027, 0.001), (0.0, 0.0, 0.028))  # 54 mm across, 56 mm tall
 SALMON_FOOT = ("box", (0.018, 0.018, 0.002), (0.0, 0.0, 0.002))
-BOX = ("box", (0.032, 0.055, 0.024), (0.0, 0.0, 0.024))  # 64 x 110 x 48 mm
+# the box is compiled at its widest (contact bounds are fixed at compile time; a reset only
+# narrows it, see HIDDEN)
+BOX = ("box", (0.0365, 0.050, 0.024), (0.0, 0.0, 0.024))  # 69..73 x 100 x 48 mm
 CAN = ("capsule", (0.022, 0.038), (0.0, 0.0, 0.022))  # lying, axis along body y: 44 x 120 mm
 MUG = ("capsule", (0.025, 0.006), (0.0, 0.0, 0.031))
 MUG_FOOT = ("box", (0.016, 0.016, 0.002), (0.0, 0.0, 0.002))
@@ -99,6 +101,47 @@ GRASP = {
     "bowl": (0.016, 0.045),
 }
 MASS = (0.18, 0.15)  # target, distractor (kg): one inertia per body for all its variants
+
+# Box-equivalent half extents (object frame) each object is known by: what the observation
+# reports and what the operator aims with. Hidden variation (HIDDEN) makes the real box differ.
+NOMINAL_HALF = {
+    "spam": SPAM[1],
+    "salmon": (SALMON[1][0], SALMON[1][0], SALMON[2][2]),
+    "box": (0.0355, BOX[1][1], BOX[1][2]),
+    "can": (CAN[1][0], CAN[1][1] + CAN[1][0], CAN[1][0]),  # lying along its body y
+    "mug": (MUG[1][0], MUG[1][0], MUG[2][2]),
+    "bowl": BOWL[1],
+}
+
+# Hidden per-episode variation, drawn at reset and absent from the observation (which reports
+# NOMINAL_HALF and a tray pose phi's 16-bin boxes cannot resolve to a degree). Ranges:
+# - box width 69..73 mm against the 72 mm gripper: at best 1.5 mm to spare a side, so the
+#   operator's few-mm grasp error decides a pick (the paper's "awkward" box pick: 0.55);
+# - drawer droop 0.5..2.0 deg (slide play): a can pushed back rolls to the front wall again
+#   on the steeper trays and stays back on the shallow ones (can push: 0.45);
+# - the distractor lies off the tray's centre line by a fraction (-1..1) of its lateral
+#   play (LATERAL_PLAY, and never into a wall): with a box far to one side a target fits
+#   beside it (Leave: 0.30-0.35), near the middle it does not. A can's play is small: a
+#   target put beside a can slides off its rounded end and shoves it along its axis, so
+#   with more play Leave would work for cans (0.46 at 23 mm, n=24) where the paper's
+#   demonstrations found it never does (0.00-0.05).
+HIDDEN = {
+    "box_half_width": (0.0345, 0.0365),
+    "tilt_deg": (0.5, 2.0),
+    "distractor_shift": (-1.0, 1.0),
+}
+LATERAL_PLAY = {"box": 0.032, "can": 0.006, "mug": 0.032, "bowl": 0.032}  # m
+
+# nominal half extents [role (target, distractor), kind] along the tray width (y) and depth (x)
+_HALF_Y, _HALF_X = (
+    jnp.array(
+        [
+            [NOMINAL_HALF[n][axis] for n in TARGETS] + [0.0] * (len(DISTRACTORS) - len(TARGETS)),
+            [NOMINAL_HALF[n][axis] for n in DISTRACTORS],
+        ]
+    )
+    for axis in (1, 0)
+)
 
 COLOURS = {
     "spam": (0.20, 0.35, 0.75),
@@ -300,6 +343,7 @@ class Layout:
             for n in g
         }
         self.cabinet_top = mj.geom("cabinet/top").id
+        self.box_geom = mj.geom("distractor/box").id
 
 
 @functools.cache
@@ -380,8 +424,8 @@ def _class_ids(info) -> jax.Array:
 
 def object_half_extents(info) -> jax.Array:
     """[3, 3] box-equivalent half extents of target, distractor, drawer tray."""
-    t = jnp.array([SPAM[1], (0.027, 0.027, 0.028)], jnp.float32)
-    d = jnp.array([BOX[1], (0.022, 0.060, 0.022), (0.025, 0.025, 0.031), BOWL[1]], jnp.float32)
+    t = jnp.array([NOMINAL_HALF[n] for n in TARGETS], jnp.float32)
+    d = jnp.array([NOMINAL_HALF[n] for n in DISTRACTORS], jnp.float32)
     tray = jnp.array([TRAY_DEPTH / 2, TRAY_HALF_WIDTH, WALL_TOP / 2], jnp.float32)
     return jnp.stack([t[info["target_kind"]], d[info["distractor_kind"]], tray])
 
@@ -508,14 +552,35 @@ def evaluate(params, data, info):
     return observe(params, data, info), success, failure, info
 
 
+def draw_hidden(key: jax.Array) -> dict:
+    """One episode's hidden variation (HIDDEN), each uniform over its range."""
+    keys = jax.random.split(key, len(HIDDEN))
+    return {
+        name: jax.random.uniform(k, (), minval=lo, maxval=hi)
+        for k, (name, (lo, hi)) in zip(keys, HIDDEN.items())
+    }
+
+
 def reset(params, key, config_id) -> base.EnvState:
     lay = layout()
     cfg = jax.tree.map(lambda a: a[config_id], params.configs)
-    k_d, k_t = jax.random.split(key)
+    k_d, k_t, k_hidden = jax.random.split(key, 3)
+    hidden = draw_hidden(k_hidden)
+    is_box = cfg["distractor"] == DISTRACTORS.index("box")
+    box_size = cfg["geom_size"][lay.box_geom]
+    geom_size = (
+        cfg["geom_size"]
+        .at[lay.box_geom, 0]
+        .set(jnp.where(is_box, hidden["box_half_width"], box_size[0]))
+    )
+    tilt = jnp.radians(hidden["tilt_deg"])
+    tilt_quat = jnp.array([jnp.cos(-tilt / 2), 0.0, jnp.sin(-tilt / 2), 0.0])
     info = {
         **base.episode_info(params),
         "config_id": jnp.asarray(config_id, jnp.int32),
-        "geom_size": cfg["geom_size"],
+        "hidden": hidden,
+        "body_quat": jnp.asarray(params.model.body_quat).at[lay.tray_body].set(tilt_quat),
+        "geom_size": geom_size,
         "geom_pos": cfg["geom_pos"],
         "geom_margin": cfg["geom_margin"],
         "target_kind": cfg["target"],
@@ -531,15 +596,17 @@ def reset(params, key, config_id) -> base.EnvState:
     qpos = qpos.at[lay.drawer_qpos].set(OPEN)
     d_local = cfg["distractor_pose"] + jax.random.uniform(
         k_d, (3,), minval=-1, maxval=1
-    ) * jnp.array([0.004, 0.006, 0.05])
+    ) * jnp.array([0.004, 0.0, 0.05])
+    room = TRAY_HALF_WIDTH - WALL - _HALF_Y[1, cfg["distractor"]] - 0.002  # inside the walls
+    play = jnp.array([LATERAL_PLAY[d] for d in DISTRACTORS])[cfg["distractor"]]
+    d_local = d_local.at[1].set(jnp.clip(hidden["distractor_shift"] * play, -room, room))
     # distractor in the open tray: tray frame point -> world
-    tilt = math.radians(TILT_DEG)
     tray_origin = jnp.array([CABINET_X - OPEN, CABINET_Y, DRAWER_Z])
     tray_rot = jnp.array(
         [
-            [math.cos(tilt), 0.0, -math.sin(tilt)],
+            [jnp.cos(tilt), 0.0, -jnp.sin(tilt)],
             [0.0, 1.0, 0.0],
-            [math.sin(tilt), 0.0, math.cos(tilt)],
+            [jnp.sin(tilt), 0.0, jnp.cos(tilt)],
         ]
     )
     d_pos = tray_origin + tray_rot @ jnp.array([d_local[0], d_local[1], FLOOR + 0.0005])
@@ -550,10 +617,7 @@ def reset(params, key, config_id) -> base.EnvState:
     qpos = qpos.at[adr_t : adr_t + 3].set(jnp.array([t_pose[0], t_pose[1], 0.0005]))
     qpos = qpos.at[adr_t + 3 : adr_t + 7].set(spatial.yaw_quat(t_pose[2]))
     qpos = qpos.at[adr_d : adr_d + 3].set(d_pos)
-    d_quat = spatial.quat_mul(
-        jnp.array([math.cos(-tilt / 2), 0.0, math.sin(-tilt / 2), 0.0]),
-        spatial.yaw_quat(d_local[2]),
-    )
+    d_quat = spatial.quat_mul(tilt_quat, spatial.yaw_quat(d_local[2]))
     qpos = qpos.at[adr_d + 3 : adr_d + 7].set(d_quat)
     return base.initial_state(params, qpos, info, evaluate)
 
@@ -572,12 +636,6 @@ PUSH_LEAD = 0.020  # m the pusher may run ahead of what it pushes
 _GRASP_H = jnp.array(
     [[GRASP[t][0] for t in TARGETS] + [0.0] * 2, [GRASP[d][0] for d in DISTRACTORS]]
 )
-_HALF_Y = jnp.array(
-    [[0.045, 0.027, 0.0, 0.0], [0.055, 0.060, 0.025, 0.045]]
-)  # half extent along the tray width
-_HALF_X = jnp.array(
-    [[0.026, 0.027, 0.0, 0.0], [0.032, 0.022, 0.025, 0.045]]
-)  # ... along the tray depth
 
 
 def beside_spot(distractor_y, distractor_half_y, target_half_y, gap: float = 0.0) -> jax.Array:
