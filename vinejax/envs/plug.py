@@ -357,7 +357,8 @@ def charger_half_extents(info: dict) -> jax.Array:
     """[3, 3] body half extents (box-equivalent; a capsule's is r, r, r + half-length)."""
     size = info["geom_size"][jnp.array(layout().body_geom)]
     r, hl = size[1, 0], size[1, 1]
-    return size.at[1].set(jnp.stack([r, r, r + hl]))
+    # the rectangular body as nominal: its length varies per episode, unseen (HIDDEN)
+    return size.at[1].set(jnp.stack([r, r, r + hl])).at[2].set(jnp.array(RECT_BODY[0]))
 
 
 def observe(params: base.EnvParams, data: mjx.Data, info: dict) -> jax.Array:
@@ -522,11 +523,30 @@ def evaluate(params: base.EnvParams, data: mjx.Data, info: dict):
 FAILURE_CAUSES = ("jammed", "off_table", "tipped", "strip_displaced")
 
 
+# Hidden per-episode variation, drawn at reset and absent from the observation (which
+# reports the nominal RECT_BODY): the rectangular charger's body length, 70-88 mm (makes
+# of one brick-shaped adapter). Seated early, a body longer than about 74 mm covers the
+# neighbour pocket (a later charger is pressed onto it and shoves the strip); a shorter
+# one leaves it free, so a rectangular-early order now and then works (2-socket
+# rectangular>small, n=16 each: 0.50 at 68 mm, 0.06 at 74 mm, 0 from 80 mm). The MJCF holds
+# the longest (contact bounds are fixed at compile time); a reset only shortens it.
+HIDDEN = {"rect_half_length": (0.035, 0.044)}
+
+
+def draw_hidden(key: jax.Array) -> dict:
+    """One episode's hidden variation (HIDDEN), each uniform over its range."""
+    keys = jax.random.split(key, len(HIDDEN))
+    return {
+        name: jax.random.uniform(k, (), minval=lo, maxval=hi)
+        for k, (name, (lo, hi)) in zip(keys, HIDDEN.items())
+    }
+
+
 def reset(params: base.EnvParams, key: jax.Array, config_id: jax.Array) -> base.EnvState:
     """A fresh episode of configuration `config_id` with randomised placements."""
     lay = layout()
     cfg = jax.tree.map(lambda a: a[config_id], params.configs)
-    k_strip, k_xy, k_yaw = jax.random.split(key, 3)
+    k_strip, k_xy, k_yaw, k_hidden = jax.random.split(key, 4)
     strip = cfg["strip_pose"] + jax.random.uniform(k_strip, (3,), minval=-1, maxval=1) * jnp.array(
         [0.01, 0.01, 0.05]
     )
@@ -546,10 +566,13 @@ def reset(params: base.EnvParams, key: jax.Array, config_id: jax.Array) -> base.
     for i, adr in enumerate(lay.charger_qpos):
         qpos = qpos.at[adr : adr + 3].set(jnp.concatenate([xy[i], z[i : i + 1]]))
         qpos = qpos.at[adr + 3 : adr + 7].set(spatial.yaw_quat(yaw[i]))
+    hidden = draw_hidden(k_hidden)
+    rect = lay.body_geom[CHARGERS.index("rectangular")]
     info = {
         **base.episode_info(params),
         "config_id": jnp.asarray(config_id, jnp.int32),
-        "geom_size": cfg["geom_size"],
+        "hidden": hidden,
+        "geom_size": cfg["geom_size"].at[rect, 1].set(hidden["rect_half_length"]),
         "geom_pos": cfg["geom_pos"],
         "strip_pose0": strip,
         "rest_count": jnp.zeros(N_CHARGERS, jnp.int32),
