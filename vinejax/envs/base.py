@@ -81,6 +81,8 @@ class EnvParams:
     max_steps: int = static_field()
     # None: MJX inside the jitted program; a CEngine: MuJoCo C on host threads
     c_engine: engines.CEngine | None = static_field(default=None)
+    # hidden per-episode variation: name -> float32[2] (lo, hi) of a uniform draw at reset
+    hidden: dict = dataclasses.field(default_factory=dict)
 
     @property
     def engine(self) -> str:
@@ -300,6 +302,32 @@ def advance(
     )
     # absorbing: a finished episode does not move
     return jax.tree.map(lambda old, nxt: jnp.where(state.done, old, nxt), state, new)
+
+
+def hidden_ranges(defaults: dict, hidden: dict | None) -> dict:
+    """EnvParams.hidden from a task's default ranges and overrides {name: (lo, hi)} (a
+    range of one value fixes it); ValueError names an unknown variable or a bad range."""
+    ranges = dict(defaults)
+    for name, bounds in (hidden or {}).items():
+        if name not in defaults:
+            raise ValueError(f"unknown hidden variable {name!r}; known: {', '.join(defaults)}")
+        lo, hi = (float(b) for b in bounds)
+        if not lo <= hi:
+            raise ValueError(f"hidden variable {name!r}: range ({lo}, {hi}) has lo > hi")
+        ranges[name] = (lo, hi)
+    return {name: jnp.array(bounds, jnp.float32) for name, bounds in ranges.items()}
+
+
+def draw_hidden(params: EnvParams, key: jax.Array) -> dict:
+    """One episode's hidden variation: each variable uniform over its range in params."""
+    names = sorted(params.hidden)  # the order jit gives a dict, so draws never depend on it
+    keys = jax.random.split(key, max(len(names), 1))
+    return {
+        name: jax.random.uniform(
+            k, (), minval=params.hidden[name][0], maxval=params.hidden[name][1]
+        )
+        for k, name in zip(keys, names)
+    }
 
 
 def home_action() -> jax.Array:

@@ -377,8 +377,10 @@ def make_params(
     max_steps: int = 900,
     engine: str = "mjx",
     threads: int | None = None,
+    hidden: dict | None = None,
 ) -> base.EnvParams:
-    """Model and configuration table; engine `mjx` | `c` (MuJoCo C on `threads` host threads)."""
+    """Model and configuration table; engine `mjx` | `c` (MuJoCo C on `threads` host
+    threads); hidden: {name: (lo, hi)} overriding HIDDEN's ranges (equal ends fix one)."""
     mj, mx, lay = make_model(sim)
     configs = config_table()
     sizes, poss, margins = zip(*(_variant_geometry(mj, lay, c) for c in configs))
@@ -400,6 +402,7 @@ def make_params(
         sim=sim,
         max_steps=max_steps,
         c_engine=base.make_engine(mj, engine, threads),
+        hidden=base.hidden_ranges(HIDDEN, hidden),
     )
 
 
@@ -552,20 +555,11 @@ def evaluate(params, data, info):
     return observe(params, data, info), success, failure, info
 
 
-def draw_hidden(key: jax.Array) -> dict:
-    """One episode's hidden variation (HIDDEN), each uniform over its range."""
-    keys = jax.random.split(key, len(HIDDEN))
-    return {
-        name: jax.random.uniform(k, (), minval=lo, maxval=hi)
-        for k, (name, (lo, hi)) in zip(keys, HIDDEN.items())
-    }
-
-
 def reset(params, key, config_id) -> base.EnvState:
     lay = layout()
     cfg = jax.tree.map(lambda a: a[config_id], params.configs)
     k_d, k_t, k_hidden = jax.random.split(key, 3)
-    hidden = draw_hidden(k_hidden)
+    hidden = base.draw_hidden(params, k_hidden)
     is_box = cfg["distractor"] == DISTRACTORS.index("box")
     box_size = cfg["geom_size"][lay.box_geom]
     geom_size = (

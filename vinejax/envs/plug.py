@@ -69,6 +69,16 @@ TALL_SMALL_BODY = (
 ROUND_BODY = ((0.015, 0.001, 0.0), (0.0, 0.0, 0.028))  # capsule r 15 mm, 32 mm tall
 RECT_NECK = ((0.009, 0.009, 0.018), (0.0, 0.0, 0.030))  # 36 mm neck on the base
 RECT_BODY = ((0.017, 0.044, 0.015), (0.0, 0.0, 0.063))  # 34 x 88 x 30 mm, bottom at 48 mm
+
+# Hidden per-episode variation, drawn at reset and absent from the observation (which
+# reports the nominal RECT_BODY): the rectangular charger's body length, 70-88 mm (makes
+# of one brick-shaped adapter). Seated early, a body longer than about 74 mm covers the
+# neighbour pocket (a later charger is pressed onto it and shoves the strip); a shorter
+# one leaves it free, so a rectangular-early order now and then works (2-socket
+# rectangular>small, n=16 each: 0.50 at 68 mm, 0.06 at 74 mm, 0 from 80 mm). The MJCF holds
+# the longest (contact bounds are fixed at compile time); a reset only shortens it.
+HIDDEN = {"rect_half_length": (0.035, 0.044)}
+
 # height of each charger's frame origin below its body bottom (the sunken part)
 SUNK = (0.012, 0.012, 0.048)
 MASS = (0.06, 0.07, 0.12)
@@ -289,8 +299,10 @@ def make_params(
     max_steps: int = 900,
     engine: str = "mjx",
     threads: int | None = None,
+    hidden: dict | None = None,
 ) -> base.EnvParams:
-    """Model and configuration table; engine `mjx` | `c` (MuJoCo C on `threads` host threads)."""
+    """Model and configuration table; engine `mjx` | `c` (MuJoCo C on `threads` host
+    threads); hidden: {name: (lo, hi)} overriding HIDDEN's ranges (equal ends fix one)."""
     mj, mx, layout = make_model(sim)
     configs = config_table()
     geom_size = np.repeat(mj.geom_size[None].astype(np.float32), len(configs), 0)
@@ -316,6 +328,7 @@ def make_params(
         sim=sim,
         max_steps=max_steps,
         c_engine=base.make_engine(mj, engine, threads),
+        hidden=base.hidden_ranges(HIDDEN, hidden),
     )
 
 
@@ -523,25 +536,6 @@ def evaluate(params: base.EnvParams, data: mjx.Data, info: dict):
 FAILURE_CAUSES = ("jammed", "off_table", "tipped", "strip_displaced")
 
 
-# Hidden per-episode variation, drawn at reset and absent from the observation (which
-# reports the nominal RECT_BODY): the rectangular charger's body length, 70-88 mm (makes
-# of one brick-shaped adapter). Seated early, a body longer than about 74 mm covers the
-# neighbour pocket (a later charger is pressed onto it and shoves the strip); a shorter
-# one leaves it free, so a rectangular-early order now and then works (2-socket
-# rectangular>small, n=16 each: 0.50 at 68 mm, 0.06 at 74 mm, 0 from 80 mm). The MJCF holds
-# the longest (contact bounds are fixed at compile time); a reset only shortens it.
-HIDDEN = {"rect_half_length": (0.035, 0.044)}
-
-
-def draw_hidden(key: jax.Array) -> dict:
-    """One episode's hidden variation (HIDDEN), each uniform over its range."""
-    keys = jax.random.split(key, len(HIDDEN))
-    return {
-        name: jax.random.uniform(k, (), minval=lo, maxval=hi)
-        for k, (name, (lo, hi)) in zip(keys, HIDDEN.items())
-    }
-
-
 def reset(params: base.EnvParams, key: jax.Array, config_id: jax.Array) -> base.EnvState:
     """A fresh episode of configuration `config_id` with randomised placements."""
     lay = layout()
@@ -566,7 +560,7 @@ def reset(params: base.EnvParams, key: jax.Array, config_id: jax.Array) -> base.
     for i, adr in enumerate(lay.charger_qpos):
         qpos = qpos.at[adr : adr + 3].set(jnp.concatenate([xy[i], z[i : i + 1]]))
         qpos = qpos.at[adr + 3 : adr + 7].set(spatial.yaw_quat(yaw[i]))
-    hidden = draw_hidden(k_hidden)
+    hidden = base.draw_hidden(params, k_hidden)
     rect = lay.body_geom[CHARGERS.index("rectangular")]
     info = {
         **base.episode_info(params),
