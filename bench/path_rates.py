@@ -18,14 +18,11 @@ import argparse
 import time
 
 import jax
-import numpy as np
 from common import run_info, write_result
 
 from vinejax import runtime
-from vinejax.data import collect, report
-from vinejax.envs import base, drawer, engine, plug, registry
-
-TASKS = {"plug": plug, "drawer": drawer}
+from vinejax.data import ground_truth, report
+from vinejax.envs import engine, registry
 
 # The paper's per-path rates from human demonstrations (a range as (lo, hi)); order names
 # follow collect.task_paths. "any order with rectangular early" covers every 3-socket
@@ -52,34 +49,16 @@ PAPER = {
 
 
 def path_table(task, params, configs, per_path: int, batch: int, key) -> tuple[list, dict]:
-    paths = collect.task_paths(task, configs)
-    schedule = collect.balanced_schedule(task, per_path * len(paths), configs)
-    n = len(schedule)
-    success, cause, steps = [], [], []
     t0 = time.perf_counter()
-    for b, lo in enumerate(range(0, n, batch)):
-        idx = np.arange(lo, lo + batch) % n  # the last batch padded, the repeats dropped
-        inputs = schedule.rollout_inputs(jax.random.fold_in(key, b), idx)
-        out, _ = collect.rollout(task, params, *inputs, n_steps=params.max_steps)
-        keep = slice(0, min(batch, n - lo))
-        success.append(np.asarray(out.success)[keep])
-        cause.append(np.asarray(out.cause)[keep])
-        steps.append(np.asarray(out.steps)[keep])
-    wall = time.perf_counter() - t0
-    success, cause = np.concatenate(success), np.concatenate(cause)
-    names = base.failure_causes(registry.get(task))
-    rows = report.path_rows(schedule.paths, schedule.path_ids, success, cause, names)
-    return rows, {
-        "episodes": n,
-        "wall_s": wall,
-        "mean_steps": float(np.mean(np.concatenate(steps))),
-    }
+    rates = ground_truth.path_rates(task, params, configs, per_path, key, batch)
+    rows = [r.as_row() for r in rates]
+    return rows, {"episodes": sum(r["n"] for r in rows), "wall_s": time.perf_counter() - t0}
 
 
 def main():
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
     ap.add_argument("--engine", default=None, choices=engine.ENGINES)
-    ap.add_argument("--task", default="all", choices=("plug", "drawer", "all"))
+    ap.add_argument("--task", default="all", choices=registry.names() + ("all",))
     ap.add_argument("--per-path", type=int, default=200, help="episodes per seen path")
     ap.add_argument("--unseen-per-path", type=int, default=50)
     ap.add_argument("--batch", type=int, default=256)
@@ -101,12 +80,12 @@ def main():
         "rows": [],
         "runs": [],
     }
-    tasks = ("plug", "drawer") if args.task == "all" else (args.task,)
+    tasks = registry.names() if args.task == "all" else (args.task,)
     for t, name in enumerate(tasks):
-        task = TASKS[name]
+        task = registry.get(name)
         params = task.make_params(engine=physics)
         for s, (split, configs, per_path) in enumerate(
-            (("seen", task.SEEN, args.per_path), ("unseen", task.UNSEEN, args.unseen_per_path))
+            (("seen", task.seen, args.per_path), ("unseen", task.unseen, args.unseen_per_path))
         ):
             key = jax.random.fold_in(jax.random.fold_in(jax.random.key(args.seed), t), s)
             rows, run = path_table(task, params, configs, per_path, args.batch, key)

@@ -44,10 +44,11 @@ def run(task, params, schedule: collect.Schedule, key) -> Run:
     return Run(jax.tree.map(np.asarray, outcome), jax.tree.map(np.asarray, traj), record, seg)
 
 
-def pair(task, n: int, configs, key=jax.random.key(0)) -> Pair:
+def pair(task, n: int, configs, key=jax.random.key(0), hidden=None) -> Pair:
+    """hidden: fixed hidden variation (make_params' hidden) for both engines."""
     schedule = collect.balanced_schedule(task, n, configs)
-    c = run(task, task.make_params(engine="c", threads=1), schedule, key)
-    mjx = run(task, task.make_params(engine="mjx"), schedule, key)
+    c = run(task, task.make_params(engine="c", threads=1, hidden=hidden), schedule, key)
+    mjx = run(task, task.make_params(engine="mjx", hidden=hidden), schedule, key)
     return Pair(schedule, mjx, c)
 
 

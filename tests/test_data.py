@@ -45,7 +45,7 @@ def collected(request, tmp_path_factory):
         root / "data",
         jax.random.key(0),
         batch_size=n,
-        params=task.make_params(engine="c", threads=1),
+        params=task.make_params(engine="c", threads=1, hidden=task.NOMINAL_HIDDEN),
         progress=None,
     )
     return task, schedule, datasets.load(root / "data"), timing
@@ -432,4 +432,5 @@ def test_the_data_statistics_notebook_runs_on_collected_data(collected, tmp_path
     printed = "".join(
         o.get("text", "") for c in nb.cells if c.cell_type == "code" for o in c.get("outputs", [])
     )
-    assert ds.manifest["task"] in printed and "multi-modal" in printed
+    # the tiny set under the nominal variation has a path that works and one that does not
+    assert ds.manifest["task"] in printed and "multi-modal: True" in printed, printed

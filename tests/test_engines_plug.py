@@ -24,7 +24,7 @@ GRASP_TOL = 0.005  # m
 
 @pytest.fixture(scope="module")
 def plug_pair():
-    return pair(plug, 2, ("seen/A/2s",))
+    return pair(plug, 2, ("seen/A/2s",), hidden=plug.NOMINAL_HIDDEN)
 
 
 def test_c_tracks_mjx_over_the_first_grasp_and_lift(plug_pair):

@@ -41,13 +41,20 @@ class Trajectory:
     failure: jax.Array  # bool[B, T]
 
 
-def _start(task, params, key, config_id, profile, plan, plan_len):
-    k_env, k_op = jax.random.split(key)
-    state = task.reset(params, k_env, config_id)
-    op = ops.init(k_op, profile, plan, plan_len, ops.view_of(state.data, state.info))
+def take_over(params, state, key, profile, plan, plan_len):
+    """(state, operator): a fresh operator (noise from key) starts plan [K, 3] from one
+    environment's state, its time limit counted from here. vmap for a batch."""
+    op = ops.init(key, profile, plan, plan_len, ops.view_of(state.data, state.info))
     # the time limit follows the plan and the operator's pace, never a fixed horizon
     limit = jnp.minimum(ops.step_limit(op, params.sim.ctrl_dt), params.max_steps)
-    return replace(state, info={**state.info, "step_limit": limit}), op
+    return replace(
+        state, step=jnp.zeros_like(state.step), info={**state.info, "step_limit": limit}
+    ), op
+
+
+def _start(task, params, key, config_id, profile, plan, plan_len):
+    k_env, k_op = jax.random.split(key)
+    return take_over(params, task.reset(params, k_env, config_id), k_op, profile, plan, plan_len)
 
 
 def _tick(task, params, state, op):

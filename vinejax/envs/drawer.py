@@ -131,6 +131,12 @@ HIDDEN = {
     "distractor_shift": (-1.0, 1.0),
 }
 LATERAL_PLAY = {"box": 0.032, "can": 0.006, "mug": 0.032, "bowl": 0.032}  # m
+# the nominal values (the reported box width, the MJCF's droop, a centred distractor): for tests
+NOMINAL_HIDDEN = {
+    "box_half_width": (0.0355, 0.0355),
+    "tilt_deg": (TILT_DEG, TILT_DEG),
+    "distractor_shift": (0.0, 0.0),
+}
 
 # nominal half extents [role (target, distractor), kind] along the tray width (y) and depth (x)
 _HALF_Y, _HALF_X = (

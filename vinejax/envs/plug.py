@@ -78,6 +78,7 @@ RECT_BODY = ((0.017, 0.044, 0.015), (0.0, 0.0, 0.063))  # 34 x 88 x 30 mm, botto
 # rectangular>small, n=16 each: 0.50 at 68 mm, 0.06 at 74 mm, 0 from 80 mm). The MJCF holds
 # the longest (contact bounds are fixed at compile time); a reset only shortens it.
 HIDDEN = {"rect_half_length": (0.035, 0.044)}
+NOMINAL_HIDDEN = {"rect_half_length": (RECT_BODY[0][1],) * 2}  # the MJCF's: for tests
 
 # height of each charger's frame origin below its body bottom (the sunken part)
 SUNK = (0.012, 0.012, 0.048)

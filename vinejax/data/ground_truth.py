@@ -1,0 +1,148 @@
+"""Ground-truth success probabilities of plans, measured by simulation, with Wilson intervals.
+
+Two levels (what the value-calibration metrics compare a learned V against):
+
+1. `continuations`: what an ideal value can know at a node. For a configuration and the
+   edges done so far (a path prefix), the probability that the scripted operators succeed
+   along each continuation, from fresh episodes whose hidden variation (`EnvParams.hidden`)
+   and operator noise are drawn as in collection. `path_rates` is the same over whole
+   paths and several configurations: the per-path tables of the benchmarks.
+2. `from_state`: for diagnosis. From one stored state of an episode (its actual hidden
+   variation, carried in `state.info`), the probability that fresh operators succeed
+   along each continuation (`collect.take_over` + `collect.simulate`).
+
+Both count only real episodes: a batch padded to a fixed shape drops its repeats.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from vinejax.data import collect, report
+from vinejax.data import operators as ops
+from vinejax.envs import base, registry
+
+
+@dataclasses.dataclass(frozen=True)
+class Rate:
+    """A measured success probability of one path (or continuation)."""
+
+    path: str
+    n: int
+    successes: int
+    p: float
+    ci_low: float
+    ci_high: float
+    causes: dict  # failures per cause (base.failure_causes order)
+
+    def as_row(self) -> dict:
+        """As a row of `report.path_rows` (what `report.format_table` prints)."""
+        row = dataclasses.asdict(self)
+        row["success_rate"] = row.pop("p")
+        return row
+
+
+def _rates(names, path_ids, success, cause, cause_names) -> list[Rate]:
+    rows = report.path_rows(names, path_ids, success, cause, cause_names)
+    return [
+        Rate(
+            r["path"],
+            r["n"],
+            r["successes"],
+            r["success_rate"],
+            r["ci_low"],
+            r["ci_high"],
+            r["causes"],
+        )
+        for r in rows
+    ]
+
+
+def _run(task, params, schedule: collect.Schedule, key, batch: int):
+    """(success, cause) of every episode of a schedule, in fixed-size batches."""
+    success, cause = [], []
+    n = len(schedule)
+    for b, lo in enumerate(range(0, n, batch)):
+        idx = np.arange(lo, lo + batch) % n  # the last batch padded, the repeats dropped
+        inputs = schedule.rollout_inputs(jax.random.fold_in(key, b), idx)
+        out, _ = collect.rollout(task, params, *inputs, n_steps=params.max_steps)
+        keep = slice(0, min(batch, n - lo))
+        success.append(np.asarray(out.success)[keep])
+        cause.append(np.asarray(out.cause)[keep])
+    return np.concatenate(success), np.concatenate(cause)
+
+
+def path_rates(task, params, configs, per_path: int, key, batch: int = 256) -> list[Rate]:
+    """Level 1 over whole paths: per_path fresh episodes of each path of the configurations
+    (names), spread evenly over its configurations and the operator profiles."""
+    task = registry.get(task)
+    paths = collect.task_paths(task, configs)
+    schedule = collect.balanced_schedule(task, per_path * len(paths), configs)
+    success, cause = _run(task, params, schedule, key, min(batch, len(schedule)))
+    return _rates(schedule.paths, schedule.path_ids, success, cause, base.failure_causes(task))
+
+
+def _starts_with(plan: np.ndarray, plan_len: int, prefix: np.ndarray) -> bool:
+    return plan_len >= len(prefix) and np.array_equal(plan[: len(prefix)], prefix)
+
+
+def continuations(task, params, config, prefix=(), n: int = 64, key=None, batch: int = 256):
+    """Level 1: for configuration `config` (name or id) and the edges done so far (prefix:
+    (verb, object, target) edges), n fresh episodes of every path of the configuration that
+    begins with them. Returns [Rate] named by path; ValueError if no path begins so."""
+    task = registry.get(task)
+    record = task.config(config)
+    prefix = np.asarray(prefix, np.int32).reshape(-1, 3)
+    paths = [
+        collect.Path(name, (task.config_names.index(record.name),), plan, plan_len)
+        for name, (plan, plan_len) in task.paths(record)
+        if _starts_with(np.asarray(plan), plan_len, prefix)
+    ]
+    if not paths:
+        raise ValueError(f"no {task.name} path of {record.name!r} begins with {prefix.tolist()}")
+    i = np.arange(n * len(paths))
+    path_ids = (i % len(paths)).astype(np.int32)
+    schedule = collect.Schedule(
+        config_ids=np.full(len(i), paths[0].config_ids[0], np.int32),
+        profile_ids=((i // len(paths)) % len(ops.PROFILE_NAMES)).astype(np.int32),
+        plans=np.stack([paths[p].plan for p in path_ids]),
+        plan_lens=np.array([paths[p].plan_len for p in path_ids], np.int32),
+        path_ids=path_ids,
+        paths=tuple(p.name for p in paths),
+    )
+    key = jax.random.key(0) if key is None else key
+    success, cause = _run(task, params, schedule, key, min(batch, len(schedule)))
+    return _rates(schedule.paths, path_ids, success, cause, base.failure_causes(task))
+
+
+def from_state(task, params, state: base.EnvState, plans, plan_lens, n: int, key) -> list[Rate]:
+    """Level 2: n episodes per continuation plan (plans [P, K, 3], plan_lens [P]) from one
+    environment's stored, unfinished state, each with a fresh operator (profiles cycled,
+    noise from key); the hidden variation is the state's own. Rates named "0".."P-1"."""
+    task = registry.get(task)
+    if bool(state.done):
+        raise ValueError("from_state needs a state whose episode is not over")
+    plans, plan_lens = np.asarray(plans, np.int32), np.asarray(plan_lens, np.int32)
+    p = len(plans)
+    path_ids = np.repeat(np.arange(p, dtype=np.int32), n)
+    profiles = ops.profile_batch(jnp.asarray(np.tile(np.arange(n), p) % len(ops.PROFILE_NAMES)))
+    copies = jax.tree.map(lambda a: jnp.broadcast_to(a, (p * n,) + jnp.shape(a)), state)
+    start = jax.vmap(
+        lambda s, k, prof, plan, plen: collect.take_over(params, s, k, prof, plan, plen)
+    )
+    states, op = start(
+        copies,
+        jax.random.split(key, p * n),
+        profiles,
+        jnp.asarray(plans[path_ids]),
+        jnp.asarray(plan_lens[path_ids]),
+    )
+    out, _ = collect.simulate(task, params, states, op, params.max_steps)
+    names = tuple(str(i) for i in range(p))
+    return _rates(
+        names, path_ids, np.asarray(out.success), np.asarray(out.cause), base.failure_causes(task)
+    )
