@@ -7,12 +7,12 @@ Pick (lift the distractor out onto the table), Push (shove it back, under the
 cabinet top) and Leave (put the target in beside it). Which is reliable depends on
 the distractor, for physical reasons:
 
-- an open drawer droops: its tray tilts 0.5-2 deg down toward the robot (the slide's
-  play, drawn per episode), too little to slide a box (tan 2 deg = 0.03 << mu) but on
+- an open drawer droops: its tray tilts 0.4-1.8 deg down toward the robot (the slide's
+  play, drawn per episode), too little to slide a box (tan 1.8 deg = 0.03 << mu) but on
   the steeper trays enough to roll a can lying on its side back to the front wall after
   it is pushed;
-- the distractor box is 69-73 mm across (per episode), so the 72 mm gripper clears it
-  by at most 1.5 mm a side (awkward to pick), but it slides where it is pushed;
+- the distractor box is 68-72 mm across (per episode), so the 72 mm gripper clears it
+  by at most 2 mm a side (awkward to pick), but it slides where it is pushed;
 - the exposed part of the drawer holds one object: left in place, a distractor
   leaves the target resting on it, and an object that rises above the tray walls
   hits the cabinet top when the drawer closes.
@@ -67,7 +67,7 @@ SALMON = ("capsule", (0.027, 0.001), (0.0, 0.0, 0.028))  # 54 mm across, 56 mm t
 SALMON_FOOT = ("box", (0.018, 0.018, 0.002), (0.0, 0.0, 0.002))
 # the box is compiled at its widest (contact bounds are fixed at compile time; a reset only
 # narrows it, see HIDDEN)
-BOX = ("box", (0.0365, 0.050, 0.024), (0.0, 0.0, 0.024))  # 69..73 x 100 x 48 mm
+BOX = ("box", (0.036, 0.050, 0.024), (0.0, 0.0, 0.024))  # 68..72 x 100 x 48 mm
 CAN = ("capsule", (0.022, 0.038), (0.0, 0.0, 0.022))  # lying, axis along body y: 44 x 120 mm
 MUG = ("capsule", (0.025, 0.006), (0.0, 0.0, 0.031))
 MUG_FOOT = ("box", (0.016, 0.016, 0.002), (0.0, 0.0, 0.002))
@@ -107,7 +107,7 @@ MASS = (0.18, 0.15)  # target, distractor (kg): one inertia per body for all its
 NOMINAL_HALF = {
     "spam": SPAM[1],
     "salmon": (SALMON[1][0], SALMON[1][0], SALMON[2][2]),
-    "box": (0.0355, BOX[1][1], BOX[1][2]),
+    "box": (0.035, BOX[1][1], BOX[1][2]),
     "can": (CAN[1][0], CAN[1][1] + CAN[1][0], CAN[1][0]),  # lying along its body y
     "mug": (MUG[1][0], MUG[1][0], MUG[2][2]),
     "bowl": BOWL[1],
@@ -115,9 +115,9 @@ NOMINAL_HALF = {
 
 # Hidden per-episode variation, drawn at reset and absent from the observation (which reports
 # NOMINAL_HALF and a tray pose phi's 16-bin boxes cannot resolve to a degree). Ranges:
-# - box width 69..73 mm against the 72 mm gripper: at best 1.5 mm to spare a side, so the
+# - box width 68..72 mm against the 72 mm gripper: at best 2 mm to spare a side, so the
 #   operator's few-mm grasp error decides a pick (the paper's "awkward" box pick: 0.55);
-# - drawer droop 0.5..2.0 deg (slide play): a can pushed back rolls to the front wall again
+# - drawer droop 0.4..1.8 deg (slide play): a can pushed back rolls to the front wall again
 #   on the steeper trays and stays back on the shallow ones (can push: 0.45);
 # - the distractor lies off the tray's centre line by a fraction (-1..1) of its lateral
 #   play (LATERAL_PLAY, and never into a wall): with a box far to one side a target fits
@@ -126,14 +126,14 @@ NOMINAL_HALF = {
 #   with more play Leave would work for cans (0.46 at 23 mm, n=24) where the paper's
 #   demonstrations found it never does (0.00-0.05).
 HIDDEN = {
-    "box_half_width": (0.0345, 0.0365),
-    "tilt_deg": (0.5, 2.0),
+    "box_half_width": (0.034, 0.036),
+    "tilt_deg": (0.4, 1.8),
     "distractor_shift": (-1.0, 1.0),
 }
 LATERAL_PLAY = {"box": 0.032, "can": 0.006, "mug": 0.032, "bowl": 0.032}  # m
 # the nominal values (the reported box width, the MJCF's droop, a centred distractor): for tests
 NOMINAL_HIDDEN = {
-    "box_half_width": (0.0355, 0.0355),
+    "box_half_width": (0.035, 0.035),
     "tilt_deg": (TILT_DEG, TILT_DEG),
     "distractor_shift": (0.0, 0.0),
 }
