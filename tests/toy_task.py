@@ -73,14 +73,7 @@ def make_params(sim=base.SimConfig(), max_steps=300, engine="c", threads=None) -
         "block_xy": np.array([c.block_xy for c in CONFIGS], np.float32),
         "seen": np.array([c.seen for c in CONFIGS]),
     }
-    return base.EnvParams(
-        model=mx,
-        configs=jax.tree.map(jnp.asarray, table),
-        config_names=CONFIG_NAMES,
-        sim=sim,
-        max_steps=max_steps,
-        c_engine=base.make_engine(mj, engine, threads),
-    )
+    return base.env_params(mj, mx, table, CONFIG_NAMES, sim, max_steps, engine, threads, {}, None)
 
 
 PROPRIO_DIM = robot.PROPRIO_DIM
@@ -183,6 +176,24 @@ def event_labels(obs) -> task.EventLabels:
     return task.EventLabels(close=no_edge, open=no_edge, pass_x=jnp.zeros(()))
 
 
+def paths(config: Config):
+    return [("push", task.pad_plan([(PUSH, 0, 0)]))]
+
+
+def instructed(config: Config) -> tuple[str, ...]:
+    return CLASSES
+
+
+def scene_relations(u: dict, objs: dict) -> list:
+    return []  # on_table and left_of, which phi derives for every task, are enough here
+
+
+def pass_edge(pass_x: jax.Array) -> jax.Array:
+    return jnp.array([PUSH, 0, 0], jnp.int32)
+
+
+home_action = base.home_action
+
 TASK = task.Task(
     name=NAME,
     objects=OBJECTS,
@@ -197,16 +208,5 @@ TASK = task.Task(
     table_x=TABLE_X,
     table_y=TABLE_Y,
     instruction=("push", task.One(CLASSES, "a block")),
-    make_params=make_params,
-    reset=reset,
-    step=step,
-    home_action=base.home_action,
-    unpack_obs=unpack_obs,
-    paths=lambda config: [("push", task.pad_plan([(PUSH, 0, 0)]))],
-    instructed=lambda config: CLASSES,
-    operator_scene=operator_scene,
-    scene_objects=scene_objects,
-    scene_relations=lambda u, objs: [],
-    event_labels=event_labels,
-    pass_edge=lambda pass_x: jnp.array([PUSH, 0, 0], jnp.int32),
+    **task.hooks(globals()),
 )

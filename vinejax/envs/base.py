@@ -304,6 +304,31 @@ def advance(
     return jax.tree.map(lambda old, nxt: jnp.where(state.done, old, nxt), state, new)
 
 
+def env_params(
+    mj,
+    mx,
+    table: dict,
+    config_names,
+    sim: SimConfig,
+    max_steps: int,
+    engine: str,
+    threads: int | None,
+    hidden_defaults: dict,
+    hidden: dict | None,
+) -> EnvParams:
+    """A task's EnvParams: compiled scene (MjModel mj, mjx.Model mx), configuration table
+    (numpy arrays with a leading [n_configs] axis), engine and hidden-variation ranges."""
+    return EnvParams(
+        model=mx,
+        configs=jax.tree.map(jnp.asarray, table),
+        config_names=tuple(config_names),
+        sim=sim,
+        max_steps=max_steps,
+        c_engine=make_engine(mj, engine, threads),
+        hidden=hidden_ranges(hidden_defaults, hidden),
+    )
+
+
 def hidden_ranges(defaults: dict, hidden: dict | None) -> dict:
     """EnvParams.hidden from a task's default ranges and overrides {name: (lo, hi)} (a
     range of one value fixes it); ValueError names an unknown variable or a bad range."""

@@ -401,14 +401,8 @@ def make_params(
         "geom_pos": np.stack(poss),
         "geom_margin": np.stack(margins),
     }
-    return base.EnvParams(
-        model=mx,
-        configs=jax.tree.map(jnp.asarray, table),
-        config_names=CONFIG_NAMES,
-        sim=sim,
-        max_steps=max_steps,
-        c_engine=base.make_engine(mj, engine, threads),
-        hidden=base.hidden_ranges(HIDDEN, hidden),
+    return base.env_params(
+        mj, mx, table, CONFIG_NAMES, sim, max_steps, engine, threads, HIDDEN, hidden
     )
 
 
@@ -874,16 +868,5 @@ TASK = task.Task(
     table_x=TABLE_X,
     table_y=TABLE_Y,
     instruction=("put", task.One(TARGETS, "a target"), "drawer", "close", "drawer"),
-    make_params=make_params,
-    reset=reset,
-    step=step,
-    home_action=home_action,
-    unpack_obs=unpack_obs,
-    paths=paths,
-    instructed=instructed,
-    operator_scene=operator_scene,
-    scene_objects=scene_objects,
-    scene_relations=scene_relations,
-    event_labels=event_labels,
-    pass_edge=pass_edge,
+    **task.hooks(globals()),
 )

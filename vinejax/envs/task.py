@@ -169,6 +169,32 @@ class Task:
         return f"Task({self.name!r})"
 
 
+# the functions of a Task, each defined by a task module under this name
+HOOKS = (
+    "make_params",
+    "reset",
+    "step",
+    "home_action",
+    "unpack_obs",
+    "paths",
+    "instructed",
+    "operator_scene",
+    "scene_objects",
+    "scene_relations",
+    "event_labels",
+    "pass_edge",
+)
+
+
+def hooks(namespace: dict) -> dict:
+    """The protocol's functions (HOOKS) a task module defines under their own names:
+    `Task(name=..., ..., **hooks(globals()))`. ValueError names those it lacks."""
+    missing = [h for h in HOOKS if not callable(namespace.get(h))]
+    if missing:
+        raise ValueError(f"a task module must define {', '.join(missing)}")
+    return {h: namespace[h] for h in HOOKS}
+
+
 def nearest(point: jax.Array, centres: jax.Array, valid: jax.Array) -> jax.Array:
     """int32[]: index of the valid centre [N, d] nearest point [d]."""
     d = jnp.linalg.norm(centres - point, axis=-1)
