@@ -62,7 +62,8 @@ def save_checkpoint(path, params, config, norm_stats=None, step: int = 0) -> Pat
         tensors.update({f"norm_stats/{k}": v for k, v in io.flatten_dict(norm_stats).items()})
     header, blobs, hashes, offset = {}, [], {}, 0
     for name, value in tensors.items():
-        arr = np.ascontiguousarray(np.asarray(jax.device_get(value)))
+        arr = np.asarray(jax.device_get(value))
+        arr = np.ascontiguousarray(arr).reshape(arr.shape)  # ascontiguousarray makes 0-d 1-d
         if arr.dtype not in _CODES:
             raise CheckpointError(f"leaf {name!r} has unsupported dtype {arr.dtype} for {path}")
         blob = arr.tobytes()

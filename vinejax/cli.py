@@ -3,6 +3,7 @@
 vinejax demo                          # every path of both task families, 20 episodes each
 vinejax collect --task drawer --episodes 240 --out runs/data/drawer --png drawer.png
 vinejax inspect runs/data/drawer      # verify a dataset and print its statistics
+vinejax train-system2 --data runs/data/drawer --out runs/sys2/drawer --steps 2000
 
 Every argument is checked before any work starts or any file is touched; a bad one is
 reported on one line (exit code 2, `--debug` shows the traceback of any failure). A
@@ -294,6 +295,98 @@ def _add_collect_args(p, demo: bool = False) -> None:
     p.add_argument("--json", default=None, help="write per-path statistics and timings here")
 
 
+def _unit(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
+    if not 0.0 < value < 1.0:
+        raise argparse.ArgumentTypeError(f"{value} is not in (0, 1)")
+    return value
+
+
+def _add_train_system2_args(p) -> None:
+    p.add_argument("--data", required=True, help="dataset directory (vinejax collect)")
+    p.add_argument("--out", required=True, help="run directory: checkpoint and metrics")
+    p.add_argument("--resume", action="store_true", help="continue the run in --out")
+    p.add_argument("--variant", choices=("full", "tree", "chain"), default="full")
+    p.add_argument("--model", choices=("tiny", "large"), default="tiny")
+    p.add_argument("--max-len", type=_positive, default=None, help="history tokens per row")
+    p.add_argument("--steps", type=_positive, default=1000)
+    p.add_argument("--batch", type=_positive, default=8, help="D_sys2 tuples per step")
+    p.add_argument("--lr", type=float, default=3e-4)
+    p.add_argument("--tau", type=_unit, default=0.5, help="expectile tau_e of the value")
+    p.add_argument("--gamma", type=float, default=1.0, help="discount, in (0, 1]")
+    p.add_argument("--ema", type=_unit, default=0.995, help="target-parameter EMA decay")
+    p.add_argument("--val-fraction", type=_unit, default=0.1)
+    p.add_argument("--log-every", type=_positive, default=10)
+    p.add_argument("--eval-every", type=_positive, default=100)
+    p.add_argument("--save-every", type=_positive, default=100)
+    p.add_argument("--seed", type=int, default=0)
+
+
+def _train_system2_config(args):
+    """The TrainConfig of a train-system2 command, every argument checked."""
+    import dataclasses
+
+    from vinejax.data import datasets
+    from vinejax.system2 import losses, training, variants
+    from vinejax.system2 import model as M
+
+    try:
+        datasets.read_manifest(args.data)
+    except datasets.DatasetError as e:
+        raise UsageError(f"--data {e}") from None
+    ck = Path(args.out) / training.CHECKPOINT
+    if args.resume and not ck.exists():
+        raise UsageError(f"--resume: {ck} does not exist; nothing to resume")
+    if not args.resume and ck.exists():
+        raise UsageError(f"--out {args.out!r} holds a run ({ck}); pass --resume or another --out")
+    _output_file(str(Path(args.out) / training.METRICS), "--out", ".json")
+    model = M.LARGE if args.model == "large" else M.TINY
+    try:
+        if args.max_len is not None:
+            model = dataclasses.replace(model, max_len=args.max_len)
+        loss = losses.LossConfig(tau=args.tau, gamma=args.gamma, ema=args.ema)
+        return training.TrainConfig(
+            model=model,
+            loss=variants.loss_config(args.variant, loss),
+            variant=args.variant,
+            steps=args.steps,
+            batch_size=args.batch,
+            lr=args.lr,
+            val_fraction=args.val_fraction,
+            log_every=args.log_every,
+            eval_every=args.eval_every,
+            save_every=args.save_every,
+            seed=args.seed,
+        )
+    except ValueError as e:
+        raise UsageError(str(e)) from None
+
+
+def _train_system2(args, cfg) -> int:
+    from vinejax.data import datasets
+    from vinejax.system2 import training
+
+    ds = datasets.load(args.data)
+    data = training.prepare_data(ds, cfg)
+    rows = int(data.train.episode.shape[0])
+    print(
+        f"System 2 ({cfg.variant}) on {data.source}: {rows} training tuples, "
+        f"{int(data.val.episode.shape[0])} validation; {cfg.steps} steps of {cfg.batch_size}",
+        flush=True,
+    )
+    m = training.train(cfg, data, args.out, resume=args.resume, progress=sys.stderr)
+    last = m["val"][-1] if m["val"] else {}
+    print(
+        f"done: step {m['train'][-1]['step'] if m['train'] else 0}, validation loss "
+        f"{last.get('loss', float('nan')):.4f}; {Path(args.out) / training.CHECKPOINT}, "
+        f"{Path(args.out) / training.METRICS}"
+    )
+    return 0
+
+
 def _parser() -> argparse.ArgumentParser:
     ap = _Parser(prog="vinejax", description=__doc__, formatter_class=_Help)
     sub = ap.add_subparsers(dest="command", required=True, parser_class=_Parser)
@@ -325,7 +418,16 @@ def _parser() -> argparse.ArgumentParser:
         formatter_class=_Help,
     )
     insp.add_argument("dir", help="dataset directory")
-    for p in (demo, coll, insp):
+    sys2 = sub.add_parser(
+        "train-system2",
+        help="train the System 2 planner model on a dataset (resumable)",
+        description="Trains the System 2 model (proposals, world model, value) on the D_sys2 "
+        "tuples of a dataset, with periodic validation, atomic checkpoints and a metrics file "
+        "in --out; --resume continues an interrupted run exactly.",
+        formatter_class=_Help,
+    )
+    _add_train_system2_args(sys2)
+    for p in (demo, coll, insp, sys2):
         p.add_argument("--debug", action="store_true", help="show tracebacks")
     return ap
 
@@ -343,6 +445,7 @@ def main(argv=None) -> int:
         args = _parser().parse_args(argv)
         args.argv = argv  # provenance, kept in the manifest
         jobs = _jobs(args) if args.command in ("demo", "collect") else []
+        sys2 = _train_system2_config(args) if args.command == "train-system2" else None
     except UsageError as e:
         message = str(e)
         if not message.startswith("vinejax"):
@@ -356,6 +459,8 @@ def main(argv=None) -> int:
     try:
         if args.command == "inspect":
             return _inspect(args)
+        if args.command == "train-system2":
+            return _train_system2(args, sys2)
         for i, job in enumerate(jobs):
             if i:
                 print()

@@ -1,0 +1,593 @@
+"""System 2 model, losses, decoding, variants and training, on tiny configs.
+
+Data: a hand-built D_sys2 table of drawer episodes whose node strings are real phi
+outputs (copied from a C-engine collection), so every node parses."""
+
+import dataclasses
+import itertools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from vinejax import checkpoint
+from vinejax.data import datasets
+from vinejax.envs import registry
+from vinejax.scene import text
+from vinejax.system2 import Path, SearchConfig, SearchRoot, search, variants
+from vinejax.system2 import decode as D
+from vinejax.system2 import losses as Lo
+from vinejax.system2 import model as M
+from vinejax.system2 import training as T
+
+CFG = M.Config(d_model=32, n_layers=2, n_heads=2, n_kv_heads=1, d_ff=64, max_len=256)
+PARAMS = M.init_model(jax.random.key(0), CFG)
+TRAIN = T.TrainConfig(
+    model=CFG, steps=6, batch_size=4, warmup=2, log_every=2, eval_every=3, save_every=2
+)
+DRAWER = registry.get("drawer")
+PLUG = registry.get("plug")
+
+# ----------------------------------------------------------------------------- data
+
+N0 = (
+    "<node> gripper x8 y3 open held none spam blue medium x4 y6 x5 y7 box yellow large x7 y7 "
+    "x8 y8 drawer brown large x6 y6 x9 y12 <sep> spam on_table spam left_of box spam left_of "
+    "drawer box in_drawer drawer drawer_open </node>"
+)
+PUSHED = (
+    "<node> gripper x7 y8 open held none spam blue medium x4 y6 x5 y7 box yellow large x6 y8 "
+    "x8 y10 drawer brown large x6 y6 x9 y12 <sep> spam on_table spam left_of box spam left_of "
+    "drawer box in_drawer drawer drawer_open </node>"
+)
+HOLDING = (
+    "<node> gripper x5 y7 closed held spam spam blue medium x4 y6 x5 y7 box yellow large x6 y8 "
+    "x8 y10 drawer brown large x6 y6 x9 y12 <sep> spam left_of box spam left_of drawer box "
+    "in_drawer drawer drawer_open gripper holding spam </node>"
+)
+PUT = (
+    "<node> gripper x8 y8 open held none spam blue medium x7 y7 x8 y8 box yellow large x6 y8 "
+    "x8 y10 drawer brown large x6 y6 x9 y12 <sep> spam in_drawer box in_drawer drawer "
+    "drawer_open </node>"
+)
+CLOSED = (
+    "<node> gripper x8 y8 open held none spam blue medium x7 y9 x8 y10 box yellow large x6 y10 "
+    "x9 y12 drawer brown large x5 y8 x10 y15 <sep> spam in_drawer box in_drawer drawer "
+    "drawer_closed </node>"
+)
+HELD_EARLY = (
+    "<node> gripper x5 y6 closed held spam spam blue medium x4 y6 x5 y7 box yellow large x7 y7 "
+    "x8 y8 drawer brown large x6 y6 x9 y12 <sep> spam left_of box spam left_of drawer box "
+    "in_drawer drawer drawer_open gripper holding spam </node>"
+)
+BLOCKED = (
+    "<node> gripper x8 y7 closed held spam spam blue medium x7 y6 x9 y8 box yellow large x7 y7 "
+    "x8 y8 drawer brown large x6 y6 x9 y12 <sep> box in_drawer box left_of spam drawer left_of "
+    "spam drawer drawer_open gripper holding spam </node>"
+)
+FAILED = (
+    "<node> gripper x7 y8 open held none spam blue medium x7 y7 x9 y8 box yellow large x6 y8 "
+    "x8 y10 drawer brown large x5 y8 x10 y15 <sep> box in_drawer box left_of spam drawer "
+    "left_of spam drawer drawer_closed </node>"
+)
+INSTRUCTION = "<instr> put spam drawer close drawer </instr>"
+
+
+def _tokens(words: str, length: int) -> np.ndarray:
+    ids = text.from_words(words)
+    return np.pad(ids, (0, length - len(ids)))
+
+
+# (nodes, edges, success): a success pushes the box aside; a failure puts the can beside it
+# and closes the drawer on it. The 3-edge ones are for the first-exit targets by hand.
+EPISODES = (
+    (
+        (N0, PUSHED, HOLDING, PUT, CLOSED),
+        ("push box", "pick spam", "put spam drawer centre", "close drawer", "<done>"),
+        True,
+    ),
+    (
+        (N0, HELD_EARLY, BLOCKED, FAILED),
+        ("pick spam", "put spam drawer beside", "close drawer"),
+        False,
+    ),
+    ((N0, PUSHED, HOLDING), ("push box", "pick spam", "<done>"), True),
+    ((N0, PUSHED, HOLDING, FAILED), ("push box", "pick spam", "close drawer"), False),
+)
+
+
+def _table(episodes, s0_seed: int = 0) -> datasets.Sys2Table:
+    """A Sys2Table laid out as datasets.sys2_table lays one out."""
+    e = len(episodes)
+    node_tokens = np.zeros((e, datasets.MAX_NODES, text.NODE_LEN), np.int32)
+    edge_tokens = np.zeros((e, datasets.MAX_TUPLES, text.EDGE_LEN), np.int32)
+    next_node = np.zeros((e, datasets.MAX_TUPLES), np.int32)
+    terminal = np.zeros((e, datasets.MAX_TUPLES), bool)
+    reward = np.zeros((e, datasets.MAX_TUPLES), np.float32)
+    rows_e, rows_k = [], []
+    for i, (nodes, edges, success) in enumerate(episodes):
+        for k, n in enumerate(nodes):
+            node_tokens[i, k] = _tokens(n, text.NODE_LEN)
+        for k, word in enumerate(edges):
+            edge_tokens[i, k] = _tokens(f"<edge> {word} </edge>", text.EDGE_LEN)
+            next_node[i, k] = k if word == "<done>" else k + 1
+            rows_e.append(i)
+            rows_k.append(k)
+        terminal[i, len(edges) - 1] = True
+        reward[i, len(edges) - 1] = float(success)
+    s0 = np.asarray(jax.random.normal(jax.random.key(s0_seed), (e, DRAWER.obs_dim)))
+    instruction = np.stack([_tokens(INSTRUCTION, text.INSTR_LEN)] * e)
+    return datasets.Sys2Table(
+        episode=jnp.asarray(rows_e, jnp.int32),
+        k=jnp.asarray(rows_k, jnp.int32),
+        node_tokens=jnp.asarray(node_tokens),
+        edge_tokens=jnp.asarray(edge_tokens),
+        next_node=jnp.asarray(next_node),
+        terminal=jnp.asarray(terminal),
+        reward=jnp.asarray(reward),
+        instruction=jnp.asarray(instruction),
+        s0=jnp.asarray(s0, jnp.float32),
+    )
+
+
+TABLE = _table(EPISODES)
+ALL_ROWS = jnp.arange(TABLE.episode.shape[0])
+_rows = jax.jit(lambda batch: Lo.training_rows(batch, CFG.max_len))
+_forward = jax.jit(lambda p, i, s, b: M.apply_model(p, CFG, i, s, b))
+
+
+# ----------------------------------------------------------------------------- model
+
+
+def _random_rows(key, b=2, t=48):
+    k1, k2, k3 = jax.random.split(key, 3)
+    body = jax.random.randint(k1, (b, t), text.SEP + 1, text.VOCAB_SIZE)
+    body = jnp.where(jax.random.uniform(k2, (b, t)) < 0.3, text.PAD, body)  # invisible
+    instruction = jnp.asarray(np.stack([_tokens(INSTRUCTION, text.INSTR_LEN)] * b))
+    return instruction, jax.random.normal(k3, (b, DRAWER.obs_dim)), body
+
+
+def test_config_rejects_bad_sizes():
+    with pytest.raises(ValueError, match="n_heads"):
+        M.Config(d_model=30, n_heads=4)
+    with pytest.raises(ValueError, match="max_len"):
+        M.Config(max_len=50)
+    with pytest.raises(ValueError, match="s0 has 200 features"):
+        M.apply_model(
+            PARAMS,
+            CFG,
+            *_random_rows(jax.random.key(0))[:1],
+            jnp.zeros((2, 200)),
+            jnp.zeros((2, 4), jnp.int32),
+        )
+
+
+def test_prefill_and_decode_steps_match_the_full_forward_pass():
+    instruction, s0, body = _random_rows(jax.random.key(1))
+    full = _forward(PARAMS, instruction, s0, body)
+    split = 20
+    prefill = jax.jit(lambda i, s, b: M.prefill(PARAMS, CFG, i, s, b, extra=28))
+    state, first = prefill(instruction, s0, body[:, :split])
+    visible = np.asarray(body) != text.PAD
+    for b in range(2):
+        last = np.nonzero(visible[b, :split])[0].max()
+        np.testing.assert_allclose(first.logits[b], full.logits[b, last], atol=1e-5)
+    step = jax.jit(lambda s, t: M.decode_step(PARAMS, CFG, s, t))
+    for t in range(split, body.shape[1]):
+        state, h = step(state, body[:, t])
+        for b in np.nonzero(visible[:, t])[0]:
+            np.testing.assert_allclose(h.logits[b], full.logits[b, t], atol=1e-5)
+            np.testing.assert_allclose(h.value[b], full.value[b, t], atol=1e-6)
+            np.testing.assert_allclose(h.failure[b], full.failure[b, t], atol=1e-5)
+
+
+def test_padding_is_invisible_so_compacted_rows_agree_with_fixed_slots():
+    instruction, s0, body = _random_rows(jax.random.key(2))
+    full = _forward(PARAMS, instruction, s0, body)
+    compacted, where = M.compact(body, body.shape[1])
+    packed = _forward(PARAMS, instruction, s0, compacted)
+    for b, t in zip(*np.nonzero(np.asarray(where) >= 0)):
+        np.testing.assert_allclose(packed.logits[b, where[b, t]], full.logits[b, t], atol=1e-5)
+
+
+def test_body_is_causal_and_the_prefix_reaches_every_position():
+    instruction, s0, body = _random_rows(jax.random.key(3))
+    base = _forward(PARAMS, instruction, s0, body)
+    later = _forward(PARAMS, instruction, s0, body.at[:, 30].set(text.NODE))
+    np.testing.assert_array_equal(base.logits[:, :30], later.logits[:, :30])
+    assert not np.allclose(base.logits[:, 30:], later.logits[:, 30:])
+    # s0 is the last prefix token: the instruction tokens before it see it (bidirectional).
+    h1, *_ = M._run(PARAMS, CFG, instruction, s0, body, None)
+    h2, *_ = M._run(PARAMS, CFG, instruction, s0 + 1.0, body, None)
+    assert not np.allclose(h1[:, 0], h2[:, 0])
+
+
+# ----------------------------------------------------------------------------- losses
+
+
+@jax.jit
+def _fit_expectile(y, tau):
+    """Gradient descent on a scalar V under the mean expectile loss of targets y."""
+    grad = jax.grad(lambda v: jnp.mean(Lo.expectile(y - v, tau)))
+    return jax.lax.fori_loop(0, 3000, lambda _, v: v - 0.5 * grad(v), jnp.float32(0.5))
+
+
+@pytest.mark.parametrize("tau", [0.3, 0.5, 0.7])
+def test_expectile_loss_drives_a_scalar_to_the_tau_expectile_of_bernoulli_targets(tau):
+    for i, p in enumerate((0.2, 0.5, 0.9)):
+        y = jax.random.bernoulli(jax.random.key(i), p, (20_000,)).astype(jnp.float32)
+        p_hat = float(y.mean())
+        v = float(_fit_expectile(y, tau))
+        want = tau * p_hat / (tau * p_hat + (1 - tau) * (1 - p_hat))
+        assert abs(v - want) < 1e-4, (tau, p, v, want)
+        assert abs(p_hat - p) < 0.02  # and the sample is the Bernoulli(p) it claims
+
+
+def test_expectile_weighs_under_and_over_estimates_by_tau():
+    u = jnp.array([2.0, -2.0])
+    np.testing.assert_allclose(Lo.expectile(u, 0.7), [0.7 * 4, 0.3 * 4], rtol=1e-6)
+
+
+@pytest.mark.parametrize("episode, terminal_y", [(2, 1.0), (3, 0.0)])
+def test_first_exit_targets_of_a_three_edge_episode_match_by_hand(episode, terminal_y):
+    gamma = 0.9
+    rows = jnp.nonzero(TABLE.episode == episode)[0]
+    batch = datasets.sys2_batch(TABLE, rows)
+    r = _rows(batch)
+    body = np.asarray(r.body)
+    v_target = np.array([0.2, 0.6, 0.8, 0.4])  # V_target of n_0 .. n_3, by hand
+    # V_target read at a position: the value of the node whose </node> sits there.
+    ends = [np.nonzero(row == text.END_NODE)[0] for row in body]
+    for i in range(3):
+        assert body[i, r.node_end[i]] == text.END_NODE
+        assert list(ends[i]).index(int(r.node_end[i])) == i  # the </node> of n_k
+    next_v = np.array(
+        [v_target[list(ends[i]).index(int(r.next_end[i]))] for i in range(3)], np.float32
+    )
+    y = Lo.td_targets(batch.reward, batch.terminal, jnp.asarray(next_v), gamma)
+    np.testing.assert_allclose(y, [gamma * 0.6, gamma * 0.8, terminal_y], rtol=1e-6)
+
+
+def test_training_rows_target_exactly_the_edge_and_next_node_tokens():
+    batch = datasets.sys2_batch(TABLE, ALL_ROWS)
+    r = _rows(batch)
+    assert not np.any(r.overflow)
+    for i in range(len(ALL_ROWS)):
+        e, k = int(TABLE.episode[i]), int(batch.k[i])
+        nodes, edges, _ = EPISODES[e]
+        want = f"<edge> {edges[k]} </edge>" + ("" if edges[k] == "<done>" else " " + nodes[k + 1])
+        got = text.to_words(np.asarray(r.body[i])[np.asarray(r.target[i])])
+        assert got == want
+
+
+def test_loss_is_finite_and_the_failure_target_marks_failed_transitions():
+    table = _data().val  # the shapes of the training fixture's validation: one compile
+    rows = jnp.arange(TRAIN.batch_size)
+    m = T.eval_step(PARAMS, PARAMS, table, rows, jnp.ones(len(rows)), None, cfg=TRAIN)
+    assert np.isfinite(float(m["loss"])) and float(m["lm"]) > 0
+    batch = datasets.sys2_batch(TABLE, ALL_ROWS)
+    failed = np.asarray(batch.terminal & (batch.reward == 0))
+    assert failed.sum() == 2  # the two failure episodes' last tuples
+
+
+# ----------------------------------------------------------------------------- beam search
+
+V_TOY, L_TOY = 4, 3
+
+
+def _toy(key):
+    """A decoder whose next-token logits depend on the whole prefix (through a carry);
+    returns it for beam_search and its parts for the numpy reference."""
+    ka, kb, ke, k0, kh, km = jax.random.split(key, 6)
+    a = jax.random.normal(ka, (5, 5))
+    bm = 2.0 * jax.random.normal(kb, (5, V_TOY))
+    emb = jax.random.normal(ke, (V_TOY, 5))
+    h0 = jax.random.normal(kh, (2, 5))  # two rows
+    allowed_tab = jax.random.uniform(km, (L_TOY, V_TOY, V_TOY)) < 0.7  # [i, prev, tok]
+
+    def step(h, parents, tokens):
+        h = jnp.tanh(h[parents] @ a + emb[tokens])
+        return h, h @ bm
+
+    def allowed(prefix, i):
+        prev = jnp.where(i > 0, prefix[:, jnp.maximum(i - 1, 0)], 0)
+        return allowed_tab[i, prev]
+
+    return step, h0, h0 @ bm, allowed, (a, bm, emb, h0, allowed_tab)
+
+
+def _np_log_softmax(logits, ok):
+    z = np.where(ok, logits, -np.inf)
+    z = z - z[ok].max()
+    return np.where(ok, z - np.log(np.exp(z[ok]).sum()), -np.inf)
+
+
+def _toy_prefix_scores(toy_parts, row, prefix):
+    """Brute force in numpy: the masked log-probability of a token prefix of one row."""
+    a, bm, emb, h0, tab = (np.asarray(x, np.float64) for x in toy_parts)
+    h, total = h0[row], 0.0
+    for i, tok in enumerate(prefix):
+        total += _np_log_softmax(h @ bm, tab[i, prefix[i - 1] if i else 0] > 0)[tok]
+        h = np.tanh(h @ a + emb[tok])
+    return total
+
+
+@pytest.fixture(scope="module")
+def toy():
+    step, h0, logits0, allowed, parts = _toy(jax.random.key(7))
+    scores = [
+        {
+            q: _toy_prefix_scores(parts, row, q)
+            for q in itertools.product(range(V_TOY), repeat=L_TOY)
+        }
+        for row in range(2)
+    ]
+    return step, h0, logits0, allowed, parts, scores
+
+
+def _beam(toy, width):
+    step, h0, logits0, allowed, _, _ = toy
+    run = jax.jit(lambda c, l0: D.beam_search(step, c, l0, allowed, width, L_TOY))
+    return run(jnp.repeat(h0, width, 0), logits0)
+
+
+def test_wide_beam_search_returns_exactly_the_top_k_of_a_brute_force_enumeration(toy):
+    width = V_TOY ** (L_TOY - 1)  # nothing is pruned before the last token
+    tokens, logp, valid = _beam(toy, width)
+    for row, scores in enumerate(toy[5]):
+        finite = sorted(((s, q) for q, s in scores.items() if s > -np.inf), reverse=True)
+        k = min(width, len(finite))
+        assert int(valid[row].sum()) == k
+        got = [tuple(int(x) for x in tokens[row, j]) for j in range(k)]
+        assert got == [q for _, q in finite[:k]]
+        np.testing.assert_allclose(logp[row, :k], [s for s, _ in finite[:k]], atol=1e-5)
+
+
+def test_narrow_beam_search_keeps_the_best_prefixes_at_every_step(toy):
+    width = 3
+    tokens, logp, valid = _beam(toy, width)
+    for row, scores in enumerate(toy[5]):
+        # Reference: keep the best `width` prefixes by their brute-force scores, token by token.
+        beams = [()]
+        for _ in range(L_TOY):
+            cands = {}
+            for b in beams:
+                for tok in range(V_TOY):
+                    s = _toy_prefix_scores(toy[4], row, b + (tok,))
+                    if s > -np.inf:
+                        cands[b + (tok,)] = s
+            beams = sorted(cands, key=lambda q: -cands[q])[:width]
+        got = [tuple(int(x) for x in tokens[row, j]) for j in range(int(valid[row].sum()))]
+        assert got == beams
+        np.testing.assert_allclose(logp[row, : len(beams)], [scores[q] for q in beams], atol=1e-5)
+
+
+# ----------------------------------------------------------------------------- constrained edges
+
+J = 4
+DEPTH = 2
+
+
+def _problem(node_words: str):
+    node = jnp.asarray(_tokens(node_words, text.NODE_LEN))
+    root = SearchRoot(
+        node=node,
+        instruction=jnp.asarray(_tokens(INSTRUCTION, text.INSTR_LEN)),
+        state=jnp.zeros(DRAWER.obs_dim),
+    )
+    nodes = jnp.zeros((1, DEPTH + 1, text.NODE_LEN), jnp.int32).at[0, 0].set(node)
+    path = Path(
+        nodes=nodes,
+        edges=jnp.zeros((1, DEPTH, text.EDGE_LEN), jnp.int32),
+        length=jnp.zeros((1,), jnp.int32),
+        node_ids=jnp.full((1, DEPTH + 1), -1, jnp.int32),
+    )
+    return root, path
+
+
+_MODELS = {t.name: D.search_models(CFG, t, J) for t in (DRAWER, PLUG)}
+_candidates = jax.jit(D.edge_candidates, static_argnums=0)
+_init = jax.jit(M.init_model, static_argnums=1)
+_propose = {
+    name: jax.jit(lambda p, r, pa, m=m: m.propose(p, None, r, pa)) for name, m in _MODELS.items()
+}
+
+
+def test_edge_candidates_follow_the_grammar_and_the_node():
+    tokens, valid = _candidates(DRAWER, jnp.asarray(_tokens(HOLDING, text.NODE_LEN)))
+    words = {text.to_words(t) for t, v in zip(np.asarray(tokens), np.asarray(valid)) if v}
+    assert "<edge> pick spam </edge>" not in words  # spam is held
+    assert "<edge> pick box </edge>" in words and "<edge> <done> </edge>" in words
+    assert "<edge> put spam drawer beside </edge>" in words
+    assert all(not w.startswith("<edge> insert") for w in words)
+
+
+@jax.jit
+def _teacher_forced(params, root, path, edges):
+    """Masked log-probability of each edge int[J, E] after the path, from one full forward
+    pass over history + edge (no cache, no beam)."""
+    j, e = edges.shape
+    body = D.path_body(path)
+    seq = jnp.concatenate([jnp.repeat(body, j, 0), edges], 1)
+    tile = lambda x: jnp.broadcast_to(x, (j,) + x.shape)
+    full = M.apply_model(params, CFG, tile(root.instruction), tile(root.state), seq)
+    last = jnp.max(jnp.where(body[0] != text.PAD, jnp.arange(body.shape[1]), -1))
+    t = body.shape[1]
+    # token i of the edge is chosen from the logits of the slot before it
+    logits = jnp.concatenate([full.logits[:, last][:, None], full.logits[:, t : t + e - 1]], 1)
+    cands, cvalid = D.edge_candidates(DRAWER, path.nodes[0, 0])
+    allowed = D.prefix_allowed(jnp.repeat(cands[None], j, 0), jnp.repeat(cvalid[None], j, 0))
+    ok = jnp.stack([allowed(edges, i) for i in range(e)], 1)
+    lp = D.masked_log_softmax(logits, ok)
+    return jnp.take_along_axis(lp, edges[..., None], -1)[..., 0].sum(-1)
+
+
+def test_proposal_log_probabilities_match_teacher_forced_scoring():
+    root, path = _problem(N0)
+    tokens, prob, done, valid = _propose["drawer"](PARAMS, root, path)
+    assert bool(valid[0].all())  # the root has more than J valid edges
+    want = _teacher_forced(PARAMS, root, path, tokens[0])
+    np.testing.assert_allclose(np.log(prob[0]), want, atol=1e-4)
+    assert np.all(np.diff(np.asarray(prob[0])) <= 0)  # best first
+    np.testing.assert_array_equal(done[0], tokens[0, :, 1] == text.DONE_TOKEN)
+    assert len({tuple(np.asarray(t)) for t in tokens[0]}) == J  # distinct edges
+
+
+def _node_words(task, present, held, boxes):
+    head = f"<node> gripper x3 y3 {'closed' if held else 'open'} held {held or 'none'}"
+    objects = " ".join(
+        f"{c} white little x{b} y{b} x{b + 1} y{b + 1}"
+        for c, b in sorted(zip(present, boxes), key=lambda cb: task.classes.index(cb[0]))
+    )
+    rel = f"gripper holding {held}" if held else ""
+    return f"{head} {objects} <sep> {rel} </node>"
+
+
+@st.composite
+def _nodes(draw):
+    task = draw(st.sampled_from([DRAWER, PLUG]))
+    present = draw(st.lists(st.sampled_from(task.classes), unique=True, max_size=6))
+    graspable = [c for c in present if c in task.graspable]
+    held = draw(st.sampled_from([None] + graspable))
+    boxes = draw(st.lists(st.integers(0, 14), min_size=len(present), max_size=len(present)))
+    return task, _node_words(task, present, held, boxes), held, draw(st.integers(0, 2**16))
+
+
+@settings(max_examples=20, deadline=None)
+@given(_nodes())
+def test_constrained_decoding_never_names_an_object_absent_from_the_node(case):
+    task, words, held, seed = case
+    params = _init(jax.random.key(seed), CFG)
+    root, path = _problem(words)
+    tokens, prob, done, valid = _propose[task.name](params, root, path)
+    graph = text.parse_node(root.node)
+    n_valid = int(np.asarray(_candidates(task, root.node)[1]).sum())
+    assert int(valid.sum()) == min(J, n_valid)  # a beam as wide as the grammar misses none
+    for j in np.nonzero(np.asarray(valid[0]))[0]:
+        verb, obj, _ = text.parse_edge(tokens[0, j], task, graph)  # raises if absent
+        if verb != text.DONE:
+            named = text.to_words(tokens[0, j]).split()[2]
+            assert named in words.split()
+            if task.verbs[0][0] in ("grasp", "pick") and verb == task.verb_ids[0]:
+                assert named != held
+
+
+# ----------------------------------------------------------------------------- search
+
+
+@pytest.mark.slow
+def test_search_plans_with_the_model_adapters():
+    models = dataclasses.replace(_MODELS["drawer"], params=PARAMS)
+    cfg = SearchConfig(
+        iterations=2,
+        frontier=1,
+        width=2,
+        node_len=text.NODE_LEN,
+        edge_len=text.EDGE_LEN,
+        proposals=J,
+        max_depth=DEPTH,
+    )
+    root, _ = _problem(N0)
+    plan, tree = jax.jit(search, static_argnames="cfg")(models, root, jax.random.key(0), cfg)
+    assert int(tree.cursor) >= 2
+    node = text.parse_node(root.node)
+    text.parse_edge(plan.edges[0], DRAWER, node)  # the first edge is valid from the root
+    assert 0.0 <= float(plan.value) <= 1.0
+
+
+# ----------------------------------------------------------------------------- variants
+
+
+def test_variants_map_to_their_data_and_search():
+    base = SearchConfig(iterations=4, frontier=2, width=3, node_len=8, edge_len=4)
+    assert variants.search_config("full", base).variant == "full"
+    assert variants.search_config("tree", base).variant == "tree"
+    chain = variants.search_config("chain", base)
+    assert (chain.variant, chain.frontier, chain.width) == ("chain", 1, 1)
+    success = np.array([True, False, True, False])
+    np.testing.assert_array_equal(variants.select_episodes("full", success, [0, 1, 3]), [0, 1, 3])
+    np.testing.assert_array_equal(variants.select_episodes("tree", success, [0, 1, 3]), [0])
+    assert variants.loss_config("chain").value_weight == 0.0
+    assert variants.loss_config("full").value_weight > 0.0
+    with pytest.raises(ValueError, match="unknown System 2 variant 'bush'"):
+        variants.variant("bush")
+
+
+# ----------------------------------------------------------------------------- training
+
+
+def _data():
+    train = _table(EPISODES * 2)
+    val = _table(EPISODES[:2], s0_seed=1)
+    stats = {"mean": jnp.zeros(DRAWER.obs_dim), "std": jnp.ones(DRAWER.obs_dim)}
+    return T.Data(train, val, stats, digest="synthetic", source="synthetic drawer table")
+
+
+def test_rows_at_follows_the_shuffled_batches_of_datasets():
+    key = jax.random.key(3)
+    want = list(datasets.batches(10, 3, key, epochs=2))
+    got = [T.rows_at(s, 10, 3, key) for s in range(6)]
+    for a, b in zip(got, want):
+        np.testing.assert_array_equal(a, b)
+
+
+@pytest.fixture(scope="module")
+def uninterrupted(tmp_path_factory):
+    out = tmp_path_factory.mktemp("full")
+    metrics = T.train(TRAIN, _data(), out, progress=None)
+    return out, metrics
+
+
+def test_training_resumes_to_the_parameters_of_an_uninterrupted_run(uninterrupted, tmp_path):
+    full_dir, metrics = uninterrupted
+    T.train(TRAIN, _data(), tmp_path, progress=None, stop_at=3)
+    stopped, _ = T.load(tmp_path / T.CHECKPOINT, TRAIN)
+    assert int(stopped.step) == 3
+    T.train(TRAIN, _data(), tmp_path, resume=True, progress=None)
+    a, _ = T.load(full_dir / T.CHECKPOINT, TRAIN)
+    b, _ = T.load(tmp_path / T.CHECKPOINT, TRAIN)
+    assert int(a.step) == int(b.step) == TRAIN.steps
+    for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b)):
+        np.testing.assert_array_equal(x, y)
+    # and the run moved: the parameters are not the initial ones
+    init = T.init_train_state(jax.random.fold_in(jax.random.key(TRAIN.seed), 0), TRAIN)
+    assert not np.array_equal(init.params["value"]["w"], a.params["value"]["w"])
+    assert [r["step"] for r in metrics["train"]] == [2, 4, 6]
+    assert [r["step"] for r in metrics["val"]] == [3, 6]
+
+
+def test_a_corrupt_checkpoint_names_the_file(uninterrupted, tmp_path):
+    src = uninterrupted[0] / T.CHECKPOINT
+    bad = tmp_path / T.CHECKPOINT
+    raw = bytearray(src.read_bytes())
+    raw[-10] ^= 0xFF
+    bad.write_bytes(bytes(raw))
+    with pytest.raises(checkpoint.CheckpointError, match=str(bad)):
+        T.load(bad, TRAIN)
+    bad.write_bytes(bytes(raw[:100]))
+    with pytest.raises(checkpoint.CheckpointError, match="truncated"):
+        T.load(bad, TRAIN)
+
+
+def test_a_checkpoint_of_another_config_names_the_file_and_the_difference(uninterrupted):
+    path = uninterrupted[0] / T.CHECKPOINT
+    other = dataclasses.replace(TRAIN, model=dataclasses.replace(CFG, d_ff=48))
+    with pytest.raises(checkpoint.CheckpointError, match=f"{path}.*params/"):
+        T.load(path, other)
+    lr = dataclasses.replace(TRAIN, lr=1e-3)
+    with pytest.raises(checkpoint.CheckpointError, match="lr: checkpoint 0.0003, requested 0.001"):
+        T.load(path, lr)
+
+
+def test_a_fresh_run_refuses_to_overwrite_a_checkpoint(uninterrupted):
+    with pytest.raises(checkpoint.CheckpointError, match="exists"):
+        T.train(TRAIN, _data(), uninterrupted[0], progress=None)
+
+
+def test_training_checks_the_context_against_the_data():
+    short = dataclasses.replace(TRAIN, model=dataclasses.replace(CFG, max_len=120))
+    with pytest.raises(ValueError, match="synthetic drawer table: an episode's history holds"):
+        T.check_data(_data(), short)

@@ -1,0 +1,325 @@
+"""Decoding with the System 2 model: constrained beam search for edges, greedy nodes, and
+the `SearchModels` adapters that let `search.py` plan with a trained model.
+
+Edges. Every edge a task can take is one of a few (verb, object, target) triples
+(`edge_triples`); for a node, `edge_candidates` lays each out as `text.serialise_edge`
+does and marks it valid when
+- its verb is one of the task's, with an object role that verb takes (the triples);
+- the object (and an insert's socket) exists in the node;
+- a grasp / pick does not name the object already held.
+`<edge> <done> </edge>` is always a candidate. Beam search then allows, after a prefix,
+exactly the tokens that continue some valid candidate, so every finished beam is a
+valid edge; token log-probabilities are renormalised over the allowed tokens, so the
+edge probabilities of a node sum to one over its valid edges.
+
+Nodes. Greedy: the first token is `<node>`, `<pad>` follows `</node>`, the last slot is
+`</node>` if none came earlier, and no token that cannot be in a node string is emitted.
+
+Shapes: n rows, W beam width (= J proposals), E = EDGE_LEN, L = NODE_LEN, V vocabulary,
+C candidate edges of a task.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from vinejax.envs import base as env_base
+from vinejax.envs import registry
+from vinejax.scene import graph as G
+from vinejax.scene import text
+from vinejax.system2 import model as M
+from vinejax.system2.base import Path, SearchModels, SearchRoot
+
+# ----------------------------------------------------------------------------- beam search
+
+
+def masked_log_softmax(logits, allowed):
+    """log-probabilities renormalised over allowed tokens; -inf elsewhere (and on rows
+    that allow nothing, without NaN)."""
+    lp = jax.nn.log_softmax(jnp.where(allowed, logits, -1e30), -1)
+    return jnp.where(allowed, lp, -jnp.inf)
+
+
+def beam_search(step, carry, logits0, allowed, width: int, length: int):
+    """Batched beam search with a static width.
+
+    Args:
+      step: (carry, parents int[n W], tokens int[n W]) -> (carry, logits float[n W, V]);
+        reorders the carry's beams by `parents` (flat row indices), then feeds `tokens`.
+      carry: the decoder state of n W beams (row r's beams at r W .. r W + W - 1).
+      logits0: float[n, V], logits of the first token (from the prefill).
+      allowed: (prefix int[n W, length], i) -> bool[n W, V], tokens allowed at step i after
+        prefix[:, :i].
+      width, length: W and the number of tokens per sequence.
+
+    Returns:
+      tokens int[n, W, length], logp float[n, W] (sum of the chosen tokens' masked
+      log-probabilities, best first; -inf for beams holding no allowed sequence) and
+      valid bool[n, W].
+    """
+    n, v = logits0.shape
+    w = width
+    scores = jnp.where(jnp.arange(w) == 0, 0.0, -jnp.inf)[None].repeat(n, 0)  # one live beam
+    logits = jnp.repeat(logits0[:, None], w, 1)
+    tokens = jnp.zeros((n, w, length), jnp.int32)
+    offsets = (jnp.arange(n) * w)[:, None]
+
+    def body(i, state):
+        carry, logits, tokens, scores = state
+        ok = allowed(tokens.reshape(n * w, length), i).reshape(n, w, v)
+        cand = scores[..., None] + masked_log_softmax(logits, ok)
+        best, idx = jax.lax.top_k(cand.reshape(n, w * v), w)
+        parent, tok = idx // v, (idx % v).astype(jnp.int32)
+        tokens = jnp.take_along_axis(tokens, parent[..., None], 1)
+        tokens = tokens.at[:, :, i].set(tok)
+        # The last token needs no forward pass.
+        carry, new_logits = jax.lax.cond(
+            i < length - 1,
+            lambda: step(carry, (parent + offsets).reshape(-1), tok.reshape(-1)),
+            lambda: (carry, logits.reshape(n * w, v)),
+        )
+        return carry, new_logits.reshape(n, w, v), tokens, best
+
+    _, _, tokens, scores = jax.lax.fori_loop(0, length, body, (carry, logits, tokens, scores))
+    return tokens, scores, scores > -jnp.inf
+
+
+# ----------------------------------------------------------------------------- edge grammar
+
+_GRASP, _INSERT, _PICK = (env_base.VERBS.index(v) for v in ("grasp", "insert", "pick"))
+_TARGETS = {"insert": len(G.SOCKETS), "put": len(text.SPOTS)}
+_OBJECT_SLOTS = G.GraphConfig().max_objects
+if text.node_len(G.GraphConfig()) != text.NODE_LEN:
+    raise RuntimeError("decode reads nodes of the default GraphConfig layout")
+
+# token id -> class id (-1: not a class word)
+_CLASS_OF_TOKEN = np.full(text.VOCAB_SIZE, -1, np.int32)
+_CLASS_OF_TOKEN[text.CLASS_TOKEN] = np.arange(len(G.CLASSES))
+
+
+def edge_triples(task) -> np.ndarray:
+    """int32[C, 3] every (verb, object, target) of the task's grammar, then <done>."""
+    task = registry.get(task)
+    out = []
+    for verb, roles in task.verbs:
+        vid = env_base.VERBS.index(verb)
+        for obj in roles:
+            for target in range(_TARGETS.get(verb, 1)):
+                out.append((vid, obj, target))
+    out.append((text.DONE, 0, 0))
+    return np.array(out, np.int32)
+
+
+def node_facts(node) -> tuple[jax.Array, jax.Array]:
+    """What the edge masks need from a node string int[L]: (present bool[len(CLASSES)],
+    held class int32[], -1 for none). Robust to malformed strings (a decoded node)."""
+    node = jnp.asarray(node)
+    sep = jnp.argmax(node == text.SEP)
+    sep = jnp.where(jnp.any(node == text.SEP), sep, node.shape[0])
+    starts = text.HEADER_LEN + text.OBJECT_LEN * jnp.arange(_OBJECT_SLOTS)
+    cls = jnp.asarray(_CLASS_OF_TOKEN)[node[jnp.minimum(starts, node.shape[0] - 1)]]
+    ok = (starts < sep) & (cls >= 0)
+    present = (
+        jnp.zeros(len(G.CLASSES), bool)
+        .at[jnp.where(ok, cls, len(G.CLASSES))]
+        .set(True, mode="drop")
+    )
+    held = jnp.asarray(_CLASS_OF_TOKEN)[node[6]]
+    return present, held
+
+
+def edge_candidates(task, node) -> tuple[jax.Array, jax.Array]:
+    """(tokens int[C, E], valid bool[C]) of the task's edges from node int[L]."""
+    task = registry.get(task)
+    triples = jnp.asarray(edge_triples(task))
+    present, held = node_facts(node)
+    # The one node field serialise_edge reads: which classes are there (by class id,
+    # the canonical order, so the first of a role is the one edge_object_class picks).
+    classes = jnp.arange(len(G.CLASSES), dtype=jnp.int32)
+    graph = dataclasses.replace(_EMPTY_GRAPH, obj_class=classes, obj_valid=present)
+    tokens = jax.vmap(lambda e: text.serialise_edge(e, task, graph))(triples)
+    obj_class = jax.vmap(lambda e: text.edge_object_class(e, task, graph))(triples)
+    verb, target = triples[:, 0], triples[:, 2]
+    socket = jnp.asarray(G.SOCKET_CLASSES)[jnp.clip(target, 0, len(G.SOCKETS) - 1)]
+    valid = (
+        (obj_class >= 0)
+        & ((verb != _INSERT) | present[socket])
+        & ~(((verb == _GRASP) | (verb == _PICK)) & (obj_class == held))
+    )
+    return tokens, valid | (verb == text.DONE)
+
+
+_n = len(G.CLASSES)
+_EMPTY_GRAPH = G.SceneGraph(
+    obj_class=np.zeros(_n, np.int32),
+    obj_colour=np.zeros(_n, np.int32),
+    obj_size=np.zeros(_n, np.int32),
+    obj_box=np.zeros((_n, 4), np.int32),
+    obj_valid=np.zeros(_n, bool),
+    gripper_xy=np.zeros(2, np.int32),
+    gripper_open=np.bool_(True),
+    held=np.int32(G.NONE),
+    rel_subject=np.zeros(1, np.int32),
+    rel_predicate=np.zeros(1, np.int32),
+    rel_object=np.zeros(1, np.int32),
+    rel_valid=np.zeros(1, bool),
+)
+
+
+def prefix_allowed(candidates, valid):
+    """The `allowed` function of beam_search for candidate strings [n W, C, E] and valid
+    bool[n W, C]: tokens continuing some valid candidate that matches the prefix."""
+
+    def allowed(prefix, i):
+        e = candidates.shape[-1]
+        before = jnp.arange(e) < i
+        match = jnp.all((candidates == prefix[:, None, :]) | ~before, -1) & valid  # [nW, C]
+        nxt = jax.lax.dynamic_index_in_dim(candidates, i, 2, keepdims=False)  # [nW, C]
+        hits = jax.nn.one_hot(nxt, text.VOCAB_SIZE, dtype=bool) & match[..., None]
+        return jnp.any(hits, 1)
+
+    return allowed
+
+
+# ----------------------------------------------------------------------------- model decoding
+
+
+def decode_edges(params, cfg: M.Config, task, instruction, s0, body, node, width: int):
+    """Beam search of `width` edges after each row's history.
+
+    instruction int[n, I], s0 float[n, D], body int[n, T] (ending with the node the edge
+    leaves), node int[n, L] (that node). Returns (tokens int[n, W, E], logp float[n, W],
+    valid bool[n, W]), best first.
+    """
+    e = text.EDGE_LEN
+    cands, cvalid = jax.vmap(lambda x: edge_candidates(task, x))(node)
+    state, heads = M.prefill(params, cfg, instruction, s0, body, extra=e)
+    state = M.take_rows(state, jnp.repeat(jnp.arange(node.shape[0]), width))
+
+    def step(carry, parents, tokens):
+        carry, h = M.decode_step(params, cfg, M.take_rows(carry, parents), tokens)
+        return carry, h.logits
+
+    allowed = prefix_allowed(jnp.repeat(cands, width, 0), jnp.repeat(cvalid, width, 0))
+    return beam_search(step, state, heads.logits, allowed, width, e)
+
+
+# Tokens that never appear inside a node string.
+_NOT_IN_NODE = np.zeros(text.VOCAB_SIZE, bool)
+_NOT_IN_NODE[
+    [
+        text.PAD,
+        text.BOS,
+        text.EOS,
+        text.INSTR,
+        text.END_INSTR,
+        text.NODE,
+        text.EDGE,
+        text.END_EDGE,
+        text.DONE_TOKEN,
+    ]
+] = True
+
+
+def node_allowed(i, ended, length: int) -> jax.Array:
+    """bool[n, V]: tokens allowed at step i of a node whose rows have `ended` (bool[n])."""
+    v = jnp.arange(text.VOCAB_SIZE)
+    first = jnp.where(i == 0, v == text.NODE, ~jnp.asarray(_NOT_IN_NODE))
+    last = jnp.where(i == length - 1, v == text.END_NODE, first)
+    return jnp.where(ended[:, None], (v == text.PAD)[None], last[None])
+
+
+def decode_node(params, cfg: M.Config, instruction, s0, body):
+    """Greedy node after each row's history (ending with an edge).
+
+    Returns (node int[n, L], value float[n] and failure logit float[n] read at its
+    `</node>`)."""
+    n, length = body.shape[0], text.NODE_LEN
+    state, heads = M.prefill(params, cfg, instruction, s0, body, extra=length)
+
+    def body_fn(i, carry):
+        state, logits, out, ended, value, failure = carry
+        ok = node_allowed(i, ended, length)
+        tok = jnp.argmax(jnp.where(ok, logits, -jnp.inf), -1).astype(jnp.int32)
+        out = out.at[:, i].set(tok)
+        state, h = M.decode_step(params, cfg, state, tok)
+        closing = tok == text.END_NODE
+        value = jnp.where(closing, h.value, value)
+        failure = jnp.where(closing, h.failure, failure)
+        return state, h.logits, out, ended | closing, value, failure
+
+    init = (
+        state,
+        heads.logits,
+        jnp.zeros((n, length), jnp.int32),
+        jnp.zeros((n,), bool),
+        jnp.zeros((n,), jnp.float32),
+        jnp.zeros((n,), jnp.float32),
+    )
+    _, _, out, _, value, failure = jax.lax.fori_loop(0, length, body_fn, init)
+    return out, value, failure
+
+
+# ----------------------------------------------------------------------------- SearchModels
+
+
+def path_body(path: Path, edge: jax.Array | None = None) -> jax.Array:
+    """int[n, T] fixed-slot body n_0 e_0 ... n_d of each path (and `edge` after n_d).
+
+    Path slots past `length` hold zeros = `<pad>`, which the model does not see."""
+    edges = jnp.concatenate([path.edges, jnp.zeros_like(path.edges[:, :1])], 1)
+    if edge is not None:
+        at = jnp.arange(edges.shape[1])[None, :, None] == path.length[:, None, None]
+        edges = jnp.where(at, edge[:, None, :], edges)
+    nodes = path.nodes
+    b, n, _ = nodes.shape
+    pairs = jnp.concatenate([nodes, edges[:, :n]], -1).reshape(b, -1)
+    return pairs if edge is not None else pairs[:, : -edges.shape[-1]]
+
+
+def search_models(
+    cfg: M.Config, task, proposals: int, state_stats: dict | None = None, params=None
+) -> SearchModels:
+    """The three SearchModels calls served by the System 2 model of `cfg` for `task`.
+
+    propose: constrained beam search of `proposals` edges, P(e | path) = exp(logp) (over
+      valid edges), done = `<done>`, valid = the beam holds a valid edge;
+    predict: greedy next node; failure = sigmoid(failure head at its `</node>`) > 0.5;
+    value:   V at the `</node>` of the path's last node.
+    root.state is the raw s0 (normalised here with `state_stats`).
+    """
+    task = registry.get(task)
+
+    def rows(root: SearchRoot, n: int):
+        instruction = jnp.broadcast_to(root.instruction, (n, root.instruction.shape[-1]))
+        s0 = M.normalise_state(state_stats, jnp.asarray(root.state, jnp.float32))
+        return instruction, jnp.broadcast_to(s0, (n, s0.shape[-1]))
+
+    def propose(params, key, root: SearchRoot, path: Path):
+        del key  # beam search is deterministic
+        n = path.length.shape[0]
+        node = path.nodes[jnp.arange(n), path.length]
+        instruction, s0 = rows(root, n)
+        tokens, logp, valid = decode_edges(
+            params, cfg, task, instruction, s0, path_body(path), node, proposals
+        )
+        done = tokens[..., 1] == text.DONE_TOKEN
+        return tokens, jnp.where(valid, jnp.exp(logp), 0.0), done, valid
+
+    def predict(params, root: SearchRoot, path: Path, edge):
+        instruction, s0 = rows(root, edge.shape[0])
+        node, _, failure = decode_node(params, cfg, instruction, s0, path_body(path, edge))
+        return node, failure > 0.0
+
+    def value(params, root: SearchRoot, path: Path):
+        instruction, s0 = rows(root, path.length.shape[0])
+        body = path_body(path)
+        heads = M.apply_model(params, cfg, instruction, s0, body)
+        last = jnp.argmax(jnp.where(body != text.PAD, jnp.arange(body.shape[1]), -1), 1)
+        return heads.value[jnp.arange(body.shape[0]), last]
+
+    return SearchModels(propose, predict, value, params)

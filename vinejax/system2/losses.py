@@ -1,0 +1,189 @@
+"""System 2 losses: token cross-entropy on edges and next nodes, expectile TD on the value
+with first-exit targets, and binary cross-entropy on the failure head.
+
+For a D_sys2 tuple (n_k, e_k, n_k+1, z, l, s0, r_k, terminal) (paper, Node Evaluation):
+
+    y_k = 1                      e_k is `<done>` of a successful episode (r_k = 1, terminal)
+          0                      n_k+1 is in F (terminal, r_k = 0)
+          gamma V_target(n_k+1)  otherwise
+    i.e. y_k = r_k + gamma (1 - terminal_k) V_target(n_k+1)      (appendix, Bellman target)
+
+    L_val = E[ |tau_e - 1(u < 0)| u^2 ],  u = y_k - V(n_k | z_0:k-1, l, s0)
+
+V_target is the value head under an EMA of the parameters (`optim.ema_update`). With
+u = y - V, tau_e > 0.5 weighs under-estimates more (optimistic), tau_e < 0.5
+over-estimates (conservative); tau_e = 0.5 is mean regression, and with gamma = 1 V is
+then the success probability under the data's own continuations (appendix,
+Proposition 1). The minimiser over Bernoulli(p) targets is the tau-expectile
+tau p / (tau p + (1 - tau)(1 - p)).
+
+A training row is one D_sys2 tuple: the episode's history up to n_k+1 (compacted, see
+`model.py`), with the LM loss on the tokens of e_k and n_k+1 (of e_k alone after
+`<done>`), V read at the `</node>` of n_k, V_target and the failure head at that of n_k+1.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from vinejax.data.datasets import Sys2Batch, Sys2Table
+from vinejax.scene import text
+from vinejax.system2 import model as M
+from vinejax.types import pytree_dataclass
+
+
+@dataclasses.dataclass(frozen=True)
+class LossConfig:
+    tau: float = 0.5  # tau_e; the paper's main text uses 0.7, its appendix argues for < 0.5
+    gamma: float = 1.0  # 1: V is the first-exit success probability (appendix)
+    ema: float = 0.995  # per-step decay of the target parameters
+    lm_weight: float = 1.0
+    value_weight: float = 1.0  # 0 for variants that never read V (Tree, Chain)
+    failure_weight: float = 0.1
+
+    def __post_init__(self):
+        if not 0.0 < self.tau < 1.0:
+            raise ValueError(f"LossConfig.tau={self.tau!r}; expected a number in (0, 1)")
+        if not 0.0 < self.gamma <= 1.0:
+            raise ValueError(f"LossConfig.gamma={self.gamma!r}; expected a number in (0, 1]")
+        if not 0.0 <= self.ema < 1.0:
+            raise ValueError(f"LossConfig.ema={self.ema!r}; expected a number in [0, 1)")
+        for name in ("lm_weight", "value_weight", "failure_weight"):
+            if getattr(self, name) < 0:
+                raise ValueError(f"LossConfig.{name}={getattr(self, name)!r}; expected >= 0")
+
+
+def expectile(u: jax.Array, tau: float) -> jax.Array:
+    """|tau - 1(u < 0)| u^2, elementwise."""
+    return jnp.abs(tau - (u < 0).astype(u.dtype)) * jnp.square(u)
+
+
+def td_targets(reward, terminal, next_value, gamma: float) -> jax.Array:
+    """First-exit targets y = r + gamma (1 - terminal) V_target(n_k+1), all [B]."""
+    return jnp.where(terminal, reward.astype(jnp.float32), gamma * next_value)
+
+
+# ----------------------------------------------------------------------------- training rows
+
+
+@pytree_dataclass
+class Rows:
+    """D_sys2 tuples as model inputs. body: int[B, T] compacted history up to n_k+1;
+    target: bool[B, T] tokens the LM loss predicts (those of e_k and n_k+1);
+    node_end / next_end: int[B] positions of the `</node>` of n_k and of n_k+1 (n_k again
+    after `<done>`); done: bool[B] e_k is `<done>`; overflow: bool[B] the history did not
+    fit in T (its loss would be wrong: `history_len` checks a table beforehand)."""
+
+    body: jax.Array
+    target: jax.Array
+    node_end: jax.Array
+    next_end: jax.Array
+    done: jax.Array
+    overflow: jax.Array
+
+
+def training_rows(batch: Sys2Batch, length: int) -> Rows:
+    """The rows of a D_sys2 batch, compacted to `length` body tokens."""
+    b, n, node_len = batch.nodes.shape
+    e = batch.edges.shape[-1]
+    stride = node_len + e
+    k = batch.k
+    done = batch.edge[:, 1] == text.DONE_TOKEN
+    body = M.fixed_body(batch.nodes, batch.edges)  # [B, N L + (N - 1) E]
+    slot = jnp.arange(body.shape[1])[None, :]
+    edge_start = (k * stride + node_len)[:, None]
+    cut = edge_start + e + jnp.where(done, 0, node_len)[:, None]  # history ends after n_k+1
+    body = jnp.where(slot < cut, body, text.PAD)
+    target = (slot >= edge_start) & (slot < cut) & (body != text.PAD)
+
+    def end_of(node_index):
+        tokens = batch.nodes[jnp.arange(b), node_index]  # [B, L]
+        return node_index * stride + jnp.argmax(tokens == text.END_NODE, -1)
+
+    fixed_node_end = end_of(k)
+    fixed_next_end = jnp.where(done, fixed_node_end, end_of(jnp.minimum(k + 1, n - 1)))
+    compacted, where = M.compact(body, length)
+    rows = jnp.arange(b)
+    target_c = (
+        jnp.zeros((b, length), bool)
+        .at[rows[:, None], jnp.maximum(where, 0)]
+        .max(target & (where >= 0))
+    )
+    return Rows(
+        body=compacted,
+        target=target_c,
+        node_end=where[rows, fixed_node_end],
+        next_end=where[rows, fixed_next_end],
+        done=done,
+        overflow=jnp.any((body != text.PAD) & (where < 0), 1),
+    )
+
+
+def history_len(table: Sys2Table) -> int:
+    """Host-side: the longest compacted history (body tokens) of any episode of the table."""
+    nodes = np.asarray(table.node_tokens) != text.PAD
+    edges = np.asarray(table.edge_tokens) != text.PAD
+    episodes = np.unique(np.asarray(table.episode))
+    return int((nodes.sum((1, 2)) + edges.sum((1, 2)))[episodes].max())
+
+
+# ----------------------------------------------------------------------------- the loss
+
+
+def loss_fn(
+    params,
+    target_params,
+    batch: Sys2Batch,
+    weight: jax.Array,
+    model_cfg: M.Config,
+    cfg: LossConfig,
+    state_stats: dict | None = None,
+):
+    """Weighted mean loss over the rows of a batch (weight float[B], 0 for padding rows).
+
+    Returns (loss, metrics dict of scalars: loss, lm, value, failure, v_mean, y_mean,
+    tokens)."""
+    rows = training_rows(batch, model_cfg.max_len)
+    s0 = M.normalise_state(state_stats, batch.s0)
+    heads = M.apply_model(params, model_cfg, batch.instruction, s0, rows.body)
+    r = jnp.arange(rows.body.shape[0])
+    w = weight.astype(jnp.float32)
+
+    # Tokens of e_k and n_k+1, each predicted from the visible token before it.
+    logp = jax.nn.log_softmax(heads.logits[:, :-1])
+    nll = -jnp.take_along_axis(logp, rows.body[:, 1:, None], -1)[..., 0]
+    tmask = rows.target[:, 1:] * w[:, None]
+    lm = jnp.sum(nll * tmask) / jnp.maximum(jnp.sum(tmask), 1.0)
+
+    v = heads.value[r, rows.node_end]
+    if cfg.value_weight > 0:
+        target_heads = M.apply_model(
+            jax.lax.stop_gradient(target_params), model_cfg, batch.instruction, s0, rows.body
+        )
+        v_next = target_heads.value[r, rows.next_end]
+        y = td_targets(batch.reward, batch.terminal, v_next, cfg.gamma)
+        value = jnp.sum(w * expectile(y - v, cfg.tau)) / jnp.maximum(jnp.sum(w), 1.0)
+    else:
+        y, value = jnp.zeros_like(v), jnp.zeros(())
+
+    failed = batch.terminal & (batch.reward == 0) & ~rows.done
+    logit = heads.failure[r, rows.next_end]
+    bce = jnp.logaddexp(0.0, logit) - failed * logit  # -log sigmoid(+-logit)
+    failure = jnp.sum(w * bce) / jnp.maximum(jnp.sum(w), 1.0)
+
+    loss = cfg.lm_weight * lm + cfg.value_weight * value + cfg.failure_weight * failure
+    wmean = lambda x: jnp.sum(w * x) / jnp.maximum(jnp.sum(w), 1.0)
+    metrics = {
+        "loss": loss,
+        "lm": lm,
+        "value": value,
+        "failure": failure,
+        "v_mean": wmean(v),
+        "y_mean": wmean(y),
+        "tokens": jnp.sum((rows.body != text.PAD) * w[:, None]),  # visible body tokens
+    }
+    return loss, metrics

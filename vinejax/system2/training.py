@@ -1,0 +1,330 @@
+"""Training System 2 on D_sys2: one jitted step, validation, checkpoints, resumption, metrics.
+
+    cfg = TrainConfig(steps=2000)
+    result = train(cfg, datasets.load("runs/data/plug"), "runs/sys2/plug")
+
+Batches are a pure function of (seed, step) (`rows_at`: epoch e is a permutation of the
+training rows drawn from fold_in(key, e), cut into full batches), and the whole training
+state (params, AdamW moments, EMA target, step) goes into the checkpoint, so a run
+resumed from its checkpoint at step s takes exactly the steps an uninterrupted run would:
+the same parameters, bit for bit. Checkpoints are written atomically (`checkpoint.py`)
+every `save_every` steps, at the end, and on Ctrl-C.
+
+Files in the run directory: `checkpoint.safetensors` (the latest state, the TrainConfig,
+s0 statistics), `metrics.json` (training and validation curves, timings, hardware).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import sys
+import time
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from vinejax import checkpoint, io, optim
+from vinejax.data import datasets
+from vinejax.system2 import losses, variants
+from vinejax.system2 import model as M
+from vinejax.types import pytree_dataclass
+
+CHECKPOINT = "checkpoint.safetensors"
+METRICS = "metrics.json"
+
+
+@dataclasses.dataclass(frozen=True)
+class TrainConfig:
+    model: M.Config = M.TINY
+    loss: losses.LossConfig = losses.LossConfig()
+    optim: optim.AdamWConfig = optim.AdamWConfig()
+    variant: str = "full"
+    steps: int = 1000
+    batch_size: int = 8
+    lr: float = 3e-4
+    warmup: int = 50
+    val_fraction: float = 0.1
+    log_every: int = 10
+    eval_every: int = 100
+    save_every: int = 100
+    seed: int = 0
+
+    def __post_init__(self):
+        variants.variant(self.variant)
+        for name in ("steps", "batch_size", "log_every", "eval_every", "save_every"):
+            value = getattr(self, name)
+            if not isinstance(value, int) or value < 1:
+                raise ValueError(f"TrainConfig.{name}={value!r}; expected an int >= 1")
+        if not 0.0 < self.val_fraction < 1.0:
+            raise ValueError(f"TrainConfig.val_fraction={self.val_fraction!r}; expected (0, 1)")
+        if not self.lr > 0:
+            raise ValueError(f"TrainConfig.lr={self.lr!r}; expected > 0")
+
+
+@pytree_dataclass
+class TrainState:
+    params: dict
+    opt: optim.AdamWState
+    target: dict  # EMA of params: V_target
+    step: jax.Array  # int32[]
+
+
+def init_train_state(key: jax.Array, cfg: TrainConfig) -> TrainState:
+    params = M.init_model(key, cfg.model)
+    return TrainState(params, optim.init_adamw(params), params, jnp.zeros((), jnp.int32))
+
+
+def _as_tree(state: TrainState) -> dict:
+    opt = {"count": state.opt.count, "mu": state.opt.mu, "nu": state.opt.nu}
+    return {"params": state.params, "target": state.target, "opt": opt, "step": state.step}
+
+
+def _from_tree(tree: dict) -> TrainState:
+    o = tree["opt"]
+    as_j = lambda t: jax.tree.map(jnp.asarray, t)
+    opt = optim.AdamWState(jnp.asarray(o["count"]), as_j(o["mu"]), as_j(o["nu"]))
+    return TrainState(as_j(tree["params"]), opt, as_j(tree["target"]), jnp.asarray(tree["step"]))
+
+
+# ----------------------------------------------------------------------------- steps
+
+
+def rows_at(step: int, n_rows: int, batch_size: int, key: jax.Array) -> jax.Array:
+    """int32[batch_size] training rows of a step: `datasets.batches` order, by index."""
+    per_epoch = n_rows // batch_size
+    if per_epoch < 1:
+        raise ValueError(f"batch size {batch_size} exceeds the {n_rows} training rows")
+    epoch, i = divmod(step, per_epoch)
+    perm = jax.random.permutation(jax.random.fold_in(key, epoch), n_rows)
+    return perm[i * batch_size : (i + 1) * batch_size].astype(jnp.int32)
+
+
+def _loss(params, target, table, rows, weight, stats, cfg: TrainConfig):
+    batch = datasets.sys2_batch(table, rows)
+    return losses.loss_fn(params, target, batch, weight, cfg.model, cfg.loss, stats)
+
+
+def _step(state: TrainState, table, rows, stats, cfg: TrainConfig):
+    weight = jnp.ones(rows.shape, jnp.float32)
+    grad = jax.value_and_grad(_loss, has_aux=True)
+    (_, metrics), grads = grad(state.params, state.target, table, rows, weight, stats, cfg)
+    lr = optim.warmup_cosine(state.step, cfg.lr, cfg.warmup, cfg.steps)
+    params, opt, gnorm = optim.adamw_update(state.params, grads, state.opt, lr, cfg.optim)
+    target = optim.ema_update(state.target, params, cfg.loss.ema)
+    metrics = {**metrics, "grad_norm": gnorm, "lr": lr}
+    return TrainState(params, opt, target, state.step + 1), metrics
+
+
+train_step = jax.jit(_step, static_argnames="cfg")
+eval_step = jax.jit(lambda *a, cfg: _loss(*a, cfg=cfg)[1], static_argnames="cfg")
+
+
+def validation(state: TrainState, table, stats, cfg: TrainConfig) -> dict:
+    """Mean validation metrics over every row, in full batches (padding rows weigh 0)."""
+    n, b = int(table.episode.shape[0]), cfg.batch_size
+    sums, total = {}, 0.0
+    for lo in range(0, n, b):
+        rows = jnp.arange(lo, lo + b) % n
+        weight = (jnp.arange(lo, lo + b) < n).astype(jnp.float32)
+        m = eval_step(state.params, state.target, table, rows, weight, stats, cfg=cfg)
+        real = float(weight.sum())
+        for k, v in m.items():
+            sums[k] = sums.get(k, 0.0) + float(v) * real
+        total += real
+    return {k: v / total for k, v in sums.items()}
+
+
+# ----------------------------------------------------------------------------- data
+
+
+@dataclasses.dataclass(frozen=True)
+class Data:
+    train: datasets.Sys2Table
+    val: datasets.Sys2Table
+    stats: dict  # s0 mean / std over the training episodes
+    digest: str  # identifies the dataset (its shard hashes) and the split
+    source: str  # where it came from (a dataset directory), for messages and metrics
+
+
+def prepare_data(ds: datasets.Dataset, cfg: TrainConfig) -> Data:
+    """Split by episode (seeded), keep the variant's episodes, build D_sys2 tables."""
+    key = jax.random.fold_in(jax.random.key(cfg.seed), 1)
+    train_eps, val_eps = datasets.split(len(ds), cfg.val_fraction, key)
+    success = ds.episodes.success
+    train_eps = variants.select_episodes(cfg.variant, success, train_eps)
+    val_eps = variants.select_episodes(cfg.variant, success, val_eps)
+    for name, eps in (("training", train_eps), ("validation", val_eps)):
+        if len(eps) == 0:
+            raise ValueError(
+                f"{ds.root}: no {name} episodes for variant {cfg.variant!r} "
+                f"({len(ds)} episodes, {int(success.sum())} successful)"
+            )
+    train, val = datasets.sys2_table(ds, train_eps), datasets.sys2_table(ds, val_eps)
+    s0 = np.asarray(ds.frames.obs[datasets.frame_start(ds.record)[train_eps]], np.float64)
+    stats = {
+        "mean": jnp.asarray(s0.mean(0), jnp.float32),
+        "std": jnp.asarray(np.maximum(s0.std(0), 1e-3), jnp.float32),
+    }
+    shards = [s["sha256"] for s in ds.manifest["shards"]]
+    digest = io.sha256(repr((shards, train_eps.tolist(), val_eps.tolist())).encode())
+    return Data(train, val, stats, digest, f"{ds.root} ({ds.manifest['task']})")
+
+
+def check_data(data: Data, cfg: TrainConfig) -> None:
+    """Raises ValueError naming the data when it does not fit cfg (context, batch size)."""
+    need = max(losses.history_len(data.train), losses.history_len(data.val))
+    if need > cfg.model.max_len:
+        raise ValueError(
+            f"{data.source}: an episode's history holds {need} tokens; Config.max_len is "
+            f"{cfg.model.max_len} (raise it to at least {need})"
+        )
+    rows = int(data.train.episode.shape[0])
+    if rows < cfg.batch_size:
+        raise ValueError(
+            f"{data.source}: {rows} training rows, fewer than the batch size {cfg.batch_size}"
+        )
+
+
+# ----------------------------------------------------------------------------- checkpoints
+
+
+def save(path, state: TrainState, cfg: TrainConfig, stats: dict) -> None:
+    checkpoint.save_checkpoint(
+        path, _as_tree(state), cfg, norm_stats={"s0": stats}, step=int(state.step)
+    )
+
+
+def load(path, cfg: TrainConfig) -> tuple[TrainState, dict]:
+    """The training state of a checkpoint written for cfg; CheckpointError names the file
+    and what differs (another config, a missing or misshapen leaf, corrupt bytes)."""
+    like = jax.eval_shape(lambda: _as_tree(init_train_state(jax.random.key(0), cfg)))
+    ck = checkpoint.load_checkpoint(path, like=like)
+    if ck.config != cfg:
+        diff = _config_diff(ck.config, cfg)
+        raise checkpoint.CheckpointError(f"{path}: written for another config ({diff})")
+    return _from_tree(ck.params), jax.tree.map(jnp.asarray, ck.norm_stats["s0"])
+
+
+def _config_diff(saved, wanted, prefix="") -> str:
+    if not (dataclasses.is_dataclass(saved) and type(saved) is type(wanted)):
+        return f"{prefix or 'config'}: checkpoint {saved!r}, requested {wanted!r}"
+    out = []
+    for f in dataclasses.fields(wanted):
+        a, b = getattr(saved, f.name), getattr(wanted, f.name)
+        if a != b:
+            out.append(
+                _config_diff(a, b, f"{prefix}{f.name}.")
+                if dataclasses.is_dataclass(b)
+                else f"{prefix}{f.name}: checkpoint {a!r}, requested {b!r}"
+            )
+    return "; ".join(out)
+
+
+# ----------------------------------------------------------------------------- the loop
+
+
+def _read_metrics(path: Path) -> dict | None:
+    if not path.exists():
+        return None
+    try:
+        return json.loads(path.read_text())
+    except (OSError, ValueError) as e:
+        raise checkpoint.CheckpointError(f"{path}: unreadable metrics file ({e})") from None
+
+
+def _line(step, total, m, rate, tokens) -> str:
+    bar = "#" * int(20 * step / total)
+    return (
+        f"[{bar:20}] step {step}/{total}  loss {m['loss']:.4f} (lm {m['lm']:.4f} value "
+        f"{m['value']:.4f} failure {m['failure']:.4f})  {rate:.1f} rows/s {tokens:.0f} tokens/s"
+    )
+
+
+def train(
+    cfg: TrainConfig,
+    data: Data,
+    out,
+    resume: bool = False,
+    progress=sys.stderr,
+    stop_at: int | None = None,
+) -> dict:
+    """Trains (or resumes) into directory `out`; returns the metrics written there.
+
+    data: `prepare_data(dataset, cfg)`. resume: continue from out/checkpoint.safetensors
+    (it must exist and match cfg and the data). stop_at: end after this step as if
+    interrupted (checkpoint written).
+    """
+    out = Path(out)
+    ck_path, metrics_path = out / CHECKPOINT, out / METRICS
+    check_data(data, cfg)
+    key = jax.random.key(cfg.seed)
+    data_key = jax.random.fold_in(key, 2)
+    if resume:
+        state, stats = load(ck_path, cfg)
+        metrics = _read_metrics(metrics_path)
+        if metrics is not None and metrics.get("data") != data.digest:
+            raise checkpoint.CheckpointError(
+                f"{ck_path}: was trained on another dataset or split than {data.source}"
+            )
+        start = int(state.step)
+        metrics = metrics or {}
+        metrics["train"] = [r for r in metrics.get("train", []) if r["step"] <= start]
+        metrics["val"] = [r for r in metrics.get("val", []) if r["step"] <= start]
+        stats = data.stats if stats is None else stats
+    else:
+        if ck_path.exists():
+            raise checkpoint.CheckpointError(f"{ck_path}: exists; resume it or choose another out")
+        state, stats, start = init_train_state(jax.random.fold_in(key, 0), cfg), data.stats, 0
+        metrics = {"train": [], "val": []}
+    metrics.update(
+        config=io.config_to_json(cfg),
+        data=data.digest,
+        dataset=data.source,
+        rows={"train": int(data.train.episode.shape[0]), "val": int(data.val.episode.shape[0])},
+        device=f"{jax.device_count()} x {jax.devices()[0].device_kind}",
+    )
+    n_rows = int(data.train.episode.shape[0])
+    end = cfg.steps if stop_at is None else min(stop_at, cfg.steps)
+    t_start, t_mark, mark_step = time.perf_counter(), None, start
+
+    def write(state):
+        save(ck_path, state, cfg, stats)
+        metrics["train_time_s"] = metrics.get("train_time_s", 0.0) + time.perf_counter() - t0[0]
+        t0[0] = time.perf_counter()
+        io.atomic_write_json(metrics_path, metrics)
+
+    t0 = [t_start]
+    step = start
+    try:
+        while step < end:
+            rows = rows_at(step, n_rows, cfg.batch_size, data_key)
+            state, m = train_step(state, data.train, rows, stats, cfg=cfg)
+            step += 1
+            if t_mark is None:  # the first step compiles: rates count from after it
+                jax.block_until_ready(state.step)
+                t_mark, mark_step = time.perf_counter(), step
+            if step % cfg.log_every == 0 or step == end:
+                m = {k: float(v) for k, v in m.items()}
+                elapsed = time.perf_counter() - t_mark
+                rate = (step - mark_step) * cfg.batch_size / elapsed if elapsed > 0 else 0.0
+                tokens = rate * m["tokens"] / cfg.batch_size  # visible history tokens
+                metrics["train"].append(
+                    {"step": step, **m, "rows_per_s": rate, "tokens_per_s": tokens}
+                )
+                if progress is not None:
+                    progress.write(_line(step, cfg.steps, m, rate, tokens) + "\n")
+                    progress.flush()
+            if step % cfg.eval_every == 0 or step == cfg.steps:
+                v = validation(state, data.val, stats, cfg)
+                metrics["val"].append({"step": step, **v})
+                if progress is not None:
+                    progress.write(f"  validation at step {step}: loss {v['loss']:.4f}\n")
+            if step % cfg.save_every == 0 or step == end:
+                write(state)
+    except KeyboardInterrupt:
+        write(state)
+        raise
+    return metrics

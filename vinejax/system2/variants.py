@@ -1,0 +1,63 @@
+"""The System 2 variants of the paper, from one code path (same model, losses, decoding and
+search; different data and scoring):
+
+    full   all episodes; V trained with successes and failures; the search scores by V
+    tree   successful episodes only; no value loss; the search scores by LM confidence
+    chain  successful episodes only; no value loss; one greedy edge per round, no branching
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import enum
+
+import numpy as np
+
+from vinejax.system2.base import SearchConfig
+from vinejax.system2.losses import LossConfig
+
+
+class Variant(enum.Enum):
+    FULL = "full"
+    TREE = "tree"
+    CHAIN = "chain"
+
+
+def variant(name: str | Variant) -> Variant:
+    """The Variant of a name (ValueError names a bad one)."""
+    if isinstance(name, Variant):
+        return name
+    known = [v.value for v in Variant]
+    if name not in known:
+        raise ValueError(f"unknown System 2 variant {name!r}; known: {', '.join(known)}")
+    return Variant(name)
+
+
+def successful_only(v: str | Variant) -> bool:
+    """Whether the variant trains on successful episodes only (Tree, Chain)."""
+    return variant(v) is not Variant.FULL
+
+
+def select_episodes(v: str | Variant, success: np.ndarray, episodes: np.ndarray) -> np.ndarray:
+    """The data filter: the episode indices (of `episodes`) the variant trains on.
+    success: bool[E] of the whole dataset."""
+    episodes = np.asarray(episodes)
+    if successful_only(v):
+        episodes = episodes[np.asarray(success)[episodes]]
+    return episodes
+
+
+def loss_config(v: str | Variant, base: LossConfig = LossConfig()) -> LossConfig:
+    """The losses of the variant: without failures V carries no signal, so Tree and Chain
+    train no value."""
+    if successful_only(v):
+        return dataclasses.replace(base, value_weight=0.0)
+    return base
+
+
+def search_config(v: str | Variant, base: SearchConfig) -> SearchConfig:
+    """The search of the variant from a base config (its sizes and alpha)."""
+    v = variant(v)
+    if v is Variant.CHAIN:
+        return dataclasses.replace(base, variant="chain", frontier=1, width=1)
+    return dataclasses.replace(base, variant=v.value)
