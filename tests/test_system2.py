@@ -13,7 +13,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from vinejax import checkpoint
+from vinejax import checkpoint, cli
 from vinejax.data import datasets
 from vinejax.envs import registry
 from vinejax.scene import text
@@ -475,6 +475,35 @@ def test_constrained_decoding_never_names_an_object_absent_from_the_node(case):
                 assert named != held
 
 
+def test_greedy_node_decoding_over_the_cache_matches_full_forward_passes():
+    root, path = _problem(N0)
+    edge = jnp.asarray(_tokens("<edge> push box </edge>", text.EDGE_LEN))[None]
+    body = D.path_body(path, edge)
+    args = (root.instruction[None], root.state[None])
+    node, value, failure = jax.jit(lambda b: D.decode_node(PARAMS, CFG, *args, b))(body)
+    # Reference: append one token at a time and re-run everything (pads are invisible,
+    # so a row padded to full length reads the same at its last visible token).
+    seq = jnp.concatenate([body, jnp.zeros((1, text.NODE_LEN), jnp.int32)], 1)
+    forward = jax.jit(lambda s: M.apply_model(PARAMS, CFG, *args, s))
+    t, ended, want = body.shape[1], jnp.zeros(1, bool), []
+    for i in range(text.NODE_LEN):
+        heads = forward(seq)
+        last = int(np.nonzero(np.asarray(seq[0]))[0].max())
+        ok = D.node_allowed(i, ended, text.NODE_LEN)
+        tok = int(jnp.argmax(jnp.where(ok, heads.logits[:, last], -jnp.inf)))
+        seq = seq.at[0, t + i].set(tok)
+        want.append(tok)
+        ended = ended | (tok == text.END_NODE)
+    np.testing.assert_array_equal(node[0], want)
+    end = t + want.index(text.END_NODE)
+    heads = forward(seq)
+    np.testing.assert_allclose(value[0], heads.value[0, end], atol=1e-6)
+    np.testing.assert_allclose(failure[0], heads.failure[0, end], atol=1e-5)
+    assert want[0] == text.NODE and all(
+        w == text.PAD for w in want[want.index(text.END_NODE) + 1 :]
+    )
+
+
 # ----------------------------------------------------------------------------- search
 
 
@@ -591,3 +620,33 @@ def test_training_checks_the_context_against_the_data():
     short = dataclasses.replace(TRAIN, model=dataclasses.replace(CFG, max_len=120))
     with pytest.raises(ValueError, match="synthetic drawer table: an episode's history holds"):
         T.check_data(_data(), short)
+
+
+@pytest.mark.parametrize(
+    "args, names",
+    [
+        (["--tau", "1.5"], ["--tau", "1.5", "(0, 1)"]),
+        (["--gamma", "0"], ["gamma=0.0", "(0, 1]"]),
+        (["--variant", "bush"], ["--variant", "'bush'", "full", "chain"]),
+        (["--steps", "0"], ["--steps", "1 or more"]),
+        (["--resume"], ["--resume", "checkpoint.safetensors does not exist"]),
+        ([], ["--data", "no manifest.json"]),
+    ],
+)
+def test_train_system2_refuses_bad_arguments_in_one_line(tmp_path, capsys, args, names):
+    out = tmp_path / "run"
+    code = cli.main(["train-system2", "--data", str(tmp_path / "none"), "--out", str(out), *args])
+    err = capsys.readouterr().err.strip()
+    assert code == cli.EXIT_USAGE and len(err.splitlines()) == 1, err
+    for name in names:
+        assert name in err, (name, err)
+    assert not out.exists()
+
+
+@pytest.mark.slow
+def test_training_fits_the_synthetic_table(tmp_path):
+    cfg = dataclasses.replace(TRAIN, steps=150, lr=3e-3, warmup=10, eval_every=150)
+    metrics = T.train(cfg, _data(), tmp_path, progress=None)
+    first, last = metrics["train"][0], metrics["train"][-1]
+    assert last["lm"] < 0.5 * first["lm"], (first["lm"], last["lm"])
+    assert last["failure"] < first["failure"]

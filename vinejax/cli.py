@@ -333,10 +333,6 @@ def _train_system2_config(args):
     from vinejax.system2 import losses, training, variants
     from vinejax.system2 import model as M
 
-    try:
-        datasets.read_manifest(args.data)
-    except datasets.DatasetError as e:
-        raise UsageError(f"--data {e}") from None
     ck = Path(args.out) / training.CHECKPOINT
     if args.resume and not ck.exists():
         raise UsageError(f"--resume: {ck} does not exist; nothing to resume")
@@ -348,7 +344,7 @@ def _train_system2_config(args):
         if args.max_len is not None:
             model = dataclasses.replace(model, max_len=args.max_len)
         loss = losses.LossConfig(tau=args.tau, gamma=args.gamma, ema=args.ema)
-        return training.TrainConfig(
+        cfg = training.TrainConfig(
             model=model,
             loss=variants.loss_config(args.variant, loss),
             variant=args.variant,
@@ -363,6 +359,11 @@ def _train_system2_config(args):
         )
     except ValueError as e:
         raise UsageError(str(e)) from None
+    try:
+        datasets.read_manifest(args.data)
+    except datasets.DatasetError as e:
+        raise UsageError(f"--data {e}") from None
+    return cfg
 
 
 def _train_system2(args, cfg) -> int:
