@@ -236,13 +236,15 @@ def node_allowed(i, ended, length: int) -> jax.Array:
 def decode_node(params, cfg: M.Config, instruction, s0, body):
     """Greedy node after each row's history (ending with an edge).
 
+    Stops once every row has closed its node (the rest of each slot is `<pad>`), so a
+    short node costs its own length, not NODE_LEN steps.
     Returns (node int[n, L], value float[n] and failure logit float[n] read at its
     `</node>`)."""
     n, length = body.shape[0], text.NODE_LEN
     state, heads = M.prefill(params, cfg, instruction, s0, body, extra=length)
 
-    def body_fn(i, carry):
-        state, logits, out, ended, value, failure = carry
+    def step(carry):
+        i, state, logits, out, ended, value, failure = carry
         ok = node_allowed(i, ended, length)
         tok = jnp.argmax(jnp.where(ok, logits, -jnp.inf), -1).astype(jnp.int32)
         out = out.at[:, i].set(tok)
@@ -250,17 +252,19 @@ def decode_node(params, cfg: M.Config, instruction, s0, body):
         closing = tok == text.END_NODE
         value = jnp.where(closing, h.value, value)
         failure = jnp.where(closing, h.failure, failure)
-        return state, h.logits, out, ended | closing, value, failure
+        return i + 1, state, h.logits, out, ended | closing, value, failure
 
     init = (
+        jnp.int32(0),
         state,
         heads.logits,
-        jnp.zeros((n, length), jnp.int32),
+        jnp.zeros((n, length), jnp.int32),  # <pad>
         jnp.zeros((n,), bool),
         jnp.zeros((n,), jnp.float32),
         jnp.zeros((n,), jnp.float32),
     )
-    _, _, out, _, value, failure = jax.lax.fori_loop(0, length, body_fn, init)
+    running = lambda c: (c[0] < length) & ~jnp.all(c[4])
+    _, _, _, out, _, value, failure = jax.lax.while_loop(running, step, init)
     return out, value, failure
 
 
