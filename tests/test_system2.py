@@ -155,6 +155,9 @@ def test_config_rejects_bad_sizes():
         M.Config(d_model=30, n_heads=4)
     with pytest.raises(ValueError, match="max_len"):
         M.Config(max_len=50)
+    instruction, s0, body = _random_rows(jax.random.key(0))
+    with pytest.raises(ValueError, match="body: unknown token id 93 at row 1, position 5"):
+        M.apply_model(PARAMS, CFG, instruction, s0, body.at[1, 5].set(text.VOCAB_SIZE))
     with pytest.raises(ValueError, match="s0 has 200 features"):
         M.apply_model(
             PARAMS,

@@ -31,6 +31,7 @@ import dataclasses
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from vinejax import nn
 from vinejax.envs import registry
@@ -161,8 +162,19 @@ def _heads(params, cfg: Config, hidden) -> Heads:
 
 
 def _check_tokens(name: str, tokens) -> None:
+    """Shape and dtype always; the id range too where the values are known (not traced):
+    an out-of-range id would otherwise be clamped by the embedding lookup, silently."""
     if tokens.ndim != 2 or not jnp.issubdtype(tokens.dtype, jnp.integer):
         raise ValueError(f"{name} must be int tokens [B, T]; got {tokens.dtype}{tokens.shape}")
+    if isinstance(tokens, jax.core.Tracer):
+        return
+    bad = np.argwhere((np.asarray(tokens) < 0) | (np.asarray(tokens) >= text.VOCAB_SIZE))
+    if len(bad):
+        row, pos = bad[0]
+        raise ValueError(
+            f"{name}: unknown token id {int(tokens[row, pos])} at row {row}, position {pos}; "
+            f"vocabulary size {text.VOCAB_SIZE}"
+        )
 
 
 def _run(params, cfg: Config, instruction, s0, body, cache):
