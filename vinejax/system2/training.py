@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import os
 import sys
 import time
 from pathlib import Path
@@ -237,9 +238,10 @@ def _read_metrics(path: Path) -> dict | None:
 
 def _line(step, total, m, rate, tokens) -> str:
     bar = "#" * int(20 * step / total)
+    speed = "compiling" if rate is None else f"{rate:.1f} rows/s {tokens:.0f} tokens/s"
     return (
         f"[{bar:20}] step {step}/{total}  loss {m['loss']:.4f} (lm {m['lm']:.4f} value "
-        f"{m['value']:.4f} failure {m['failure']:.4f})  {rate:.1f} rows/s {tokens:.0f} tokens/s"
+        f"{m['value']:.4f} failure {m['failure']:.4f})  {speed}"
     )
 
 
@@ -285,32 +287,39 @@ def train(
         dataset=data.source,
         rows={"train": int(data.train.episode.shape[0]), "val": int(data.val.episode.shape[0])},
         device=f"{jax.device_count()} x {jax.devices()[0].device_kind}",
+        host_cpus=os.cpu_count(),
     )
     n_rows = int(data.train.episode.shape[0])
     end = cfg.steps if stop_at is None else min(stop_at, cfg.steps)
-    t_start, t_mark, mark_step = time.perf_counter(), None, start
+    clock = {"run": time.perf_counter(), "window": None, "window_step": start, "paused": 0.0}
 
     def write(state):
+        t = time.perf_counter()
         save(ck_path, state, cfg, stats)
-        metrics["train_time_s"] = metrics.get("train_time_s", 0.0) + time.perf_counter() - t0[0]
-        t0[0] = time.perf_counter()
+        metrics["train_time_s"] = metrics.get("train_time_s", 0.0) + t - clock["run"]
+        clock["run"] = t
         io.atomic_write_json(metrics_path, metrics)
+        clock["paused"] += time.perf_counter() - t
 
-    t0 = [t_start]
     step = start
     try:
         while step < end:
             rows = rows_at(step, n_rows, cfg.batch_size, data_key)
             state, m = train_step(state, data.train, rows, stats, cfg=cfg)
             step += 1
-            if t_mark is None:  # the first step compiles: rates count from after it
+            if clock["window"] is None:  # the first step compiles: rates count from after it
                 jax.block_until_ready(state.step)
-                t_mark, mark_step = time.perf_counter(), step
+                clock.update(window=time.perf_counter(), window_step=step, paused=0.0)
             if step % cfg.log_every == 0 or step == end:
                 m = {k: float(v) for k, v in m.items()}
-                elapsed = time.perf_counter() - t_mark
-                rate = (step - mark_step) * cfg.batch_size / elapsed if elapsed > 0 else 0.0
-                tokens = rate * m["tokens"] / cfg.batch_size  # visible history tokens
+                now = time.perf_counter()
+                # rows/s over the steps since the last line, validation and saving excluded
+                busy = now - clock["window"] - clock["paused"]
+                steps = step - clock["window_step"]
+                rate = steps * cfg.batch_size / busy if steps and busy > 0 else None
+                # visible history tokens (None: no timed step yet, only the compiling one)
+                tokens = None if rate is None else rate * m["tokens"] / cfg.batch_size
+                clock.update(window=now, window_step=step, paused=0.0)
                 metrics["train"].append(
                     {"step": step, **m, "rows_per_s": rate, "tokens_per_s": tokens}
                 )
@@ -318,10 +327,12 @@ def train(
                     progress.write(_line(step, cfg.steps, m, rate, tokens) + "\n")
                     progress.flush()
             if step % cfg.eval_every == 0 or step == cfg.steps:
+                t = time.perf_counter()
                 v = validation(state, data.val, stats, cfg)
                 metrics["val"].append({"step": step, **v})
                 if progress is not None:
                     progress.write(f"  validation at step {step}: loss {v['loss']:.4f}\n")
+                clock["paused"] += time.perf_counter() - t
             if step % cfg.save_every == 0 or step == end:
                 write(state)
     except KeyboardInterrupt:
