@@ -507,6 +507,20 @@ def test_greedy_node_decoding_over_the_cache_matches_full_forward_passes():
     )
 
 
+def test_a_done_leaf_is_worth_the_value_of_the_node_it_declares_done():
+    root, path = _problem(N0)
+    done = jnp.asarray(_tokens("<edge> <done> </edge>", text.EDGE_LEN))
+    extended = Path(
+        nodes=path.nodes.at[0, 1].set(path.nodes[0, 0]),
+        edges=path.edges.at[0, 0].set(done),
+        length=path.length + 1,
+        node_ids=path.node_ids,
+    )
+    both = jax.tree.map(lambda a, b: jnp.concatenate([a, b]), path, extended)
+    v = jax.jit(_MODELS["drawer"].value)(PARAMS, root, both)
+    np.testing.assert_allclose(v[0], v[1], rtol=1e-6)
+
+
 # ----------------------------------------------------------------------------- search
 
 

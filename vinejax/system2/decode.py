@@ -293,7 +293,8 @@ def search_models(
     propose: constrained beam search of `proposals` edges, P(e | path) = exp(logp) (over
       valid edges), done = `<done>`, valid = the beam holds a valid edge;
     predict: greedy next node; failure = sigmoid(failure head at its `</node>`) > 0.5;
-    value:   V at the `</node>` of the path's last node.
+      after `<done>`, the node itself and no failure;
+    value:   V at the `</node>` of the path's last node (of the node before a `<done>`).
     root.state is the raw s0 (normalised here with `state_stats`).
     """
     task = registry.get(task)
@@ -317,13 +318,28 @@ def search_models(
     def predict(params, root: SearchRoot, path: Path, edge):
         instruction, s0 = rows(root, edge.shape[0])
         node, _, failure = decode_node(params, cfg, instruction, s0, path_body(path, edge))
-        return node, failure > 0.0
+        # After `<done>` the scene stays as it is: D_sys2's (n_K, <done>, n_K).
+        done = edge[:, 1] == text.DONE_TOKEN
+        parent = path.nodes[jnp.arange(edge.shape[0]), path.length]
+        return jnp.where(done[:, None], parent, node), (failure > 0.0) & ~done
 
     def value(params, root: SearchRoot, path: Path):
-        instruction, s0 = rows(root, path.length.shape[0])
-        body = path_body(path)
+        n = path.length.shape[0]
+        instruction, s0 = rows(root, n)
+        # A `<done>` leaf is worth V of the node it declares done (trained with y = 1 on
+        # successful episodes); the node copied after it has no training target.
+        last_edge = path.edges[jnp.arange(n), jnp.maximum(path.length - 1, 0)]
+        done = (path.length > 0) & (last_edge[:, 1] == text.DONE_TOKEN)
+        upto = path.length - done
+        nodes = jnp.where(
+            (jnp.arange(path.nodes.shape[1]) <= upto[:, None])[..., None], path.nodes, 0
+        )
+        edges = jnp.where(
+            (jnp.arange(path.edges.shape[1]) < upto[:, None])[..., None], path.edges, 0
+        )
+        body = path_body(Path(nodes, edges, upto, path.node_ids))
         heads = M.apply_model(params, cfg, instruction, s0, body)
         last = jnp.argmax(jnp.where(body != text.PAD, jnp.arange(body.shape[1]), -1), 1)
-        return heads.value[jnp.arange(body.shape[0]), last]
+        return heads.value[jnp.arange(n), last]
 
     return SearchModels(propose, predict, value, params)
