@@ -392,7 +392,7 @@ def _problem(node_words: str):
 
 
 _MODELS = {t.name: D.search_models(CFG, t, J) for t in (DRAWER, PLUG)}
-_candidates = jax.jit(D.edge_candidates, static_argnums=0)
+_candidates = jax.jit(D.edge_candidates, static_argnums=(0, 2))
 _init = jax.jit(M.init_model, static_argnums=1)
 _propose = {
     name: jax.jit(lambda p, r, pa, m=m: m.propose(p, None, r, pa)) for name, m in _MODELS.items()
@@ -406,6 +406,31 @@ def test_edge_candidates_follow_the_grammar_and_the_node():
     assert "<edge> pick box </edge>" in words and "<edge> <done> </edge>" in words
     assert "<edge> put spam drawer beside </edge>" in words
     assert all(not w.startswith("<edge> insert") for w in words)
+
+
+@pytest.mark.parametrize("preconditions", [False, True])
+def test_every_demonstrated_edge_is_a_valid_candidate_of_its_node(preconditions):
+    for nodes, edges, _ in EPISODES:
+        for node, edge in zip(nodes, edges):
+            tokens, valid = _candidates(
+                DRAWER, jnp.asarray(_tokens(node, text.NODE_LEN)), preconditions
+            )
+            words = {text.to_words(t) for t, v in zip(np.asarray(tokens), np.asarray(valid)) if v}
+            assert f"<edge> {edge} </edge>" in words, (edge, node)
+
+
+def test_preconditions_need_an_empty_gripper_to_take_and_the_object_to_set_down():
+    tokens, valid = _candidates(DRAWER, jnp.asarray(_tokens(HOLDING, text.NODE_LEN)), True)
+    words = {text.to_words(t) for t, v in zip(np.asarray(tokens), np.asarray(valid)) if v}
+    assert words == {
+        "<edge> place spam table </edge>",
+        "<edge> put spam drawer centre </edge>",
+        "<edge> put spam drawer beside </edge>",
+        "<edge> push spam </edge>",
+        "<edge> push box </edge>",
+        "<edge> close drawer </edge>",
+        "<edge> <done> </edge>",
+    }
 
 
 @jax.jit

@@ -90,7 +90,9 @@ def beam_search(step, carry, logits0, allowed, width: int, length: int):
 
 # ----------------------------------------------------------------------------- edge grammar
 
-_GRASP, _INSERT, _PICK = (env_base.VERBS.index(v) for v in ("grasp", "insert", "pick"))
+_GRASP, _INSERT, _PICK, _PLACE, _PUT = (
+    env_base.VERBS.index(v) for v in ("grasp", "insert", "pick", "place", "put")
+)
 _TARGETS = {"insert": len(G.SOCKETS), "put": len(text.SPOTS)}
 _OBJECT_SLOTS = G.GraphConfig().max_objects
 if text.node_len(G.GraphConfig()) != text.NODE_LEN:
@@ -132,8 +134,13 @@ def node_facts(node) -> tuple[jax.Array, jax.Array]:
     return present, held
 
 
-def edge_candidates(task, node) -> tuple[jax.Array, jax.Array]:
-    """(tokens int[C, E], valid bool[C]) of the task's edges from node int[L]."""
+def edge_candidates(task, node, preconditions: bool = False) -> tuple[jax.Array, jax.Array]:
+    """(tokens int[C, E], valid bool[C]) of the task's edges from node int[L].
+
+    preconditions: also require what the gripper must hold: a grasp / pick needs an empty
+    gripper, an insert / place / put of x needs x held. phi's held object is a geometric
+    guess, so a few demonstrated edges break these (0.8% of a 300-episode drawer set,
+    none of the plug edges checked); off by default."""
     task = registry.get(task)
     triples = jnp.asarray(edge_triples(task))
     present, held = node_facts(node)
@@ -145,11 +152,13 @@ def edge_candidates(task, node) -> tuple[jax.Array, jax.Array]:
     obj_class = jax.vmap(lambda e: text.edge_object_class(e, task, graph))(triples)
     verb, target = triples[:, 0], triples[:, 2]
     socket = jnp.asarray(G.SOCKET_CLASSES)[jnp.clip(target, 0, len(G.SOCKETS) - 1)]
+    takes = (verb == _GRASP) | (verb == _PICK)
     valid = (
-        (obj_class >= 0)
-        & ((verb != _INSERT) | present[socket])
-        & ~(((verb == _GRASP) | (verb == _PICK)) & (obj_class == held))
+        (obj_class >= 0) & ((verb != _INSERT) | present[socket]) & ~(takes & (obj_class == held))
     )
+    if preconditions:
+        sets_down = (verb == _INSERT) | (verb == _PLACE) | (verb == _PUT)
+        valid = valid & ~(takes & (held >= 0)) & ~(sets_down & (obj_class != held))
     return tokens, valid | (verb == text.DONE)
 
 
@@ -188,7 +197,9 @@ def prefix_allowed(candidates, valid):
 # ----------------------------------------------------------------------------- model decoding
 
 
-def decode_edges(params, cfg: M.Config, task, instruction, s0, body, node, width: int):
+def decode_edges(
+    params, cfg: M.Config, task, instruction, s0, body, node, width: int, preconditions=False
+):
     """Beam search of `width` edges after each row's history.
 
     instruction int[n, I], s0 float[n, D], body int[n, T] (ending with the node the edge
@@ -196,7 +207,7 @@ def decode_edges(params, cfg: M.Config, task, instruction, s0, body, node, width
     valid bool[n, W]), best first.
     """
     e = text.EDGE_LEN
-    cands, cvalid = jax.vmap(lambda x: edge_candidates(task, x))(node)
+    cands, cvalid = jax.vmap(lambda x: edge_candidates(task, x, preconditions))(node)
     state, heads = M.prefill(params, cfg, instruction, s0, body, extra=e)
     state = M.take_rows(state, jnp.repeat(jnp.arange(node.shape[0]), width))
 
@@ -286,7 +297,12 @@ def path_body(path: Path, edge: jax.Array | None = None) -> jax.Array:
 
 
 def search_models(
-    cfg: M.Config, task, proposals: int, state_stats: dict | None = None, params=None
+    cfg: M.Config,
+    task,
+    proposals: int,
+    state_stats: dict | None = None,
+    params=None,
+    preconditions: bool = False,
 ) -> SearchModels:
     """The three SearchModels calls served by the System 2 model of `cfg` for `task`.
 
@@ -295,7 +311,8 @@ def search_models(
     predict: greedy next node; failure = sigmoid(failure head at its `</node>`) > 0.5;
       after `<done>`, the node itself and no failure;
     value:   V at the `</node>` of the path's last node (of the node before a `<done>`).
-    root.state is the raw s0 (normalised here with `state_stats`).
+    root.state is the raw s0 (normalised here with `state_stats`); preconditions: see
+    `edge_candidates`.
     """
     task = registry.get(task)
 
@@ -310,7 +327,7 @@ def search_models(
         node = path.nodes[jnp.arange(n), path.length]
         instruction, s0 = rows(root, n)
         tokens, logp, valid = decode_edges(
-            params, cfg, task, instruction, s0, path_body(path), node, proposals
+            params, cfg, task, instruction, s0, path_body(path), node, proposals, preconditions
         )
         done = tokens[..., 1] == text.DONE_TOKEN
         return tokens, jnp.where(valid, jnp.exp(logp), 0.0), done, valid
