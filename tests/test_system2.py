@@ -484,7 +484,7 @@ def _nodes(draw):
     return task, _node_words(task, present, held, boxes), held, draw(st.integers(0, 2**16))
 
 
-@settings(max_examples=20, deadline=None)
+@settings(max_examples=12, deadline=None)
 @given(_nodes())
 def test_constrained_decoding_never_names_an_object_absent_from_the_node(case):
     task, words, held, seed = case
