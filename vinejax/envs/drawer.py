@@ -590,10 +590,11 @@ def reset(params, key, config_id) -> base.EnvState:
     qpos = qpos.at[lay.drawer_qpos].set(OPEN)
     d_local = cfg["distractor_pose"] + jax.random.uniform(
         k_d, (3,), minval=-1, maxval=1
-    ) * jnp.array([0.004, 0.0, 0.05])
+    ) * jnp.array([0.004, 0.006, 0.05])
     room = TRAY_HALF_WIDTH - WALL - _HALF_Y[1, cfg["distractor"]] - 0.002  # inside the walls
     play = jnp.array([LATERAL_PLAY[d] for d in DISTRACTORS])[cfg["distractor"]]
-    d_local = d_local.at[1].set(jnp.clip(hidden["distractor_shift"] * play, -room, room))
+    shifted = d_local[1] + hidden["distractor_shift"] * play
+    d_local = d_local.at[1].set(jnp.clip(shifted, -room, room))
     # distractor in the open tray: tray frame point -> world
     tray_origin = jnp.array([CABINET_X - OPEN, CABINET_Y, DRAWER_Z])
     tray_rot = jnp.array(
