@@ -113,7 +113,7 @@ NOMINAL_HALF = {
 
 # No hidden per-episode variation yet (the plug has some): the ranges measured to bring the
 # graded paths to the paper's rates separate the engines on the tiny set's push episode
-# (branch drawer-hidden; closing note of 2026-12-17).
+# (commit 2f63f98; closing note of 2026-12-17).
 HIDDEN: dict = {}
 NOMINAL_HIDDEN: dict = {}
 
