@@ -32,14 +32,7 @@ class Pair:
 def run(task, params, schedule: collect.Schedule, key) -> Run:
     args = schedule.rollout_inputs(key)
     outcome, traj = collect.rollout(task, params, *args, n_steps=params.max_steps, record=True)
-    meta = {
-        "config_id": schedule.config_ids,
-        "profile_id": schedule.profile_ids,
-        "path_id": schedule.path_ids,
-        "plan": schedule.plans,
-        "plan_len": schedule.plan_lens,
-    }
-    record = datasets.episodes_from_rollout(task, traj, outcome, meta)
+    record = datasets.episodes_from_rollout(task, traj, outcome, schedule.meta())
     seg = segment.segment_batch(task, traj.obs, traj.action, traj.done, outcome.success)
     return Run(jax.tree.map(np.asarray, outcome), jax.tree.map(np.asarray, traj), record, seg)
 

@@ -43,14 +43,7 @@ def test_a_new_family_runs_rollout_segmentation_and_datasets(with_toy, tmp_path)
     seg = segment.segment_batch(task, traj.obs, traj.action, traj.done, outcome.success)
     assert np.asarray(segment.recovers_plan(seg, schedule.plans, schedule.plan_lens)).all()
 
-    meta = {
-        "config_id": schedule.config_ids,
-        "profile_id": schedule.profile_ids,
-        "path_id": schedule.path_ids,
-        "plan": schedule.plans,
-        "plan_len": schedule.plan_lens,
-    }
-    record = datasets.episodes_from_rollout(task, traj, outcome, meta)
+    record = datasets.episodes_from_rollout(task, traj, outcome, schedule.meta())
     datasets.write(tmp_path / "toy", task.name, record, {"paths": list(schedule.paths)})
     ds = datasets.load(tmp_path / "toy")
     assert ds.task is task and len(ds) == 4

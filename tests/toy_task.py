@@ -146,8 +146,6 @@ def operator_scene(view, verb, obj, target) -> task.OperatorScene:
     origin = view["xpos"][lay.block_body]
     yaw = spatial.matrix_yaw(view["xmat"][lay.block_body].reshape(3, 3))
     start = origin + jnp.array([-(HALF[0] + robot.PAD_HALF[0] + 0.006), 0.0, 0.022 - origin[2]])
-    yaws = jnp.array([0.0, jnp.pi])
-    roll = spatial.wrap_angle(jnp.pi + jnp.arctan2(start[1], start[0]) - yaws)
     return task.OperatorScene(
         object_origin=origin,
         object_yaw=yaw,
@@ -156,7 +154,7 @@ def operator_scene(view, verb, obj, target) -> task.OperatorScene:
         slot=origin,
         push_start=start,
         push_end=start + jnp.array([PUSH_BY, 0.0, 0.0]),
-        push_yaw=yaws[jnp.argmin(jnp.abs(roll))],
+        push_yaw=robot.neutral_yaw(start[:2], jnp.array([0.0, jnp.pi])),
     )
 
 

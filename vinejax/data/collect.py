@@ -280,6 +280,18 @@ class Schedule:
             path_ids=cut(self.path_ids),
         )
 
+    def meta(self, idx=None) -> dict:
+        """The per-episode facts `datasets.episodes_from_rollout` stores, for episodes idx
+        (default: all)."""
+        idx = np.arange(len(self)) if idx is None else np.asarray(idx)
+        return {
+            "config_id": self.config_ids[idx],
+            "profile_id": self.profile_ids[idx],
+            "path_id": self.path_ids[idx],
+            "plan": self.plans[idx],
+            "plan_len": self.plan_lens[idx],
+        }
+
     def rollout_inputs(self, key: jax.Array, idx=None) -> tuple[jax.Array, ...]:
         """`rollout`'s per-episode arguments for episodes idx (default: all): (keys,
         config_ids, profile_ids, plans, plan_lens), keys split from `key`."""

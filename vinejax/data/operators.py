@@ -121,7 +121,7 @@ class OperatorState:
     phase: jax.Array  # int32[]
     t: jax.Array  # float32[]: steps into the phase
     anchor_pos: jax.Array  # [3] commanded tool pose at the phase start
-    anchor_yaw: jax.Array  # float32[] (the tool always points down; see _wrist_roll)
+    anchor_yaw: jax.Array  # float32[] (the tool always points down; see robot.wrist_roll)
     q_cmd: jax.Array  # [6] last joint command (IK warm start)
     grip: jax.Array  # float32[] last gripper command
     held_pos: jax.Array  # [3] grasped object origin in the tool frame (measured after the lift)
@@ -206,19 +206,10 @@ def _decide_yaws(scene: OperatorScene) -> tuple[jax.Array, jax.Array]:
     turn = spatial.wrap_angle(goal_yaw - obj_yaw)
     cands = obj_yaw + jnp.pi / 2 + jnp.array([0.0, jnp.pi])  # close across the object's x
     cost = jnp.maximum(
-        jnp.abs(_wrist_roll(scene.object_origin[:2], cands)),
-        jnp.abs(_wrist_roll(scene.slot[:2], cands + turn)),
+        jnp.abs(robot.wrist_roll(scene.object_origin[:2], cands)),
+        jnp.abs(robot.wrist_roll(scene.slot[:2], cands + turn)),
     )
     return cands[jnp.argmin(cost)], goal_yaw
-
-
-def _wrist_roll(xy: jax.Array, yaw: jax.Array) -> jax.Array:
-    """Wrist roll (rad, in (-pi, pi]) of a top-down tool at yaw over table point xy.
-
-    For a downward tool the wrist roll axis is the approach axis, so roll = pi + waist
-    - yaw on the arm's elbow-up branch, and the waist points at the target.
-    """
-    return spatial.wrap_angle(jnp.pi + jnp.arctan2(xy[..., 1], xy[..., 0]) - yaw)
 
 
 def _targets(op: OperatorState, scene: OperatorScene) -> tuple[jax.Array, jax.Array]:
@@ -254,8 +245,8 @@ def _interpolate(anchor_pos, anchor_yaw, target_pos, target_yaw, s):
     joint range: the shortest rotation from roll 160 deg to -160 deg goes through 180.
     """
     pos = anchor_pos + s * (target_pos - anchor_pos)
-    roll_a = _wrist_roll(anchor_pos[:2], anchor_yaw)
-    roll_t = _wrist_roll(target_pos[:2], target_yaw)
+    roll_a = robot.wrist_roll(anchor_pos[:2], anchor_yaw)
+    roll_t = robot.wrist_roll(target_pos[:2], target_yaw)
     roll = roll_a + s * (roll_t - roll_a)
     yaw = jnp.pi + jnp.arctan2(pos[1], pos[0]) - roll
     return pos, yaw

@@ -255,14 +255,7 @@ def collect_dataset(
             raise Interrupted(f"batch {b + 1} interrupted")
         state.phase = "segmenting" + (" (compiles once)" if b == 0 else "")
         state.batch_done = hi - lo
-        meta = {
-            "config_id": schedule.config_ids[idx],
-            "profile_id": schedule.profile_ids[idx],
-            "path_id": schedule.path_ids[idx],
-            "plan": schedule.plans[idx],
-            "plan_len": schedule.plan_lens[idx],
-        }
-        record = datasets.episodes_from_rollout(task, traj, outcome, meta, cfg)
+        record = datasets.episodes_from_rollout(task, traj, outcome, schedule.meta(idx), cfg)
         return datasets.take_episodes(record, np.arange(hi - lo))
 
     times = []

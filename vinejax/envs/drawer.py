@@ -696,9 +696,6 @@ def operator_scene(view: dict, verb, obj, target) -> task.OperatorScene:
     slot = jnp.where(verb == PUT, _put_slot(view, lay, kinds, target), _place_slot(view, lay))
     push, close = _push_line(view, lay, kinds), _close_line(view, lay)
     push_start, push_end = (jnp.where(verb == CLOSE, c, p) for p, c in zip(push, close))
-    # of the two tool yaws square to the tray, the one with the wrist nearest neutral
-    yaws = tray_yaw + jnp.array([0.0, jnp.pi])
-    roll = spatial.wrap_angle(jnp.pi + jnp.arctan2(push_start[1], push_start[0]) - yaws)
     return task.OperatorScene(
         object_origin=origin,
         object_yaw=obj_yaw,
@@ -707,7 +704,8 @@ def operator_scene(view: dict, verb, obj, target) -> task.OperatorScene:
         slot=slot,
         push_start=push_start,
         push_end=push_end,
-        push_yaw=yaws[jnp.argmin(jnp.abs(roll))],
+        # of the two tool yaws square to the tray, the wrist nearest neutral
+        push_yaw=robot.neutral_yaw(push_start[:2], tray_yaw + jnp.array([0.0, jnp.pi])),
     )
 
 

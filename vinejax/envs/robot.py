@@ -26,6 +26,8 @@ import math
 import jax
 import jax.numpy as jnp
 
+from vinejax.envs import spatial
+
 
 @dataclasses.dataclass(frozen=True)
 class ArmJoint:
@@ -300,6 +302,20 @@ def unpack_proprio(obs: jax.Array) -> dict:
         "arm_qd": obs[..., N_ARM : 2 * N_ARM],
         "fingers": obs[..., 2 * N_ARM : PROPRIO_DIM],
     }
+
+
+def wrist_roll(xy: jax.Array, yaw: jax.Array) -> jax.Array:
+    """Wrist roll (rad, in (-pi, pi]) of a top-down tool at yaw over table point xy.
+
+    For a downward tool the wrist roll axis is the approach axis, so roll = pi + waist
+    - yaw on the arm's elbow-up branch, and the waist points at the target.
+    """
+    return spatial.wrap_angle(jnp.pi + jnp.arctan2(xy[..., 1], xy[..., 0]) - yaw)
+
+
+def neutral_yaw(xy: jax.Array, yaws: jax.Array) -> jax.Array:
+    """Of candidate tool yaws [n] over table point xy, the one with the wrist nearest neutral."""
+    return yaws[jnp.argmin(jnp.abs(wrist_roll(xy, yaws)))]
 
 
 def tool_position(obs: jax.Array) -> jax.Array:
