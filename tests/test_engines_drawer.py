@@ -17,9 +17,14 @@ pytestmark = pytest.mark.timeout(1500)
 GRASP_TOL, DRAWER_TOL = 0.005, 0.003  # m
 
 
+# hidden variation away from the knife edges the graded paths are built on (a 64 mm box, not
+# the 68-72 mm that makes a pick awkward): float32 MJX and float64 C may tip an episode there
+CLEAR = {"box_half_width": (0.032, 0.032), "tilt_deg": (2.5, 2.5), "distractor_shift": (0.0, 0.0)}
+
+
 @pytest.fixture(scope="module")
 def drawer_pair():
-    return pair(drawer, 3, ("seen/A/box/spam",))
+    return pair(drawer, 3, ("seen/A/box/spam",), hidden=CLEAR)
 
 
 def test_c_tracks_mjx_over_the_first_pick(drawer_pair):

@@ -7,7 +7,8 @@ targets come from damped-least-squares IK warm-started at the previous command.
 Targets are recomputed from the current scene every step, so the operator
 reacts to where objects really are (as a human teleoperator would), but the
 noise of its profile (grasp offsets, placement error, approach height, timing)
-is drawn once per episode. Physics decides whether the plan works.
+is drawn afresh for every edge (its pace once per episode). Physics decides whether the
+plan works.
 
 Everything is a pure function of (profile, operator state, scene view) and runs
 jitted and vmapped over episodes. The scene view is a dict of the MuJoCo data
@@ -128,15 +129,35 @@ class OperatorState:
     held_yaw: jax.Array  # float32[] object yaw minus tool yaw
     grasp_yaw: jax.Array  # float32[] tool yaw for the current grasp (fixed at the grasp's start)
     goal_yaw: jax.Array  # float32[] object yaw to insert at (fixed at the grasp's start)
-    grasp_offset: jax.Array  # [3] per-episode noise
+    grasp_offset: jax.Array  # [3] this edge's noise (`_edge_noise`)
     place_offset: jax.Array  # [2]
     approach: jax.Array  # float32[] approach height
-    slowness: jax.Array  # float32[] duration scale (profile x jitter)
+    slowness: jax.Array  # float32[] duration scale (profile x jitter), per episode
+    noise_key: jax.Array  # PRNG key the edges' noise is folded from
+    profile: Profile
+
+
+def _edge_noise(key: jax.Array, edge: jax.Array, profile: Profile) -> dict:
+    """The placement noise of one edge: a human's error differs from grasp to grasp."""
+    kg, kz, kp, ka = jax.random.split(jax.random.fold_in(key, edge), 4)
+    return {
+        "grasp_offset": jnp.concatenate(
+            [
+                jax.random.uniform(kg, (2,), minval=-1, maxval=1) * profile.grasp_noise,
+                jax.random.uniform(kz, (1,), minval=-1, maxval=1) * profile.grasp_noise_z,
+            ]
+        ),
+        "place_offset": profile.place_noise * jax.random.normal(kp, (2,)),
+        "approach": jax.random.uniform(
+            ka, (), minval=profile.approach_lo, maxval=profile.approach_hi
+        ),
+    }
 
 
 def init(key: jax.Array, profile: Profile, plan: jax.Array, plan_len, view: dict) -> OperatorState:
-    """Operator state at the start of an episode (tool pose read from the scene)."""
-    kg, kz, kp, ka, ks = jax.random.split(key, 5)
+    """Operator state at the start of an episode (tool pose read from the scene). The pace
+    (slowness) is drawn once per episode, the placement noise afresh for every edge."""
+    k_noise, ks = jax.random.split(key)
     q = view["qpos"][: robot.N_ARM]  # the arm's joints come first in every scene
     pos, rot = robot.forward_kinematics(q)
     return OperatorState(
@@ -153,16 +174,11 @@ def init(key: jax.Array, profile: Profile, plan: jax.Array, plan_len, view: dict
         held_yaw=jnp.zeros(()),
         grasp_yaw=jnp.zeros(()),
         goal_yaw=jnp.zeros(()),
-        grasp_offset=jnp.concatenate(
-            [
-                jax.random.uniform(kg, (2,), minval=-1, maxval=1) * profile.grasp_noise,
-                jax.random.uniform(kz, (1,), minval=-1, maxval=1) * profile.grasp_noise_z,
-            ]
-        ),
-        place_offset=profile.place_noise * jax.random.normal(kp, (2,)),
-        approach=jax.random.uniform(ka, (), minval=profile.approach_lo, maxval=profile.approach_hi),
+        **_edge_noise(k_noise, jnp.zeros((), jnp.int32), profile),
         slowness=profile.slowness
         * (1 + profile.timing_jitter * jax.random.uniform(ks, (), minval=-1, maxval=1)),
+        noise_key=k_noise,
+        profile=profile,
     )
 
 
@@ -299,8 +315,11 @@ def act(
 
     new_phase = jnp.where(phase_over, jnp.where(last_phase, 0, op.phase + 1), op.phase)
     new_edge = jnp.where(phase_over & last_phase, op.edge + 1, op.edge)
+    fresh = _edge_noise(op.noise_key, new_edge, op.profile)
+    noise = {k: jnp.where(new_edge != op.edge, v, getattr(op, k)) for k, v in fresh.items()}
     op = dataclasses.replace(
         op,
+        **noise,
         edge=new_edge,
         phase=new_phase,
         t=jnp.where(phase_over, 0.0, op.t + 1),

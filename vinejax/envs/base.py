@@ -18,7 +18,7 @@ episode statistics accumulate.
 
 Geometry that differs between configurations (a resized charger, a capped
 socket, an object variant switched off) or episodes (hidden variation: a shorter charger
-body) is a per-environment copy of the model fields `MODEL_FIELDS` carried in
+body, a narrower box, a steeper drawer) is a per-environment copy of the model fields `MODEL_FIELDS` carried in
 `state.info`; `env_model`
 substitutes it into the shared MJX model (the C engine writes it into its thread's
 MjModel), so every configuration runs in one batch with one compile.
@@ -188,7 +188,7 @@ def contact_slots(mj: mujoco.MjModel) -> int:
 # Model fields a configuration may set per environment (carried in EnvState.info). A
 # geom_margin of -1 switches a geom's contacts off: MJX and MuJoCo C keep a contact only
 # where its distance is below the margin.
-MODEL_FIELDS = ("geom_size", "geom_pos", "geom_margin")
+MODEL_FIELDS = ("geom_size", "geom_pos", "geom_margin", "body_quat")
 
 
 def model_fields(info: dict) -> dict:

@@ -7,18 +7,19 @@ Pick (lift the distractor out onto the table), Push (shove it back, under the
 cabinet top) and Leave (put the target in beside it). Which is reliable depends on
 the distractor, for physical reasons:
 
-- an open drawer droops: its tray tilts 2.5 deg down toward the robot (the slide's
-  play), too little to slide a box (tan 2.5 deg = 0.04 << mu) but enough to roll a
-  can lying on its side back to the front wall after it is pushed;
-- the distractor box is 64 mm across, so the 72 mm gripper clears it by 4 mm a side
-  (awkward to pick), but it slides where it is pushed;
+- an open drawer droops: its tray tilts 0.4-1.8 deg down toward the robot (the slide's
+  play, drawn per episode), too little to slide a box (tan 1.8 deg = 0.03 << mu) but on
+  the steeper trays enough to roll a can lying on its side back to the front wall after
+  it is pushed;
+- the distractor box is 68-72 mm across (per episode), so the 72 mm gripper clears it
+  by at most 2 mm a side (awkward to pick), but it slides where it is pushed;
 - the exposed part of the drawer holds one object: left in place, a distractor
   leaves the target resting on it, and an object that rises above the tray walls
   hits the cabinet top when the drawer closes.
 
 Success: the target inside the drawer and the drawer closed. Failure (absorbing): an
 object off the table, the drawer blocked (an object in it protrudes into the cabinet
-front edge), or the time limit.
+front edge), shut without the target packed, or the time limit.
 
 One compiled model: the target and the distractor are one body each whose geoms
 cover every variant (spam box / salmon can; box / lying can / mug / bowl); a
@@ -32,7 +33,6 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-import math
 
 import jax
 import jax.numpy as jnp
@@ -53,7 +53,7 @@ BIT_HANDLE = 32  # the drawer handle: touched by the finger pads only
 # drawer tray, in its own frame: x from the front wall into the cabinet, z up from the floor
 TRAY_DEPTH, TRAY_HALF_WIDTH, WALL_TOP, WALL = 0.28, 0.09, 0.055, 0.005
 FLOOR = 0.01  # floor top
-TILT_DEG = 2.5
+TILT_DEG = 2.5  # nominal droop (the MJCF's); each episode draws its own, see HIDDEN
 OPEN = 0.11  # how far the drawer is pulled out (m): its exposed length
 CLOSED_TOL = 0.005  # drawer position within this of closed = closed
 IN_DRAWER_HEIGHT = 0.03  # m: an object bottom at most this above the tray floor is in it
@@ -65,7 +65,9 @@ SPECK = 1e-4  # size of an unused geom
 SPAM = ("box", (0.026, 0.045, 0.017), (0.0, 0.0, 0.017))
 SALMON = ("capsule", (0.027, 0.001), (0.0, 0.0, 0.028))  # 54 mm across, 56 mm tall
 SALMON_FOOT = ("box", (0.018, 0.018, 0.002), (0.0, 0.0, 0.002))
-BOX = ("box", (0.032, 0.055, 0.024), (0.0, 0.0, 0.024))  # 64 x 110 x 48 mm
+# the box is compiled at its widest (contact bounds are fixed at compile time; a reset only
+# narrows it, see HIDDEN)
+BOX = ("box", (0.036, 0.050, 0.024), (0.0, 0.0, 0.024))  # 68..72 x 100 x 48 mm
 CAN = ("capsule", (0.022, 0.038), (0.0, 0.0, 0.022))  # lying, axis along body y: 44 x 120 mm
 MUG = ("capsule", (0.025, 0.006), (0.0, 0.0, 0.031))
 MUG_FOOT = ("box", (0.016, 0.016, 0.002), (0.0, 0.0, 0.002))
@@ -101,21 +103,40 @@ GRASP = {
 MASS = (0.18, 0.15)  # target, distractor (kg): one inertia per body for all its variants
 
 # Box-equivalent half extents (object frame) each object is known by: what the observation
-# reports and what the operator aims with.
+# reports and what the operator aims with. Hidden variation (HIDDEN) makes the real box differ.
 NOMINAL_HALF = {
     "spam": SPAM[1],
     "salmon": (SALMON[1][0], SALMON[1][0], SALMON[2][2]),
-    "box": BOX[1],
+    "box": (0.035, BOX[1][1], BOX[1][2]),
     "can": (CAN[1][0], CAN[1][1] + CAN[1][0], CAN[1][0]),  # lying along its body y
     "mug": (MUG[1][0], MUG[1][0], MUG[2][2]),
     "bowl": BOWL[1],
 }
 
-# No hidden per-episode variation yet (the plug has some): the ranges measured to bring the
-# graded paths to the paper's rates separate the engines on the tiny set's push episode
-# (commit 2f63f98; closing note of 2026-12-17).
-HIDDEN: dict = {}
-NOMINAL_HIDDEN: dict = {}
+# Hidden per-episode variation, drawn at reset and absent from the observation (which reports
+# NOMINAL_HALF and a tray pose phi's 16-bin boxes cannot resolve to a degree). Ranges:
+# - box width 68..72 mm against the 72 mm gripper: at best 2 mm to spare a side, so the
+#   operator's few-mm grasp error decides a pick (the paper's "awkward" box pick: 0.55);
+# - drawer droop 0.4..1.8 deg (slide play): a can pushed back rolls to the front wall again
+#   on the steeper trays and stays back on the shallow ones (can push: 0.45);
+# - the distractor lies off the tray's centre line by a fraction (-1..1) of its lateral
+#   play (LATERAL_PLAY, and never into a wall): with a box far to one side a target fits
+#   beside it (Leave: 0.30-0.35), near the middle it does not. A can's play is small: a
+#   target put beside a can slides off its rounded end and shoves it along its axis, so
+#   with more play Leave would work for cans (0.46 at 23 mm, n=24) where the paper's
+#   demonstrations found it never does (0.00-0.05).
+HIDDEN = {
+    "box_half_width": (0.034, 0.036),
+    "tilt_deg": (0.4, 1.8),
+    "distractor_shift": (-1.0, 1.0),
+}
+LATERAL_PLAY = {"box": 0.032, "can": 0.006, "mug": 0.032, "bowl": 0.032}  # m
+# the nominal values (the reported box width, the MJCF's droop, a centred distractor): for tests
+NOMINAL_HIDDEN = {
+    "box_half_width": (0.035, 0.035),
+    "tilt_deg": (TILT_DEG, TILT_DEG),
+    "distractor_shift": (0.0, 0.0),
+}
 
 # nominal half extents [role (target, distractor), kind] along the tray width (y) and depth (x)
 _HALF_Y, _HALF_X = (
@@ -328,6 +349,7 @@ class Layout:
             for n in g
         }
         self.cabinet_top = mj.geom("cabinet/top").id
+        self.box_geom = mj.geom("distractor/box").id
 
 
 @functools.cache
@@ -536,11 +558,23 @@ def evaluate(params, data, info):
 def reset(params, key, config_id) -> base.EnvState:
     lay = layout()
     cfg = jax.tree.map(lambda a: a[config_id], params.configs)
-    k_d, k_t = jax.random.split(key)
+    k_d, k_t, k_hidden = jax.random.split(key, 3)
+    hidden = base.draw_hidden(params, k_hidden)
+    is_box = cfg["distractor"] == DISTRACTORS.index("box")
+    box_size = cfg["geom_size"][lay.box_geom]
+    geom_size = (
+        cfg["geom_size"]
+        .at[lay.box_geom, 0]
+        .set(jnp.where(is_box, hidden["box_half_width"], box_size[0]))
+    )
+    tilt = jnp.radians(hidden["tilt_deg"])
+    tilt_quat = jnp.array([jnp.cos(-tilt / 2), 0.0, jnp.sin(-tilt / 2), 0.0])
     info = {
         **base.episode_info(params),
         "config_id": jnp.asarray(config_id, jnp.int32),
-        "geom_size": cfg["geom_size"],
+        "hidden": hidden,
+        "body_quat": jnp.asarray(params.model.body_quat).at[lay.tray_body].set(tilt_quat),
+        "geom_size": geom_size,
         "geom_pos": cfg["geom_pos"],
         "geom_margin": cfg["geom_margin"],
         "target_kind": cfg["target"],
@@ -557,14 +591,17 @@ def reset(params, key, config_id) -> base.EnvState:
     d_local = cfg["distractor_pose"] + jax.random.uniform(
         k_d, (3,), minval=-1, maxval=1
     ) * jnp.array([0.004, 0.006, 0.05])
+    room = TRAY_HALF_WIDTH - WALL - _HALF_Y[1, cfg["distractor"]] - 0.002  # inside the walls
+    play = jnp.array([LATERAL_PLAY[d] for d in DISTRACTORS])[cfg["distractor"]]
+    shifted = d_local[1] + hidden["distractor_shift"] * play
+    d_local = d_local.at[1].set(jnp.clip(shifted, -room, room))
     # distractor in the open tray: tray frame point -> world
-    tilt = math.radians(TILT_DEG)
     tray_origin = jnp.array([CABINET_X - OPEN, CABINET_Y, DRAWER_Z])
     tray_rot = jnp.array(
         [
-            [math.cos(tilt), 0.0, -math.sin(tilt)],
+            [jnp.cos(tilt), 0.0, -jnp.sin(tilt)],
             [0.0, 1.0, 0.0],
-            [math.sin(tilt), 0.0, math.cos(tilt)],
+            [jnp.sin(tilt), 0.0, jnp.cos(tilt)],
         ]
     )
     d_pos = tray_origin + tray_rot @ jnp.array([d_local[0], d_local[1], FLOOR + 0.0005])
@@ -575,10 +612,7 @@ def reset(params, key, config_id) -> base.EnvState:
     qpos = qpos.at[adr_t : adr_t + 3].set(jnp.array([t_pose[0], t_pose[1], 0.0005]))
     qpos = qpos.at[adr_t + 3 : adr_t + 7].set(spatial.yaw_quat(t_pose[2]))
     qpos = qpos.at[adr_d : adr_d + 3].set(d_pos)
-    d_quat = spatial.quat_mul(
-        jnp.array([math.cos(-tilt / 2), 0.0, math.sin(-tilt / 2), 0.0]),
-        spatial.yaw_quat(d_local[2]),
-    )
+    d_quat = spatial.quat_mul(tilt_quat, spatial.yaw_quat(d_local[2]))
     qpos = qpos.at[adr_d + 3 : adr_d + 7].set(d_quat)
     return base.initial_state(params, qpos, info, evaluate)
 
