@@ -136,13 +136,13 @@ def test_graded_paths_fail_for_their_documented_causes_under_the_nominal_variati
     _, params, _, _ = drawer_env
     # a can pushed back on a 2.5 deg tray mostly rolls to the front wall: the drawer is
     # blocked while the target goes in; left centred, a box leaves no room beside it
-    runs = [("seen/A/can/salmon", "can/push"), ("seen/A/box/salmon", "box/leave")] * (N // 2)
-    success, cause = _outcomes(drawer, params, runs)
-    pushed = [c for c in cause[0::2] if c is not None]
-    assert success[0::2].mean() < 0.5, cause
+    success, cause = _outcomes(drawer, params, [("seen/A/can/salmon", "can/push")] * N)
+    pushed = [c for c in cause if c is not None]
+    assert success.mean() < 0.5, cause
     assert pushed.count("drawer_blocked") > len(pushed) / 2, cause
-    assert not success[1::2].any()
-    assert set(cause[1::2]) <= {"drawer_blocked", "closed_without_target"}, cause
+    success, cause = _outcomes(drawer, params, [("seen/A/box/salmon", "box/leave")] * N)
+    assert not success.any()
+    assert set(cause) <= {"drawer_blocked", "closed_without_target"}, cause
 
 
 def test_ground_truth_continuations_follow_the_prefix_and_agree_with_empirical_rates(drawer_env):

@@ -18,8 +18,9 @@ the distractor, for physical reasons:
   hits the cabinet top when the drawer closes.
 
 Success: the target inside the drawer and the drawer closed. Failure (absorbing): an
-object off the table, the drawer blocked (an object in it protrudes into the cabinet
-front edge), shut without the target packed, or the time limit.
+object off the table, the drawer blocked (it stands still short of closed with an object
+in it protruding into the cabinet front edge, or once the arm has begun to close it), shut
+without the target packed, or the time limit.
 
 One compiled model: the target and the distractor are one body each whose geoms
 cover every variant (spam box / salmon can; box / lying can / mug / bowl); a
@@ -56,6 +57,11 @@ FLOOR = 0.01  # floor top
 TILT_DEG = 2.5  # nominal droop (the MJCF's); each episode draws its own, see HIDDEN
 OPEN = 0.11  # how far the drawer is pulled out (m): its exposed length
 CLOSED_TOL = 0.005  # drawer position within this of closed = closed
+# the handle in the tray frame: its front face (x), half width (y), centre height (z)
+HANDLE_FACE, HANDLE_HALF_WIDTH, HANDLE_Z = -0.024, 0.045, 0.034
+# m: pads this close to the handle's face touch it (they approach it slowly: a wider band
+# would count a drawer they have not reached yet)
+PRESS_GAP = 0.001
 IN_DRAWER_HEIGHT = 0.03  # m: an object bottom at most this above the tray floor is in it
 CABINET_DEPTH = 0.32
 PLATE_GAP = 0.078  # cabinet top plate underside above the tray origin
@@ -217,7 +223,8 @@ def cabinet_mjcf(front_x: float, y: float, floor_z: float) -> str:
             f'friction="0.8 0.005 0.0001" {_FIXTURE}/>'
         )
     parts.append(
-        f'<geom name="drawer/handle" type="box" size="0.012 0.045 0.008" pos="-0.012 0 0.034" '
+        f'<geom name="drawer/handle" type="box" size="{-HANDLE_FACE / 2} {HANDLE_HALF_WIDTH} 0.008" '
+        f'pos="{HANDLE_FACE / 2} 0 {HANDLE_Z}" '
         f'material="drawer" {_HANDLE}/>'
     )
     parts.append("</body></body>")
@@ -510,6 +517,19 @@ def in_tray(data, points: jax.Array) -> tuple[jax.Array, jax.Array]:
     return tray_contents(*tray_frame(data), points)
 
 
+def pressing_handle(data) -> jax.Array:
+    """bool[]: the tool point is at the handle's face (within PRESS_GAP of touching it, or
+    pressing in), inside its width and height, outside the tray: the arm is closing."""
+    origin, trot = tray_frame(data)
+    tool = (robot.forward_kinematics(data.qpos[: robot.N_ARM])[0] - origin) @ trot
+    return (
+        (tool[0] > HANDLE_FACE - robot.PAD_HALF[0] - PRESS_GAP)
+        & (tool[0] < 0.0)
+        & (jnp.abs(tool[1]) < HANDLE_HALF_WIDTH)
+        & (jnp.abs(tool[2] - HANDLE_Z) < 0.02)
+    )
+
+
 def evaluate(params, data, info):
     lay = layout()
     pos = data.xpos[jnp.array(lay.object_body)]  # body origins sit at each object's bottom centre
@@ -530,8 +550,13 @@ def evaluate(params, data, info):
         & (top > PLATE_GAP - FLOOR - 0.002)
         & (far_x > opening(data) - 0.004)
     )
+    # blocked: the drawer stands still short of closed with an object protruding, or once
+    # the arm has pressed its handle (the close has begun: an object caught on the cabinet
+    # that the box-extent test above misses, one leaning or wedged, stops it)
+    close_begun = info["close_begun"] | pressing_handle(data)
     rest = jnp.abs(data.qvel[lay.drawer_qvel]) < 0.01
-    blocked_count = jnp.where(jnp.any(protrudes) & rest & ~closed, info["blocked_count"] + 1, 0)
+    stuck = (jnp.any(protrudes) | close_begun) & rest & ~closed
+    blocked_count = jnp.where(stuck, info["blocked_count"] + 1, 0)
     blocked = blocked_count >= 10
     off_table = (
         (pos[:, 0] < TABLE_X[0])
@@ -549,6 +574,7 @@ def evaluate(params, data, info):
     info = {
         **info,
         "blocked_count": blocked_count,
+        "close_begun": close_begun,
         "failure_cause": jnp.stack([jnp.any(off_table), blocked, shut_out]),
         "in_drawer": in_drawer(*tray_frame(data), pos),
     }
@@ -581,6 +607,7 @@ def reset(params, key, config_id) -> base.EnvState:
         "distractor_kind": cfg["distractor"],
         "distractor_colour": cfg["distractor_colour"],
         "blocked_count": jnp.zeros((), jnp.int32),
+        "close_begun": jnp.zeros((), bool),
         "failure_cause": jnp.zeros(len(FAILURE_CAUSES), bool),
         "in_drawer": jnp.zeros(2, bool),
     }
@@ -703,10 +730,9 @@ def _close_line(view: dict, lay) -> tuple[jax.Array, jax.Array]:
     handle by at most PUSH_LEAD."""
     tray_o, tray_r = _tray(view, lay)
     pad = robot.PAD_HALF[0]
-    handle_face = -0.024
-    start = tray_o + tray_r @ jnp.array([handle_face - pad - 0.010, 0.0, 0.034])
-    lead = tray_o + tray_r @ jnp.array([handle_face + PUSH_LEAD - pad, 0.0, 0.034])
-    shut = jnp.array([CABINET_X + handle_face - pad + 0.012, CABINET_Y, DRAWER_Z + 0.034])
+    start = tray_o + tray_r @ jnp.array([HANDLE_FACE - pad - 0.010, 0.0, HANDLE_Z])
+    lead = tray_o + tray_r @ jnp.array([HANDLE_FACE + PUSH_LEAD - pad, 0.0, HANDLE_Z])
+    shut = jnp.array([CABINET_X + HANDLE_FACE - pad + 0.012, CABINET_Y, DRAWER_Z + HANDLE_Z])
     return start, shut.at[0].set(jnp.minimum(shut[0], lead[0]))
 
 
