@@ -12,6 +12,10 @@ Two levels (what the value-calibration metrics compare a learned V against):
    along each continuation (`collect.take_over` + `collect.simulate`).
 
 Both count only real episodes: a batch padded to a fixed shape drops its repeats.
+
+A Rate also counts, for each node k of its path, the episodes that reached it before
+failing (`reached`): a value read at node k of a demonstration is conditioned on the
+episode being alive there, so P(success | node k) = successes / reached[k].
 """
 
 from __future__ import annotations
@@ -38,6 +42,7 @@ class Rate:
     ci_low: float
     ci_high: float
     causes: dict  # failures per cause (base.failure_causes order)
+    reached: tuple[int, ...] = ()  # [k] episodes alive at node k (k = 0..plan_len); [0] = n
 
     def as_row(self) -> dict:
         """As a row of `report.path_rows` (what `report.format_table` prints)."""
@@ -46,25 +51,33 @@ class Rate:
         return row
 
 
-def _rates(names, path_ids, success, cause, cause_names) -> list[Rate]:
+def _rates(names, path_ids, success, cause, cause_names, edges_done, plan_lens) -> list[Rate]:
+    """Rates of the paths `names` (plan_lens [P]) from per-episode outcomes; an episode
+    is alive at node k when it succeeded or completed at least k edges."""
     rows = report.path_rows(names, path_ids, success, cause, cause_names)
-    return [
-        Rate(
-            r["path"],
-            r["n"],
-            r["successes"],
-            r["success_rate"],
-            r["ci_low"],
-            r["ci_high"],
-            r["causes"],
+    path_ids, success, edges_done = map(np.asarray, (path_ids, success, edges_done))
+    out = []
+    for p, r in enumerate(rows):
+        hit = path_ids == p
+        alive = success[hit, None] | (edges_done[hit, None] >= np.arange(plan_lens[p] + 1))
+        out.append(
+            Rate(
+                r["path"],
+                r["n"],
+                r["successes"],
+                r["success_rate"],
+                r["ci_low"],
+                r["ci_high"],
+                r["causes"],
+                tuple(int(a) for a in alive.sum(0)),
+            )
         )
-        for r in rows
-    ]
+    return out
 
 
 def _run(task, params, schedule: collect.Schedule, key, batch: int):
-    """(success, cause) of every episode of a schedule, in fixed-size batches."""
-    success, cause = [], []
+    """(success, cause, edges_done) of every episode of a schedule, in fixed-size batches."""
+    success, cause, edges = [], [], []
     n = len(schedule)
     for b, lo in enumerate(range(0, n, batch)):
         idx = np.arange(lo, lo + batch) % n  # the last batch padded, the repeats dropped
@@ -73,7 +86,8 @@ def _run(task, params, schedule: collect.Schedule, key, batch: int):
         keep = slice(0, min(batch, n - lo))
         success.append(np.asarray(out.success)[keep])
         cause.append(np.asarray(out.cause)[keep])
-    return np.concatenate(success), np.concatenate(cause)
+        edges.append(np.asarray(out.edges_done)[keep])
+    return np.concatenate(success), np.concatenate(cause), np.concatenate(edges)
 
 
 def path_rates(task, params, configs, per_path: int, key, batch: int = 256) -> list[Rate]:
@@ -82,8 +96,10 @@ def path_rates(task, params, configs, per_path: int, key, batch: int = 256) -> l
     task = registry.get(task)
     paths = collect.task_paths(task, configs)
     schedule = collect.balanced_schedule(task, per_path * len(paths), configs)
-    success, cause = _run(task, params, schedule, key, min(batch, len(schedule)))
-    return _rates(schedule.paths, schedule.path_ids, success, cause, base.failure_causes(task))
+    success, cause, edges = _run(task, params, schedule, key, min(batch, len(schedule)))
+    causes = base.failure_causes(task)
+    plan_lens = [p.plan_len for p in paths]
+    return _rates(schedule.paths, schedule.path_ids, success, cause, causes, edges, plan_lens)
 
 
 def _starts_with(plan: np.ndarray, plan_len: int, prefix: np.ndarray) -> bool:
@@ -115,8 +131,10 @@ def continuations(task, params, config, prefix=(), n: int = 64, key=None, batch:
         paths=tuple(p.name for p in paths),
     )
     key = jax.random.key(0) if key is None else key
-    success, cause = _run(task, params, schedule, key, min(batch, len(schedule)))
-    return _rates(schedule.paths, path_ids, success, cause, base.failure_causes(task))
+    success, cause, edges = _run(task, params, schedule, key, min(batch, len(schedule)))
+    causes = base.failure_causes(task)
+    plan_lens = [p.plan_len for p in paths]
+    return _rates(schedule.paths, path_ids, success, cause, causes, edges, plan_lens)
 
 
 def from_state(task, params, state: base.EnvState, plans, plan_lens, n: int, key) -> list[Rate]:
@@ -143,6 +161,6 @@ def from_state(task, params, state: base.EnvState, plans, plan_lens, n: int, key
     )
     out, _ = collect.simulate(task, params, states, op, params.max_steps)
     names = tuple(str(i) for i in range(p))
-    return _rates(
-        names, path_ids, np.asarray(out.success), np.asarray(out.cause), base.failure_causes(task)
-    )
+    success, cause, edges = (np.asarray(a) for a in (out.success, out.cause, out.edges_done))
+    causes = base.failure_causes(task)
+    return _rates(names, path_ids, success, cause, causes, edges, plan_lens)

@@ -150,10 +150,16 @@ class Data:
     source: str  # where it came from (a dataset directory), for messages and metrics
 
 
+def split_episodes(ds: datasets.Dataset, cfg: TrainConfig) -> tuple[np.ndarray, np.ndarray]:
+    """(training, held-out) episode indices of a dataset under cfg's seed and
+    val_fraction, before the variant's filter: the same for every variant."""
+    key = jax.random.fold_in(jax.random.key(cfg.seed), 1)
+    return datasets.split(len(ds), cfg.val_fraction, key)
+
+
 def prepare_data(ds: datasets.Dataset, cfg: TrainConfig) -> Data:
     """Split by episode (seeded), keep the variant's episodes, build D_sys2 tables."""
-    key = jax.random.fold_in(jax.random.key(cfg.seed), 1)
-    train_eps, val_eps = datasets.split(len(ds), cfg.val_fraction, key)
+    train_eps, val_eps = split_episodes(ds, cfg)
     success = ds.episodes.success
     train_eps = variants.select_episodes(cfg.variant, success, train_eps)
     val_eps = variants.select_episodes(cfg.variant, success, val_eps)
