@@ -1,0 +1,376 @@
+"""System 2 on held-out episodes: the world model, the value's calibration against ground
+truth, and how V ranks the first-step children.
+
+    python -m eval.system2 --task plug --runs runs/sys2/plug-full-t05 runs/sys2/plug-tree \\
+        --data seen=runs/data/plug unseen=runs/data/plug-unseen \\
+        --truth seen=eval/results/truth_plug_seen.json unseen=eval/results/truth_plug_unseen.json
+
+Held-out episodes: on the training set's dataset, the validation split of the run
+(`training.split_episodes`, the same for every variant of one seed); on another dataset
+(unseen configurations) every episode.
+
+Metrics of one (run, dataset), each over the held-out D_sys2 rows named:
+- next_node_exact: greedy n_k+1 given the history up to e_k (teacher forcing) has the
+  same relation set as the recorded n_k+1, over successful transitions (the edge did not
+  end in F; `<done>` rows excluded); a decoded node that does not parse counts as a miss.
+- box_error_bins: mean |box coordinate difference| in quantisation bins over the
+  objects of the same class in both nodes, over those transitions' parsed predictions.
+- value_ece: expected calibration error (10 equal-width bins of V) of V(n_k) against
+  the level-1 truth of the node under the collection's mix of continuations
+  (`truth.node_truth`, P_mix), over every node whose recorded edges so far are its plan
+  (segmentation recovered them); value_ece_best: the same against the best
+  continuation's P_best (what an optimistic tau_e > 0.5 leans to).
+- value_spearman: Spearman correlation, over (configuration, first edge) groups, between
+  the mean V of the first-step children n_1 and their P_mix (value_spearman_best: P_best).
+Tree and Chain train no value: their rows carry the world-model metrics only.
+
+The result JSON (`eval/results/system2.json`) keeps one row per (family, split, variant,
+tau_e); a run replaces its own rows and keeps the others, written atomically with the
+provenance of every run that contributed (commit, date, hardware, versions, command,
+training time and hardware of each checkpoint).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from eval.truth import node_truth
+from vinejax import checkpoint
+from vinejax.data import datasets
+from vinejax.envs import registry
+from vinejax.scene import text
+from vinejax.system2 import decode, losses, training, variants
+from vinejax.system2 import model as M
+
+REPO = Path(__file__).resolve().parent.parent
+BATCH = 32  # rows per jitted model call
+ECE_BINS = 10
+
+# ----------------------------------------------------------------------------- metrics
+
+
+def expected_calibration_error(v, p, bins: int = ECE_BINS) -> float:
+    """sum_b (n_b / N) |mean V_b - mean p_b| over `bins` equal-width bins of V in [0, 1]
+    (V = 1 falls in the last bin); v, p float[N] (p: the true probabilities)."""
+    v, p = np.asarray(v, np.float64), np.asarray(p, np.float64)
+    if v.shape != p.shape or v.ndim != 1 or len(v) == 0:
+        raise ValueError(f"expected two equal non-empty 1-d arrays; got {v.shape} and {p.shape}")
+    b = np.minimum((v * bins).astype(int), bins - 1)
+    total = 0.0
+    for i in np.unique(b):
+        hit = b == i
+        total += hit.sum() * abs(v[hit].mean() - p[hit].mean())
+    return float(total / len(v))
+
+
+def ranks(x) -> np.ndarray:
+    """1-based ranks of x, ties given their average rank."""
+    x = np.asarray(x, np.float64)
+    order = np.argsort(x, kind="stable")
+    r = np.empty(len(x))
+    r[order] = np.arange(1, len(x) + 1)
+    for value in np.unique(x):
+        tie = x == value
+        r[tie] = r[tie].mean()
+    return r
+
+
+def spearman(x, y) -> float:
+    """Spearman's rank correlation (Pearson on average ranks); nan if either is constant."""
+    rx, ry = ranks(x), ranks(y)
+    if len(rx) != len(ry) or len(rx) < 2:
+        raise ValueError(f"expected two equal arrays of >= 2 values; got {len(rx)} and {len(ry)}")
+    rx, ry = rx - rx.mean(), ry - ry.mean()
+    den = np.sqrt((rx**2).sum() * (ry**2).sum())
+    return float((rx * ry).sum() / den) if den > 0 else float("nan")
+
+
+def parse(tokens):
+    """The SceneGraph of a node string, or None where it does not parse."""
+    try:
+        return text.parse_node(np.asarray(tokens))
+    except ValueError:
+        return None
+
+
+def relation_set(graph) -> frozenset:
+    """{(subject, predicate, object)} of a parsed (numpy) SceneGraph."""
+    g = jax.tree.map(np.asarray, graph)
+    return frozenset(
+        (int(s), int(p), int(o))
+        for s, p, o, ok in zip(g.rel_subject, g.rel_predicate, g.rel_object, g.rel_valid)
+        if ok
+    )
+
+
+def box_errors(pred, true) -> list[float]:
+    """Per object of a class in both graphs: mean |box coordinate difference| (bins)."""
+    p, t = jax.tree.map(np.asarray, pred), jax.tree.map(np.asarray, true)
+    boxes = lambda g: {int(c): g.obj_box[i] for i, c in enumerate(g.obj_class) if g.obj_valid[i]}
+    bp, bt = boxes(p), boxes(t)
+    return [float(np.abs(bp[c].astype(int) - bt[c].astype(int)).mean()) for c in bt if c in bp]
+
+
+def compare_nodes(pred_tokens, true_tokens) -> tuple[bool, list[float]]:
+    """(same relation set, per-object box errors) of a decoded node against the recorded
+    one; an unparseable prediction is (False, [])."""
+    pred, true = parse(pred_tokens), parse(true_tokens)
+    if true is None:
+        raise ValueError(f"a recorded node does not parse: {text.to_words(true_tokens)}")
+    if pred is None:
+        return False, []
+    return relation_set(pred) == relation_set(true), box_errors(pred, true)
+
+
+# ----------------------------------------------------------------------------- the model
+
+
+def load_run(run_dir) -> tuple[training.TrainConfig, dict, dict, dict]:
+    """(TrainConfig, params, s0 statistics, metrics.json) of a training run directory."""
+    run_dir = Path(run_dir)
+    path = run_dir / training.CHECKPOINT
+    cfg = checkpoint.load_checkpoint(path).config
+    if not isinstance(cfg, training.TrainConfig):
+        raise checkpoint.CheckpointError(f"{path}: not a System 2 training checkpoint")
+    state, stats = training.load(path, cfg)
+    metrics = json.loads((run_dir / training.METRICS).read_text())
+    return cfg, state.params, stats, metrics
+
+
+def history_to_edge(batch: datasets.Sys2Batch, length: int) -> jax.Array:
+    """int[B, length] compacted body n_0 e_0 ... n_k e_k of each row: what the world
+    model reads to predict n_k+1."""
+    node_len, e = batch.nodes.shape[-1], batch.edges.shape[-1]
+    body = M.fixed_body(batch.nodes, batch.edges)
+    cut = (batch.k * (node_len + e) + node_len + e)[:, None]
+    body = jnp.where(jnp.arange(body.shape[1])[None] < cut, body, text.PAD)
+    return M.compact(body, length)[0]
+
+
+def _values(params, cfg: M.Config, stats, table, rows):
+    batch = datasets.sys2_batch(table, rows)
+    r = losses.training_rows(batch, cfg.max_len)
+    heads = M.apply_model(params, cfg, batch.instruction, M.normalise_state(stats, batch.s0), r.body)
+    return heads.value[jnp.arange(rows.shape[0]), r.node_end]
+
+
+def _next_nodes(params, cfg: M.Config, stats, table, rows):
+    batch = datasets.sys2_batch(table, rows)
+    body = history_to_edge(batch, cfg.max_len)
+    s0 = M.normalise_state(stats, batch.s0)
+    return decode.decode_node(params, cfg, batch.instruction, s0, body)[0]
+
+
+_values_jit = jax.jit(_values, static_argnames="cfg")
+_next_nodes_jit = jax.jit(_next_nodes, static_argnames="cfg")
+
+
+def _batched(fn, params, cfg, stats, table, rows: np.ndarray, batch: int = BATCH) -> np.ndarray:
+    """fn over table rows in fixed-size batches (the last padded with repeats, dropped)."""
+    out = []
+    for lo in range(0, len(rows), batch):
+        idx = rows[np.arange(lo, lo + batch) % len(rows)]
+        y = fn(params, cfg, stats, table, jnp.asarray(idx, jnp.int32))
+        out.append(np.asarray(y)[: min(batch, len(rows) - lo)])
+    return np.concatenate(out) if out else np.zeros((0,))
+
+
+def node_values(params, cfg: M.Config, stats, table, rows) -> np.ndarray:
+    """float[n]: V(n_k | z, l, s0) of the table rows (int[n])."""
+    return _batched(_values_jit, params, cfg, stats, table, np.asarray(rows))
+
+
+def next_nodes(params, cfg: M.Config, stats, table, rows) -> np.ndarray:
+    """int[n, L]: the greedy next node of the table rows (int[n]), teacher-forced."""
+    return _batched(_next_nodes_jit, params, cfg, stats, table, np.asarray(rows))
+
+
+# ----------------------------------------------------------------------------- ground truth of rows
+
+
+def schedule_weights(ds: datasets.Dataset) -> dict:
+    """{config name: {path name: share of the configuration's episodes}} of a dataset."""
+    task = registry.get(ds.manifest["task"])
+    paths = ds.manifest["info"]["paths"]
+    ep = ds.episodes
+    out: dict = {}
+    for c, p in zip(ep.config_id, ep.path_id):
+        per = out.setdefault(task.config_names[int(c)], {})
+        per[paths[int(p)]] = per.get(paths[int(p)], 0) + 1
+    return {c: {p: n / sum(per.values()) for p, n in per.items()} for c, per in out.items()}
+
+
+def row_truth(ds: datasets.Dataset, table, truth: dict, weights: dict) -> dict:
+    """Per table row: its node's P_mix and P_best (nan where unknown), whether its recorded
+    edges so far are its plan (aligned), k, and the (configuration, first edge) group."""
+    task = registry.get(ds.manifest["task"])
+    ep = ds.episodes
+    e, k = np.asarray(table.episode), np.asarray(table.k)
+    mix, best = np.full(len(e), np.nan), np.full(len(e), np.nan)
+    aligned = np.zeros(len(e), bool)
+    group = []
+    for i, (ei, ki) in enumerate(zip(e, k)):
+        plan, plan_len = ep.plan[ei], int(ep.plan_len[ei])
+        config = task.config_names[int(ep.config_id[ei])]
+        group.append((config, tuple(int(x) for x in plan[0])))
+        if ki > plan_len or not np.array_equal(ep.edge[ei, :ki], plan[:ki]):
+            continue
+        aligned[i] = True
+        if config in truth:
+            mix[i], best[i] = node_truth(truth[config], weights.get(config, {}), plan[:ki].tolist())
+    return {"mix": mix, "best": best, "aligned": aligned, "k": k, "group": group}
+
+
+# ----------------------------------------------------------------------------- one evaluation
+
+
+def _grouped_spearman(v, truth, groups, keep) -> tuple[float, int]:
+    by: dict = {}
+    for vi, ti, g, ok in zip(v, truth, groups, keep):
+        if ok and np.isfinite(ti):
+            by.setdefault(g, ([], ti))[0].append(vi)
+    if len(by) < 2:
+        return float("nan"), len(by)
+    means = [np.mean(vs) for vs, _ in by.values()]
+    return spearman(means, [t for _, t in by.values()]), len(by)
+
+
+def evaluate(params, cfg: training.TrainConfig, stats, ds, episodes, truth, weights) -> dict:
+    """The metrics (module docstring) of one model on the given episodes of a dataset."""
+    table = datasets.sys2_table(ds, episodes)
+    n_rows = int(table.episode.shape[0])
+    rows = np.arange(n_rows)
+    ep = ds.episodes
+    e, k = np.asarray(table.episode), np.asarray(table.k)
+    terminal = np.asarray(ep.terminal)[e, k]
+    done = np.asarray(ep.edge)[e, k, 0] == text.DONE
+    moved = rows[~terminal & ~done]  # successful transitions
+    pred = next_nodes(params, cfg.model, stats, table, moved)
+    true = np.asarray(ep.node_tokens)[e[moved], np.asarray(ep.next_node)[e[moved], k[moved]]]
+    exact, boxes, unparsed = [], [], 0
+    for p, t in zip(pred, true):
+        same, errors = compare_nodes(p, t)
+        exact.append(same)
+        boxes.extend(errors)
+        unparsed += parse(p) is None
+    out = {
+        "next_node_exact": float(np.mean(exact)),
+        "box_error_bins": float(np.mean(boxes)) if boxes else float("nan"),
+        "n": int(len(episodes)),
+        "n_transitions": int(len(moved)),
+        "n_unparsed_nodes": int(unparsed),
+        "n_boxes": len(boxes),
+    }
+    if variants.successful_only(cfg.variant):
+        return {**out, "value_ece": None, "value_spearman": None}
+    v = node_values(params, cfg.model, stats, table, rows)
+    t = row_truth(ds, table, truth, weights)
+    known = np.isfinite(t["mix"])
+    first = known & (t["k"] == 1)
+    rho, groups = _grouped_spearman(v, t["mix"], t["group"], first)
+    rho_best, _ = _grouped_spearman(v, t["best"], t["group"], first)
+    keep_best = np.isfinite(t["best"])
+    return {
+        **out,
+        "value_ece": expected_calibration_error(v[known], t["mix"][known]),
+        "value_ece_best": expected_calibration_error(v[keep_best], t["best"][keep_best]),
+        "value_spearman": rho,
+        "value_spearman_best": rho_best,
+        "n_nodes": int(known.sum()),
+        "n_nodes_unaligned": int((~t["aligned"]).sum()),
+        "n_spearman_groups": groups,
+        "v_mean": float(v[known].mean()),
+        "truth_mean": float(t["mix"][known].mean()),
+    }
+
+
+# ----------------------------------------------------------------------------- main
+
+
+def _pairs(items: list[str], flag: str) -> dict:
+    out = {}
+    for item in items:
+        split, sep, path = item.partition("=")
+        if not sep or split not in ("seen", "unseen"):
+            raise SystemExit(f"{flag} {item!r}: expected seen=PATH or unseen=PATH")
+        out[split] = path
+    return out
+
+
+def _run_facts(run_dir, cfg, metrics) -> dict:
+    return {
+        "run": str(run_dir),
+        "variant": cfg.variant,
+        "tau_e": cfg.loss.tau,
+        "steps": cfg.steps,
+        "batch_size": cfg.batch_size,
+        "model": {"d_model": cfg.model.d_model, "n_layers": cfg.model.n_layers},
+        "train_time_s": metrics.get("train_time_s"),
+        "train_device": metrics.get("device"),
+        "train_host_cpus": metrics.get("host_cpus"),
+        "dataset": metrics.get("dataset"),
+        "rows": metrics.get("rows"),
+    }
+
+
+def main(argv=None) -> int:
+    from vinejax import runtime
+
+    runtime.configure()
+    sys.path.insert(0, str(REPO / "bench"))
+    from common import run_info, write_result
+
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
+    ap.add_argument("--task", choices=registry.names(), required=True)
+    ap.add_argument("--runs", nargs="+", required=True, help="training run directories")
+    ap.add_argument("--data", nargs="+", required=True, help="seen=DIR [unseen=DIR]")
+    ap.add_argument("--truth", nargs="+", required=True, help="seen=JSON [unseen=JSON]")
+    ap.add_argument("--out", default=str(REPO / "eval/results/system2.json"))
+    args = ap.parse_args(argv)
+    data, truth_files = _pairs(args.data, "--data"), _pairs(args.truth, "--truth")
+    if "seen" not in data:
+        raise SystemExit("--data needs seen=DIR (the dataset the runs were trained on)")
+    out = Path(args.out)
+    old = json.loads(out.read_text()) if out.exists() else {"rows": [], "runs": []}
+    result = {**run_info(), "rows": old["rows"], "runs": old.get("runs", [])}
+    sets = {s: datasets.load(d) for s, d in data.items()}
+    truths = {s: json.loads(Path(f).read_text())["configs"] for s, f in truth_files.items()}
+    for run_dir in args.runs:
+        cfg, params, stats, metrics = load_run(run_dir)
+        facts = _run_facts(run_dir, cfg, metrics)
+        for split, ds in sets.items():
+            if ds.manifest["task"] != args.task:
+                raise SystemExit(f"--data {split}: a {ds.manifest['task']} dataset, not {args.task}")
+            episodes = training.split_episodes(ds, cfg)[1] if split == "seen" else np.arange(len(ds))
+            m = evaluate(params, cfg, stats, ds, episodes, truths.get(split, {}), schedule_weights(ds))
+            row = {
+                "family": args.task,
+                "split": split,
+                "variant": variants.variant(cfg.variant).name.title(),
+                "tau_e": cfg.loss.tau if not variants.successful_only(cfg.variant) else None,
+                **m,
+                "train_time_s": facts["train_time_s"],
+                "train_hardware": f"{facts['train_device']}, {facts['train_host_cpus']} host CPUs",
+                "run": str(run_dir),
+                "dataset": str(ds.root),
+                "truth": truth_files.get(split),
+            }
+            print(json.dumps({k: row[k] for k in row if k not in ("run", "dataset", "truth")}))
+            same = lambda r: all(r[f] == row[f] for f in ("family", "split", "variant", "tau_e"))
+            result["rows"] = [r for r in result["rows"] if not same(r)] + [row]
+        result["runs"] = [r for r in result["runs"] if r["run"] != str(run_dir)] + [facts]
+        write_result(out, result)
+    write_result(out, result, complete=True)
+    print(f"wrote {out}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

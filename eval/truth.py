@@ -1,0 +1,185 @@
+"""Ground truth level 1 for the System 2 evaluation: a cached table of per-path outcomes,
+and the success probability of a node from it.
+
+Level 1 (`vinejax.data.ground_truth.continuations`) simulates every continuation of a
+(configuration, prefix) from fresh episodes, so the continuations of any prefix are a
+subset of those of the empty prefix: one call per configuration, with prefix (), gives
+every (configuration, prefix) of that configuration. Each path's Rate also counts the
+episodes alive at each node (`Rate.reached`), so
+
+    P(success | configuration c, prefix z_k, alive at node k, path pi) = s_pi / reached_pi[k]
+
+and a node whose continuation is not yet chosen is a mixture over the paths that begin
+with its prefix. Under the demonstrations' own mix of continuations (what tau_e = 0.5
+estimates, `losses.py`), path pi is continued in proportion to its share w_pi of the
+collection's schedule for c and to the chance of being alive at node k:
+
+    P_mix(c, z_k) = sum_pi w_pi s_pi / n_pi  /  sum_pi w_pi reached_pi[k] / n_pi
+
+and the best continuation's is P_best(c, z_k) = max_pi s_pi / reached_pi[k].
+
+The table (`truth_table`) is a JSON file: per configuration, per path, its plan and Rate,
+with provenance; `load_or_make` reuses a file made with the same family, configurations,
+n, seed and engine.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import datetime
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import jax
+import numpy as np
+
+from vinejax import io
+from vinejax.data import ground_truth
+from vinejax.envs import registry
+
+SCHEMA = 1
+
+
+def _commit() -> str | None:
+    try:
+        out = subprocess.run(
+            ["git", "rev-parse", "HEAD"],
+            capture_output=True,
+            text=True,
+            timeout=20,
+            cwd=Path(__file__).resolve().parent,
+        )
+    except (OSError, subprocess.SubprocessError):
+        return None
+    return out.stdout.strip() if out.returncode == 0 else None
+
+
+def truth_table(task, params, configs, n: int, seed: int = 0, progress=sys.stderr) -> dict:
+    """{"configs": {config: {path: {"plan": [[verb, object, target], ...], **Rate}}}, ...}:
+    n fresh episodes of every path of each configuration (level 1, prefix ())."""
+    task = registry.get(task)
+    table = {}
+    for i, name in enumerate(configs):
+        record = task.config(name)
+        plans = {p: np.asarray(plan)[:plan_len].tolist() for p, (plan, plan_len) in task.paths(record)}
+        key = jax.random.fold_in(jax.random.key(seed), i)
+        rates = ground_truth.continuations(task, params, name, (), n=n, key=key)
+        table[name] = {r.path: {"plan": plans[r.path], **dataclasses.asdict(r)} for r in rates}
+        if progress is not None:
+            rows = ", ".join(f"{r.path} {r.successes}/{r.n}" for r in rates)
+            progress.write(f"truth {task.name} {name}: {rows}\n")
+            progress.flush()
+    return table
+
+
+def _key(task, params, configs, n: int, seed: int) -> dict:
+    return {
+        "schema": SCHEMA,
+        "family": registry.get(task).name,
+        "configs": list(configs),
+        "n": n,
+        "seed": seed,
+        "engine": params.engine,
+    }
+
+
+def load_or_make(path, task, params, configs, n: int, seed: int = 0, progress=sys.stderr) -> dict:
+    """The truth table of `path` if it was made for the same (family, configs, n, seed,
+    engine); otherwise made afresh (`truth_table`) and written there atomically."""
+    key = _key(task, params, configs, n, seed)
+    path = Path(path)
+    if path.exists():
+        old = json.loads(path.read_text())
+        if old.get("key") == key:
+            return old["configs"]
+        if progress is not None:
+            progress.write(f"{path}: made for {old.get('key')}; remaking for {key}\n")
+    t = datetime.datetime.now(datetime.UTC)
+    table = truth_table(task, params, configs, n, seed, progress)
+    io.atomic_write_json(
+        path,
+        {
+            "key": key,
+            "commit": _commit(),
+            "date": t.isoformat(timespec="seconds"),
+            "seconds": (datetime.datetime.now(datetime.UTC) - t).total_seconds(),
+            "argv": sys.argv,
+            "configs": table,
+        },
+    )
+    return table
+
+
+# ----------------------------------------------------------------------------- node truth
+
+
+def _begins(plan, prefix) -> bool:
+    return len(plan) >= len(prefix) and all(
+        tuple(a) == tuple(b) for a, b in zip(plan, prefix, strict=False)
+    )
+
+
+def node_truth(paths: dict, weights: dict, prefix) -> tuple[float, float]:
+    """(P_mix, P_best) of a node of one configuration (module docstring).
+
+    paths: the configuration's entry of a truth table ({path: {"plan", "n", "successes",
+    "reached"}}); weights: {path: share of the collection's schedule} (missing: 0);
+    prefix: the (verb, object, target) edges done. nan where no path begins with the
+    prefix or no episode of it was alive at the node.
+    """
+    k = len(prefix)
+    num = den = 0.0
+    best = float("nan")
+    for name, r in paths.items():
+        if not _begins(r["plan"], prefix) or r["n"] == 0:
+            continue
+        alive = r["reached"][k]
+        w = weights.get(name, 0.0)
+        num += w * r["successes"] / r["n"]
+        den += w * alive / r["n"]
+        if alive:
+            p = r["successes"] / alive
+            best = p if np.isnan(best) else max(best, p)
+    return (num / den if den > 0 else float("nan")), best
+
+
+# ----------------------------------------------------------------------------- main
+
+
+def main(argv=None) -> int:
+    """python -m eval.truth --task plug --configs seen --n 48 --out eval/results/truth_plug_seen.json"""
+    import argparse
+
+    from vinejax import runtime
+
+    runtime.configure()
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
+    ap.add_argument("--task", choices=registry.names(), required=True)
+    ap.add_argument("--configs", default="seen", help="seen | unseen | comma-separated names")
+    ap.add_argument("--n", type=int, default=48, help="episodes per (configuration, path)")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--engine", choices=("mjx", "c"), default="c")
+    ap.add_argument("--out", required=True)
+    args = ap.parse_args(argv)
+    task = registry.get(args.task)
+    configs = resolve_configs(task, args.configs)
+    params = task.make_params(engine=args.engine)
+    load_or_make(args.out, task, params, configs, args.n, args.seed)
+    return 0
+
+
+def resolve_configs(task, spec: str) -> tuple[str, ...]:
+    """Configuration names of "seen", "unseen" or a comma-separated list."""
+    task = registry.get(task)
+    if spec in ("seen", "unseen"):
+        return tuple(getattr(task, spec))
+    names = tuple(spec.split(","))
+    for name in names:
+        task.config(name)  # raises naming an unknown one
+    return names
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,166 @@
+"""The System 2 evaluation's metrics and ground truth (eval/), on tables small enough to
+compute by hand."""
+
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from eval import system2 as E
+from eval import truth as T
+from vinejax.data import datasets
+from vinejax.data import ground_truth as GT
+from vinejax.scene import text
+
+# ----------------------------------------------------------------------------- calibration
+
+
+def test_ece_of_a_hand_binned_example():
+    v = [0.05, 0.15, 0.15, 0.95, 1.0]
+    p = [0.0, 0.2, 0.3, 1.0, 0.8]
+    # bins: [0, .1): |.05 - 0| x1; [.1, .2): |.15 - .25| x2; [.9, 1]: |.975 - .9| x2
+    expected = (0.05 + 2 * 0.1 + 2 * 0.075) / 5
+    assert E.expected_calibration_error(v, p) == pytest.approx(expected)
+
+
+def test_ece_is_zero_when_v_is_the_truth_within_each_bin_and_sees_bias():
+    v = np.array([0.1, 0.3, 0.3, 0.7])
+    assert E.expected_calibration_error(v, v) == pytest.approx(0.0)
+    assert E.expected_calibration_error(v, v - 0.05) == pytest.approx(0.05)
+
+
+def test_ece_refuses_mismatched_inputs():
+    with pytest.raises(ValueError, match="equal"):
+        E.expected_calibration_error([0.1, 0.2], [0.1])
+
+
+# ----------------------------------------------------------------------------- ranking
+
+
+def test_spearman_without_ties_is_one_minus_six_sum_d2_over_n_n2_minus_1():
+    x, y = [1.0, 2.0, 3.0, 4.0], [1.0, 3.0, 2.0, 4.0]
+    assert E.spearman(x, y) == pytest.approx(1 - 6 * 2 / (4 * 15))
+
+
+def test_spearman_gives_ties_their_average_rank():
+    # ranks of x: 1.5 1.5 3 4; Pearson against 1 2 3 4 by hand: 4.5 / sqrt(4.5 * 5)
+    assert E.spearman([1, 1, 2, 3], [10, 20, 30, 40]) == pytest.approx(4.5 / np.sqrt(22.5))
+
+
+def test_spearman_is_invariant_to_monotone_maps_and_flips_with_order():
+    x = np.array([0.2, 0.9, 0.5, 0.1, 0.7])
+    y = np.array([0.3, 0.8, 0.4, 0.2, 0.9])
+    assert E.spearman(np.exp(x), y**3) == pytest.approx(E.spearman(x, y))
+    assert E.spearman(-x, y) == pytest.approx(-E.spearman(x, y))
+    assert np.isnan(E.spearman([1, 1, 1], [1, 2, 3]))
+
+
+# ----------------------------------------------------------------------------- node comparison
+
+N0 = (
+    "<node> gripper x8 y3 open held none spam blue medium x4 y6 x5 y7 box yellow large x7 y7 "
+    "x8 y8 drawer brown large x6 y6 x9 y12 <sep> spam on_table spam left_of box spam left_of "
+    "drawer box in_drawer drawer drawer_open </node>"
+)
+PUSHED = N0.replace("box yellow large x7 y7 x8 y8", "box yellow large x6 y8 x8 y10")
+HOLDING = (
+    "<node> gripper x5 y7 closed held spam spam blue medium x4 y6 x5 y7 box yellow large x6 y8 "
+    "x8 y10 drawer brown large x6 y6 x9 y12 <sep> spam left_of box spam left_of drawer box "
+    "in_drawer drawer drawer_open gripper holding spam </node>"
+)
+
+
+def _node(words):
+    ids = text.from_words(words)
+    return np.concatenate([ids, np.zeros(text.NODE_LEN - len(ids), ids.dtype)])
+
+
+def test_same_relations_with_a_moved_box_match_and_measure_the_box_in_bins():
+    same, errors = E.compare_nodes(_node(PUSHED), _node(N0))
+    assert same
+    # the box moved by (1, 1, 0, 2) bins; spam and drawer did not move
+    assert sorted(errors) == pytest.approx([0.0, 0.0, 1.0])
+
+
+def test_other_relations_do_not_match():
+    same, _ = E.compare_nodes(_node(HOLDING), _node(N0))
+    assert not same
+
+
+def test_an_unparseable_prediction_is_a_miss_without_boxes():
+    broken = _node(N0)
+    broken[0] = text.ID["<edge>"]
+    assert E.compare_nodes(broken, _node(N0)) == (False, [])
+
+
+# ----------------------------------------------------------------------------- world-model input
+
+
+def test_history_to_edge_ends_with_the_edge_of_the_row():
+    node = _node(N0)
+    edge = text.from_words("<edge> push box </edge>")
+    edge = np.concatenate([edge, np.zeros(text.EDGE_LEN - len(edge), edge.dtype)])
+    nodes = jnp.asarray(np.stack([node, _node(PUSHED), _node(HOLDING)])[None], jnp.int32)
+    edges = jnp.asarray(np.stack([edge, edge, edge])[None], jnp.int32)
+    batch = datasets.Sys2Batch(
+        node=nodes[:, 1],
+        edge=edges[:, 1],
+        next_node=nodes[:, 2],
+        nodes=nodes,
+        edges=edges,
+        k=jnp.array([1]),
+        instruction=jnp.zeros((1, text.INSTR_LEN), jnp.int32),
+        s0=jnp.zeros((1, 4)),
+        reward=jnp.zeros(1),
+        terminal=jnp.zeros(1, bool),
+    )
+    body = np.asarray(E.history_to_edge(batch, 400))[0]
+    visible = body[body != text.PAD]
+    strip = lambda t: t[t != text.PAD]
+    expected = np.concatenate([strip(node), strip(edge), strip(_node(PUSHED)), strip(edge)])
+    np.testing.assert_array_equal(visible, expected)
+    assert np.all(body[len(visible) :] == text.PAD)
+
+
+# ----------------------------------------------------------------------------- ground truth
+
+
+def test_rates_count_the_episodes_alive_at_each_node():
+    # episode 0 succeeds; 1 fails on its second edge; 2 on its first; 3 is another path
+    rates = GT._rates(
+        ("a", "b"),
+        path_ids=np.array([0, 0, 0, 1]),
+        success=np.array([True, False, False, False]),
+        cause=np.array([-1, 0, 0, 0]),
+        cause_names=("jammed",),
+        edges_done=np.array([2, 1, 0, 3]),
+        plan_lens=[2, 3],
+    )
+    assert rates[0].reached == (3, 2, 1)
+    assert rates[1].reached == (1, 1, 1, 1)
+
+
+PATHS = {
+    "a": {"plan": [[0, 1, 0], [1, 1, 0]], "n": 10, "successes": 8, "reached": [10, 9, 8]},
+    "b": {"plan": [[0, 1, 0], [1, 2, 0]], "n": 10, "successes": 2, "reached": [10, 10, 2]},
+    "c": {"plan": [[0, 2, 0], [1, 2, 0]], "n": 10, "successes": 5, "reached": [10, 6, 5]},
+}
+WEIGHTS = {"a": 0.25, "b": 0.25, "c": 0.5}
+
+
+def test_node_truth_at_the_root_is_the_schedule_weighted_success():
+    mix, best = T.node_truth(PATHS, WEIGHTS, [])
+    assert mix == pytest.approx(0.25 * 0.8 + 0.25 * 0.2 + 0.5 * 0.5)
+    assert best == pytest.approx(0.8)
+
+
+def test_node_truth_after_a_prefix_conditions_on_being_alive_there():
+    mix, best = T.node_truth(PATHS, WEIGHTS, [[0, 1, 0]])
+    assert mix == pytest.approx((0.25 * 0.8 + 0.25 * 0.2) / (0.25 * 0.9 + 0.25 * 1.0))
+    assert best == pytest.approx(8 / 9)
+    mix, best = T.node_truth(PATHS, WEIGHTS, [[0, 2, 0]])
+    assert mix == pytest.approx(5 / 6)
+    assert best == pytest.approx(5 / 6)
+
+
+def test_node_truth_of_a_prefix_no_path_begins_with_is_nan():
+    assert all(np.isnan(x) for x in T.node_truth(PATHS, WEIGHTS, [[3, 3, 3]]))
