@@ -605,6 +605,51 @@ def test_rows_at_follows_the_shuffled_batches_of_datasets():
         np.testing.assert_array_equal(a, b)
 
 
+def test_row_lengths_count_the_visible_tokens_of_each_training_row():
+    lengths = T.row_lengths(TABLE)
+    body = np.asarray(_rows(datasets.sys2_batch(TABLE, ALL_ROWS)).body)
+    np.testing.assert_array_equal(lengths, (body != text.PAD).sum(1))
+
+
+def test_bucketed_batches_hold_one_bucket_and_take_each_row_at_most_once_an_epoch():
+    lengths = np.array([2, 3, 5, 5, 6, 8, 9, 9, 1, 4, 7])
+    buckets, batch = (3, 6, 9), 2
+    members = T.bucket_batches(lengths, buckets, batch)
+    per_epoch = sum(len(m) // batch for m in members)  # 1 + 1 + 2
+    key = jax.random.key(4)
+    for epoch in range(2):
+        seen = []
+        for step in range(epoch * per_epoch, (epoch + 1) * per_epoch):
+            rows, b = T.bucketed_rows_at(step, members, batch, key)
+            rows = np.asarray(rows)
+            assert len(rows) == batch and set(rows) <= set(members[b])
+            assert np.all(lengths[rows] <= buckets[b]) and (
+                b == 0 or lengths[rows].min() > buckets[b - 1]
+            )
+            seen.extend(rows.tolist())
+        assert len(seen) == len(set(seen)) == 2 * per_epoch
+
+
+def test_a_row_longer_than_every_bucket_is_refused():
+    with pytest.raises(ValueError, match="9 tokens exceeds the largest length bucket 8"):
+        T.bucket_batches(np.array([3, 9]), (4, 8), 1)
+
+
+def test_bucketed_training_resumes_to_the_parameters_of_an_uninterrupted_run(tmp_path):
+    lengths = T.row_lengths(_data().train)
+    cfg = dataclasses.replace(
+        TRAIN, length_buckets=(int(np.median(lengths)), int(lengths.max())), batch_size=2
+    )
+    full = T.train(cfg, _data(), tmp_path / "a", progress=None)
+    T.train(cfg, _data(), tmp_path / "b", progress=None, stop_at=3)
+    T.train(cfg, _data(), tmp_path / "b", resume=True, progress=None)
+    a, _ = T.load(tmp_path / "a" / T.CHECKPOINT, cfg)
+    b, _ = T.load(tmp_path / "b" / T.CHECKPOINT, cfg)
+    for x, y in zip(jax.tree.leaves(a.params), jax.tree.leaves(b.params)):
+        np.testing.assert_array_equal(x, y)
+    assert full["train"][-1]["step"] == cfg.steps
+
+
 @pytest.fixture(scope="module")
 def uninterrupted(tmp_path_factory):
     out = tmp_path_factory.mktemp("full")

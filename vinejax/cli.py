@@ -323,6 +323,21 @@ def _add_train_system2_args(p) -> None:
     p.add_argument("--eval-every", type=_positive, default=100)
     p.add_argument("--save-every", type=_positive, default=100)
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument(
+        "--length-buckets",
+        default="",
+        help="comma-separated history lengths (tokens): each batch holds rows of one "
+        "bucket and runs at its length (cheaper on a CPU); default one length, --max-len",
+    )
+
+
+def _buckets(text: str) -> tuple[int, ...]:
+    try:
+        return tuple(int(x) for x in text.split(",")) if text else ()
+    except ValueError:
+        raise UsageError(
+            f"--length-buckets {text!r}: expected comma-separated token counts"
+        ) from None
 
 
 def _train_system2_config(args):
@@ -356,6 +371,7 @@ def _train_system2_config(args):
             eval_every=args.eval_every,
             save_every=args.save_every,
             seed=args.seed,
+            length_buckets=_buckets(args.length_buckets),
         )
     except ValueError as e:
         raise UsageError(str(e)) from None

@@ -4,7 +4,9 @@
     result = train(cfg, datasets.load("runs/data/plug"), "runs/sys2/plug")
 
 Batches are a pure function of (seed, step) (`rows_at`: epoch e is a permutation of the
-training rows drawn from fold_in(key, e), cut into full batches), and the whole training
+training rows drawn from fold_in(key, e), cut into full batches; with length buckets,
+`bucketed_rows_at`: the same within each bucket of history lengths, the batches of all
+buckets then shuffled), and the whole training
 state (params, AdamW moments, EMA target, step) goes into the checkpoint, so a run
 resumed from its checkpoint at step s takes exactly the steps an uninterrupted run would:
 the same parameters, bit for bit. Checkpoints are written atomically (`checkpoint.py`)
@@ -29,6 +31,7 @@ import numpy as np
 
 from vinejax import checkpoint, io, optim
 from vinejax.data import datasets
+from vinejax.scene import text
 from vinejax.system2 import losses, variants
 from vinejax.system2 import model as M
 from vinejax.types import pytree_dataclass
@@ -52,9 +55,23 @@ class TrainConfig:
     eval_every: int = 100
     save_every: int = 100
     seed: int = 0
+    # Upper bounds (body tokens, ascending) of history-length buckets; a batch holds rows
+    # of one bucket and runs at its bound. Attention costs the square of the row length and
+    # histories range from ~150 to ~800 tokens, so one length for all (the default, ()
+    # meaning model.max_len) spends most of a CPU step on padding. One compile per bucket.
+    length_buckets: tuple[int, ...] = ()
 
     def __post_init__(self):
         variants.variant(self.variant)
+        b = self.length_buckets
+        if any(not isinstance(x, int) or x < 1 for x in b) or list(b) != sorted(set(b)):
+            raise ValueError(
+                f"TrainConfig.length_buckets={b!r}; expected ascending distinct ints >= 1"
+            )
+        if b and b[-1] > self.model.max_len:
+            raise ValueError(
+                f"TrainConfig.length_buckets={b!r} exceed Config.max_len={self.model.max_len}"
+            )
         for name in ("steps", "batch_size", "log_every", "eval_every", "save_every"):
             value = getattr(self, name)
             if not isinstance(value, int) or value < 1:
@@ -101,6 +118,53 @@ def rows_at(step: int, n_rows: int, batch_size: int, key: jax.Array) -> jax.Arra
     epoch, i = divmod(step, per_epoch)
     perm = jax.random.permutation(jax.random.fold_in(key, epoch), n_rows)
     return perm[i * batch_size : (i + 1) * batch_size].astype(jnp.int32)
+
+
+def row_lengths(table: datasets.Sys2Table) -> np.ndarray:
+    """Host-side: int[N] compacted body tokens of each row's history (n_0 .. n_k+1)."""
+    nodes = (np.asarray(table.node_tokens) != text.PAD).sum(-1)  # [E, MAX_NODES]
+    edges = (np.asarray(table.edge_tokens) != text.PAD).sum(-1)  # [E, MAX_TUPLES]
+    e, k = np.asarray(table.episode), np.asarray(table.k)
+    node_sum = np.cumsum(nodes, 1)[e, np.minimum(k + 1, nodes.shape[1] - 1)]
+    return node_sum + np.cumsum(edges, 1)[e, k]
+
+
+def bucket_batches(lengths: np.ndarray, buckets, batch_size: int) -> list[np.ndarray]:
+    """Row indices of each length bucket (a row goes to the first bound that holds it;
+    rows longer than every bound raise ValueError)."""
+    lengths = np.asarray(lengths)
+    which = np.searchsorted(np.asarray(buckets), lengths)
+    if (which >= len(buckets)).any():
+        raise ValueError(
+            f"a history of {int(lengths.max())} tokens exceeds the largest length bucket "
+            f"{buckets[-1]}"
+        )
+    return [np.nonzero(which == b)[0] for b in range(len(buckets))]
+
+
+def bucketed_rows_at(step: int, members, batch_size: int, key: jax.Array):
+    """(int32[batch_size] training rows, bucket index) of a step: epoch e permutes the
+    rows of each bucket (fold_in(key, e), then the bucket), cuts full batches, and
+    shuffles the batches of all buckets together (a bucket's leftover rows wait for a
+    later epoch's permutation)."""
+    per = [len(m) // batch_size for m in members]
+    per_epoch = sum(per)
+    if per_epoch < 1:
+        raise ValueError(f"batch size {batch_size} exceeds the rows of every length bucket")
+    epoch, i = divmod(step, per_epoch)
+    k = jax.random.fold_in(key, epoch)
+    order = np.asarray(jax.random.permutation(k, per_epoch))[i]
+    bucket = int(np.searchsorted(np.cumsum(per), order, side="right"))
+    j = order - sum(per[:bucket])
+    perm = np.asarray(jax.random.permutation(jax.random.fold_in(k, bucket), len(members[bucket])))
+    rows = np.asarray(members[bucket])[perm[j * batch_size : (j + 1) * batch_size]]
+    return jnp.asarray(rows, jnp.int32), bucket
+
+
+def _at_length(cfg: TrainConfig, length: int) -> TrainConfig:
+    """The config a step of one bucket runs under: rows compacted to `length` tokens."""
+    model = dataclasses.replace(cfg.model, max_len=length)
+    return dataclasses.replace(cfg, model=model, length_buckets=())
 
 
 def _loss(params, target, table, rows, weight, stats, cfg: TrainConfig):
@@ -296,6 +360,9 @@ def train(
         host_cpus=os.cpu_count(),
     )
     n_rows = int(data.train.episode.shape[0])
+    if cfg.length_buckets:
+        members = bucket_batches(row_lengths(data.train), cfg.length_buckets, cfg.batch_size)
+        step_cfgs = [_at_length(cfg, b) for b in cfg.length_buckets]
     end = cfg.steps if stop_at is None else min(stop_at, cfg.steps)
     clock = {"run": time.perf_counter(), "window": None, "window_step": start, "paused": 0.0}
 
@@ -310,8 +377,12 @@ def train(
     step = start
     try:
         while step < end:
-            rows = rows_at(step, n_rows, cfg.batch_size, data_key)
-            state, m = train_step(state, data.train, rows, stats, cfg=cfg)
+            if cfg.length_buckets:
+                rows, b = bucketed_rows_at(step, members, cfg.batch_size, data_key)
+                state, m = train_step(state, data.train, rows, stats, cfg=step_cfgs[b])
+            else:
+                rows = rows_at(step, n_rows, cfg.batch_size, data_key)
+                state, m = train_step(state, data.train, rows, stats, cfg=cfg)
             step += 1
             if clock["window"] is None:  # the first step compiles: rates count from after it
                 jax.block_until_ready(state.step)
