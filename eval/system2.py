@@ -33,6 +33,7 @@ training time and hardware of each checkpoint).
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import sys
 from pathlib import Path
@@ -157,7 +158,9 @@ def history_to_edge(batch: datasets.Sys2Batch, length: int) -> jax.Array:
 def _values(params, cfg: M.Config, stats, table, rows):
     batch = datasets.sys2_batch(table, rows)
     r = losses.training_rows(batch, cfg.max_len)
-    heads = M.apply_model(params, cfg, batch.instruction, M.normalise_state(stats, batch.s0), r.body)
+    heads = M.apply_model(
+        params, cfg, batch.instruction, M.normalise_state(stats, batch.s0), r.body
+    )
     return heads.value[jnp.arange(rows.shape[0]), r.node_end]
 
 
@@ -172,24 +175,35 @@ _values_jit = jax.jit(_values, static_argnames="cfg")
 _next_nodes_jit = jax.jit(_next_nodes, static_argnames="cfg")
 
 
-def _batched(fn, params, cfg, stats, table, rows: np.ndarray, batch: int = BATCH) -> np.ndarray:
-    """fn over table rows in fixed-size batches (the last padded with repeats, dropped)."""
-    out = []
-    for lo in range(0, len(rows), batch):
-        idx = rows[np.arange(lo, lo + batch) % len(rows)]
-        y = fn(params, cfg, stats, table, jnp.asarray(idx, jnp.int32))
-        out.append(np.asarray(y)[: min(batch, len(rows) - lo)])
-    return np.concatenate(out) if out else np.zeros((0,))
+def _batched(fn, params, cfg: M.Config, stats, table, rows, buckets=(), batch: int = BATCH):
+    """fn over table rows in fixed-size batches (the last of a bucket padded with repeats,
+    dropped), in the input order. buckets: history-length bounds (`training.row_lengths`);
+    the rows of a bucket run with their histories compacted to its bound, as in
+    bucketed training (a model's outputs do not depend on the row length it is given)."""
+    rows = np.asarray(rows)
+    bounds = tuple(buckets) or (cfg.max_len,)
+    lengths = training.row_lengths(table)[rows]
+    which = np.minimum(np.searchsorted(np.asarray(bounds), lengths), len(bounds) - 1)
+    out = [None] * len(rows)
+    for b, bound in enumerate(bounds):
+        members = np.nonzero(which == b)[0]
+        at = dataclasses.replace(cfg, max_len=bound)
+        for lo in range(0, len(members), batch):
+            take = members[np.arange(lo, lo + batch) % len(members)]
+            y = np.asarray(fn(params, at, stats, table, jnp.asarray(rows[take], jnp.int32)))
+            for i, j in enumerate(take[: min(batch, len(members) - lo)]):
+                out[j] = y[i]
+    return np.stack(out) if out else np.zeros((0,))
 
 
-def node_values(params, cfg: M.Config, stats, table, rows) -> np.ndarray:
+def node_values(params, cfg: M.Config, stats, table, rows, buckets=()) -> np.ndarray:
     """float[n]: V(n_k | z, l, s0) of the table rows (int[n])."""
-    return _batched(_values_jit, params, cfg, stats, table, np.asarray(rows))
+    return _batched(_values_jit, params, cfg, stats, table, rows, buckets)
 
 
-def next_nodes(params, cfg: M.Config, stats, table, rows) -> np.ndarray:
+def next_nodes(params, cfg: M.Config, stats, table, rows, buckets=()) -> np.ndarray:
     """int[n, L]: the greedy next node of the table rows (int[n]), teacher-forced."""
-    return _batched(_next_nodes_jit, params, cfg, stats, table, np.asarray(rows))
+    return _batched(_next_nodes_jit, params, cfg, stats, table, rows, buckets)
 
 
 # ----------------------------------------------------------------------------- ground truth of rows
@@ -242,6 +256,15 @@ def _grouped_spearman(v, truth, groups, keep) -> tuple[float, int]:
     return spearman(means, [t for _, t in by.values()]), len(by)
 
 
+def _eval_buckets(cfg: training.TrainConfig, table) -> tuple[int, ...]:
+    """The run's length buckets, the last widened to the longest row of the table."""
+    longest = int(training.row_lengths(table).max())
+    if longest > cfg.model.max_len:
+        raise ValueError(f"a held-out history of {longest} tokens exceeds the run's max_len")
+    b = cfg.length_buckets
+    return b if b and b[-1] >= longest else (*[x for x in b if x < longest], cfg.model.max_len)
+
+
 def evaluate(params, cfg: training.TrainConfig, stats, ds, episodes, truth, weights) -> dict:
     """The metrics (module docstring) of one model on the given episodes of a dataset."""
     table = datasets.sys2_table(ds, episodes)
@@ -252,7 +275,8 @@ def evaluate(params, cfg: training.TrainConfig, stats, ds, episodes, truth, weig
     terminal = np.asarray(ep.terminal)[e, k]
     done = np.asarray(ep.edge)[e, k, 0] == text.DONE
     moved = rows[~terminal & ~done]  # successful transitions
-    pred = next_nodes(params, cfg.model, stats, table, moved)
+    buckets = _eval_buckets(cfg, table)
+    pred = next_nodes(params, cfg.model, stats, table, moved, buckets)
     true = np.asarray(ep.node_tokens)[e[moved], np.asarray(ep.next_node)[e[moved], k[moved]]]
     exact, boxes, unparsed = [], [], 0
     for p, t in zip(pred, true):
@@ -270,7 +294,7 @@ def evaluate(params, cfg: training.TrainConfig, stats, ds, episodes, truth, weig
     }
     if variants.successful_only(cfg.variant):
         return {**out, "value_ece": None, "value_spearman": None}
-    v = node_values(params, cfg.model, stats, table, rows)
+    v = node_values(params, cfg.model, stats, table, rows, buckets)
     t = row_truth(ds, table, truth, weights)
     known = np.isfinite(t["mix"])
     first = known & (t["k"] == 1)
@@ -347,9 +371,15 @@ def main(argv=None) -> int:
         facts = _run_facts(run_dir, cfg, metrics)
         for split, ds in sets.items():
             if ds.manifest["task"] != args.task:
-                raise SystemExit(f"--data {split}: a {ds.manifest['task']} dataset, not {args.task}")
-            episodes = training.split_episodes(ds, cfg)[1] if split == "seen" else np.arange(len(ds))
-            m = evaluate(params, cfg, stats, ds, episodes, truths.get(split, {}), schedule_weights(ds))
+                raise SystemExit(
+                    f"--data {split}: a {ds.manifest['task']} dataset, not {args.task}"
+                )
+            episodes = (
+                training.split_episodes(ds, cfg)[1] if split == "seen" else np.arange(len(ds))
+            )
+            m = evaluate(
+                params, cfg, stats, ds, episodes, truths.get(split, {}), schedule_weights(ds)
+            )
             row = {
                 "family": args.task,
                 "split": split,
@@ -363,8 +393,9 @@ def main(argv=None) -> int:
                 "truth": truth_files.get(split),
             }
             print(json.dumps({k: row[k] for k in row if k not in ("run", "dataset", "truth")}))
-            same = lambda r: all(r[f] == row[f] for f in ("family", "split", "variant", "tau_e"))
-            result["rows"] = [r for r in result["rows"] if not same(r)] + [row]
+            ident = ("family", "split", "variant", "tau_e")
+            kept = [r for r in result["rows"] if any(r[f] != row[f] for f in ident)]
+            result["rows"] = kept + [row]
         result["runs"] = [r for r in result["runs"] if r["run"] != str(run_dir)] + [facts]
         write_result(out, result)
     write_result(out, result, complete=True)

@@ -63,7 +63,9 @@ def truth_table(task, params, configs, n: int, seed: int = 0, progress=sys.stder
     table = {}
     for i, name in enumerate(configs):
         record = task.config(name)
-        plans = {p: np.asarray(plan)[:plan_len].tolist() for p, (plan, plan_len) in task.paths(record)}
+        plans = {
+            p: np.asarray(plan)[:plan_len].tolist() for p, (plan, plan_len) in task.paths(record)
+        }
         key = jax.random.fold_in(jax.random.key(seed), i)
         rates = ground_truth.continuations(task, params, name, (), n=n, key=key)
         table[name] = {r.path: {"plan": plans[r.path], **dataclasses.asdict(r)} for r in rates}

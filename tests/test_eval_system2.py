@@ -1,6 +1,8 @@
 """The System 2 evaluation's metrics and ground truth (eval/), on tables small enough to
 compute by hand."""
 
+import types
+
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -10,6 +12,7 @@ from eval import truth as T
 from vinejax.data import datasets
 from vinejax.data import ground_truth as GT
 from vinejax.scene import text
+from vinejax.system2 import model as M
 
 # ----------------------------------------------------------------------------- calibration
 
@@ -164,3 +167,30 @@ def test_node_truth_after_a_prefix_conditions_on_being_alive_there():
 
 def test_node_truth_of_a_prefix_no_path_begins_with_is_nan():
     assert all(np.isnan(x) for x in T.node_truth(PATHS, WEIGHTS, [[3, 3, 3]]))
+
+
+def test_bucketed_model_calls_return_rows_in_their_input_order():
+    # histories of 3 episodes with 1, 2 and 3 nodes of 50 tokens (1 edge token each)
+    nodes = np.zeros((3, 4, 50), np.int32)
+    edges = np.zeros((3, 4, 1), np.int32)
+    for e in range(3):
+        nodes[e, : e + 1] = 5
+        edges[e, : e + 1] = 6
+    table = types.SimpleNamespace(
+        episode=np.array([2, 0, 1, 2]),
+        k=np.array([1, 0, 0, 0]),
+        node_tokens=nodes,
+        edge_tokens=edges,
+    )
+    lengths = E.training.row_lengths(table)
+    np.testing.assert_array_equal(lengths, [152, 51, 101, 101])
+    seen_bounds = []
+
+    def fn(params, cfg, stats, table, rows):
+        seen_bounds.append((cfg.max_len, int(lengths[np.asarray(rows)].max())))
+        return rows * 10
+
+    rows = np.array([3, 0, 2, 1])
+    out = E._batched(fn, None, M.TINY, None, table, rows, buckets=(120, 200, 300), batch=2)
+    np.testing.assert_array_equal(out, rows * 10)
+    assert all(longest <= bound for bound, longest in seen_bounds)
