@@ -19,7 +19,10 @@ and backup are data-dependent lax.while_loops either way (mctx has no option for
 Models:
   null         hashes of the tokens: the cost of the tree machinery alone.
   transformer  vinejax.system2.standin, a small random-weight System 2 stand-in (bf16 on
-               GPU) reading the whole path as a right-aligned row of a few hundred tokens.
+               GPU) reading the whole path as a right-aligned row of a few hundred tokens;
+               with --checkpoint RUN --data DIR, the trained System 2 model of that run
+               instead (`system2/decode.py`'s adapters), its problems the held-out episodes
+               of the dataset (n_0, instruction, s0), repeated to the batch.
 Transformer searches run over problem chunks (lax.map) of the same size on both sides:
 the most problems whose largest vinejax call (B K rows) fits --max-rows rows.
 
@@ -37,14 +40,16 @@ import dataclasses
 import datetime
 import functools
 import json
+import sys
 from pathlib import Path as FilePath
 
 import jax
 import jax.numpy as jnp
-from common import measure, run_info, write_result
+from common import REPO, measure, run_info, write_result
 
 from vinejax import io, nn
-from vinejax.system2 import Path, SearchConfig, SearchModels, SearchRoot, search_batch
+from vinejax.scene import text
+from vinejax.system2 import Path, SearchConfig, SearchModels, SearchRoot, decode, search_batch
 from vinejax.system2.standin import Shapes, StandIn, flops_per_row, init_stand_in, stand_in_models
 from vinejax.system2.tree import extend_paths
 
@@ -234,18 +239,42 @@ def search_chunk(model: str, batch: int, cfg: SearchConfig, max_rows: int) -> in
     return chunk
 
 
+@functools.cache
+def trained(run: str, data: str):
+    """(TrainConfig, params, s0 stats, task, SearchRoots [P] of held-out episodes) of a
+    training run and its dataset."""
+    from vinejax.data import datasets
+    from vinejax.envs import registry
+
+    sys.path.insert(0, str(REPO))
+    from eval import planning
+    from eval import system2 as E
+
+    cfg, params, stats, _ = E.load_run(run)
+    ds = datasets.load(data)
+    held_out = E.training.split_episodes(ds, cfg)[1]
+    return cfg, params, stats, registry.get(ds.manifest["task"]), planning.roots(ds, held_out)
+
+
 def bench_row(impl: str, model: str, k: int, batch: int, args, shapes: Shapes) -> dict:
+    real = model == "transformer" and args.checkpoint is not None
     cfg = SearchConfig(
         iterations=args.iterations,
         frontier=args.frontier,
         width=k,
-        node_len=shapes.node,
-        edge_len=shapes.edge,
+        node_len=text.NODE_LEN if real else shapes.node,
+        edge_len=text.EDGE_LEN if real else shapes.edge,
         unroll=impl.endswith("_unrolled"),
     )
     rows = model_rows(impl, cfg)
+    roots = make_roots(jax.random.key(SEEDS["roots"]), shapes, batch)
     if model == "null":
         models, params, flops = null_models(shapes, k), None, None
+    elif real:
+        train_cfg, params, stats, task, held_out = trained(args.checkpoint, args.data)
+        models, flops = decode.search_models(train_cfg.model, task, k, stats), None
+        idx = jnp.arange(batch) % held_out.node.shape[0]
+        roots = jax.tree.map(lambda a: a[idx], held_out)
     else:
         stand_in = StandIn(args.lm, shapes, cfg.depth, k, args.dtype)
         models = stand_in_models(stand_in)
@@ -255,7 +284,6 @@ def bench_row(impl: str, model: str, k: int, batch: int, args, shapes: Shapes) -
     chunk = search_chunk(model, batch, cfg, args.max_rows)
     run = (vinejax_search if impl.startswith("vinejax") else mctx_search)(models, cfg)
     fn = jax.jit(chunked(run, batch, chunk))
-    roots = make_roots(jax.random.key(SEEDS["roots"]), shapes, batch)
     timing = measure(
         fn,
         params,
@@ -355,7 +383,16 @@ def main():
     ap.add_argument("--max-rows", type=int, default=4096, help="rows per transformer call")
     ap.add_argument("--out", default=None, help="default bench/results/search[_quick].json")
     ap.add_argument("--append", action="store_true", help="merge rows into an existing --out")
+    ap.add_argument(
+        "--checkpoint",
+        default=None,
+        help="a System 2 training run: the trained "
+        "model replaces the random-weight stand-in (needs --data)",
+    )
+    ap.add_argument("--data", default=None, help="the dataset of --checkpoint (problems)")
     args = ap.parse_args()
+    if (args.checkpoint is None) != (args.data is None):
+        ap.error("--checkpoint and --data go together")
     impls = args.impls.split(",")
     if unknown := sorted(set(impls) - set(IMPLS)):
         ap.error(f"unknown impls {unknown}; known: {', '.join(IMPLS)}")
@@ -376,7 +413,9 @@ def main():
         "iterations": args.iterations,
         "frontier": args.frontier,
         "shapes": dataclasses.asdict(shapes),
-        "transformer": io.config_to_json(args.lm),
+        "transformer": io.config_to_json(args.lm)
+        if args.checkpoint is None
+        else {"checkpoint": args.checkpoint, "data": args.data},
         "dtype": args.dtype,
         "max_rows": args.max_rows,
         "repeats": args.repeats,

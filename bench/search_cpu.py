@@ -1,0 +1,130 @@
+"""Planning with a trained System 2 model on the CPU: latency of one search at K = 3 and
+the plans' true success against the best path of their configuration (regret).
+
+    python bench/search_cpu.py --task plug --run runs/sys2/plug-full \\
+        --data runs/data/plug --truth eval/results/truth_plug_seen.json
+
+Problems: held-out episodes of the run's dataset (its validation split), the first
+--per-config of each configuration; each problem is (n_0, instruction, s0) of the
+episode. The search is `vinejax.system2.search` with the model adapters of
+`system2/decode.py` (constrained beam proposals, greedy world model, learned V; the
+variant of the run), M rounds of B leaves x K children, max depth = the longest plan
+plus `<done>`. Latency: one problem, jitted, `common.measure` (median of the timed
+calls after a compiling and a warm-up call). Regret: `eval.planning` against level-1
+ground truth; a plan that follows no path of its configuration succeeds with 0.
+
+The result file keeps one entry per family (a run replaces its family's entry).
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import sys
+from pathlib import Path
+
+import jax
+import numpy as np
+from common import REPO, measure, run_info, write_result
+
+sys.path.insert(0, str(REPO))
+
+from eval import planning  # noqa: E402
+from eval import system2 as E  # noqa: E402
+from vinejax.data import datasets  # noqa: E402
+from vinejax.envs import registry  # noqa: E402
+from vinejax.scene import text  # noqa: E402
+from vinejax.system2 import SearchConfig, decode, search, search_batch, variants  # noqa: E402
+
+
+def problems(ds: datasets.Dataset, episodes, per_config: int) -> np.ndarray:
+    """The first per_config episodes (of `episodes`) of each configuration."""
+    cfg = ds.episodes.config_id[episodes]
+    return np.concatenate([episodes[cfg == c][:per_config] for c in np.unique(cfg)])
+
+
+def main(argv=None) -> int:
+    from vinejax import runtime
+
+    runtime.configure()
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
+    ap.add_argument("--task", choices=registry.names(), required=True)
+    ap.add_argument("--run", required=True, help="training run directory (checkpoint)")
+    ap.add_argument("--data", required=True, help="the dataset the run was trained on")
+    ap.add_argument("--truth", required=True, help="level-1 truth table (eval.truth)")
+    ap.add_argument("--k", type=int, default=3, help="K, children kept per leaf")
+    ap.add_argument("--iterations", type=int, default=8, help="M rounds")
+    ap.add_argument("--frontier", type=int, default=2, help="B leaves per round")
+    ap.add_argument("--alpha", type=float, default=0.5)
+    ap.add_argument("--per-config", type=int, default=4, help="problems per configuration")
+    ap.add_argument("--repeats", type=int, default=10)
+    ap.add_argument("--out", default=str(REPO / "bench/results/search_cpu.json"))
+    args = ap.parse_args(argv)
+
+    task = registry.get(args.task)
+    cfg, params, stats, metrics = E.load_run(args.run)
+    ds = datasets.load(args.data)
+    truth = json.loads(Path(args.truth).read_text())["configs"]
+    episodes = problems(ds, E.training.split_episodes(ds, cfg)[1], args.per_config)
+    depth = int(ds.episodes.plan_len.max()) + 1  # the plan and its <done>
+    search_cfg = variants.search_config(
+        cfg.variant,
+        SearchConfig(
+            iterations=args.iterations,
+            frontier=args.frontier,
+            width=args.k,
+            node_len=text.NODE_LEN,
+            edge_len=text.EDGE_LEN,
+            alpha=args.alpha,
+            max_depth=depth,
+        ),
+    )
+    models = decode.search_models(cfg.model, task, search_cfg.num_proposals, stats, params=params)
+    rts = planning.roots(ds, episodes)
+    one = jax.tree.map(lambda a: a[0], rts)
+    single = jax.jit(lambda m, r, k: search(m, r, k, search_cfg)[0])
+    timing = measure(single, models, one, jax.random.key(0), repeats=args.repeats)
+    batch = jax.jit(lambda m, r, k: search_batch(m, r, k, search_cfg)[0])
+    plans = batch(models, rts, jax.random.split(jax.random.key(1), len(episodes)))
+    rows = planning.plan_rows(task, ds, episodes, plans, truth)
+    per_config = {}
+    for r in rows:
+        per_config.setdefault(r["config"], []).append(r["regret"])
+    entry = {
+        "family": task.name,
+        "variant": variants.variant(cfg.variant).name.title(),
+        "tau_e": cfg.loss.tau,
+        "run": args.run,
+        "train_time_s": metrics.get("train_time_s"),
+        "search": dataclasses.asdict(search_cfg),
+        "latency_one_problem_s": timing.median_s,
+        "compile_s": timing.compile_s,
+        "timing": timing.to_json(),
+        "problems": len(rows),
+        "mean_regret": float(np.mean([r["regret"] for r in rows])),
+        "mean_success": float(np.mean([r["success"] for r in rows])),
+        "mean_best_success": float(np.mean([r["best_success"] for r in rows])),
+        "incomplete_rate": float(np.mean([not r["complete"] for r in rows])),
+        "off_path_rate": float(np.mean([r["path"] is None for r in rows])),
+        "regret_per_config": {c: float(np.mean(v)) for c, v in per_config.items()},
+        "plans": rows,
+    }
+    out = Path(args.out)
+    old = json.loads(out.read_text()) if out.exists() else {}
+    families = [f for f in old.get("families", []) if f["family"] != task.name] + [entry]
+    result = {**run_info(), "families": families}
+    write_result(out, result, complete=True)
+    print(
+        f"{task.name}: one problem at K={args.k} {1e3 * timing.median_s:.0f} ms (median of "
+        f"{len(timing.samples_s)}, compile {timing.compile_s:.1f} s); {len(rows)} problems: "
+        f"plan success {entry['mean_success']:.3f}, best {entry['mean_best_success']:.3f}, "
+        f"regret {entry['mean_regret']:.3f}, incomplete {entry['incomplete_rate']:.2f}, "
+        f"off-path {entry['off_path_rate']:.2f}"
+    )
+    print(f"wrote {out}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
