@@ -513,15 +513,15 @@ def test_greedy_node_decoding_over_the_cache_matches_full_forward_passes():
     # so a row padded to full length reads the same at its last visible token).
     seq = jnp.concatenate([body, jnp.zeros((1, text.NODE_LEN), jnp.int32)], 1)
     forward = jax.jit(lambda s: M.apply_model(PARAMS, CFG, *args, s))
-    t, ended, want = body.shape[1], jnp.zeros(1, bool), []
+    t, grammar, want = body.shape[1], D.node_grammar(1), []
     for i in range(text.NODE_LEN):
         heads = forward(seq)
         last = int(np.nonzero(np.asarray(seq[0]))[0].max())
-        ok = D.node_allowed(i, ended, text.NODE_LEN)
+        ok = D.node_allowed(grammar)
         tok = int(jnp.argmax(jnp.where(ok, heads.logits[:, last], -jnp.inf)))
         seq = seq.at[0, t + i].set(tok)
         want.append(tok)
-        ended = ended | (tok == text.END_NODE)
+        grammar = D.node_grammar_step(grammar, jnp.array([tok]))
     np.testing.assert_array_equal(node[0], want)
     end = t + want.index(text.END_NODE)
     heads = forward(seq)
@@ -530,6 +530,56 @@ def test_greedy_node_decoding_over_the_cache_matches_full_forward_passes():
     assert want[0] == text.NODE and all(
         w == text.PAD for w in want[want.index(text.END_NODE) + 1 :]
     )
+
+
+_grammar_step = jax.jit(D.node_grammar_step)
+_grammar_allowed = jax.jit(D.node_allowed)
+
+
+@pytest.mark.parametrize("words", [N0, PUSHED, HOLDING, PUT, CLOSED, BLOCKED, FAILED])
+def test_the_node_grammar_allows_every_token_of_real_nodes(words):
+    tokens = _tokens(words, text.NODE_LEN)
+    g = D.node_grammar(1)
+    for i, tok in enumerate(tokens):
+        assert bool(_grammar_allowed(g)[0, tok]), (i, text.to_words(tokens[: i + 1]))
+        g = _grammar_step(g, jnp.array([tok]))
+    assert int(g.phase[0]) == D._ENDED
+
+
+# Reasons a node may still fail to parse: what the grammar leaves to the model.
+_SEMANTIC = (
+    "box lo > hi",
+    "held object not in the node",
+    "not graspable",
+    "the subject of",
+    "does not take the gripper",
+    "takes a socket",
+    "is a state of the drawer",
+    "on itself",
+    "holding disagrees",
+    "repeated relation",
+)
+
+
+def test_grammar_decoding_of_random_logits_gives_the_node_layout():
+    """Tokens drawn by argmax of random logits under the grammar mask, as decode_node
+    draws them: the strings fail to parse only for reasons the grammar leaves open."""
+    n = 64
+    logits = jax.random.normal(jax.random.key(5), (text.NODE_LEN, n, text.VOCAB_SIZE))
+    g, out = D.node_grammar(n), []
+    for i in range(text.NODE_LEN):
+        tok = jnp.argmax(jnp.where(_grammar_allowed(g), logits[i], -jnp.inf), -1)
+        out.append(tok)
+        g = _grammar_step(g, tok.astype(jnp.int32))
+    assert bool(jnp.all(g.phase == D._ENDED))
+    parsed = 0
+    for row in np.stack(out, 1):
+        try:
+            text.parse_node(row)
+            parsed += 1
+        except ValueError as e:
+            assert any(r in str(e) for r in _SEMANTIC), str(e)
+    assert parsed < n  # random boxes are often inverted: the check above had cases
 
 
 def test_a_done_leaf_is_worth_the_value_of_the_node_it_declares_done():

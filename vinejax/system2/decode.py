@@ -12,8 +12,9 @@ exactly the tokens that continue some valid candidate, so every finished beam is
 valid edge; token log-probabilities are renormalised over the allowed tokens, so the
 edge probabilities of a node sum to one over its valid edges.
 
-Nodes. Greedy: the first token is `<node>`, `<pad>` follows `</node>`, the last slot is
-`</node>` if none came earlier, and no token that cannot be in a node string is emitted.
+Nodes. Greedy, following the node grammar (`node_allowed`): the layout of
+`text.serialise_node`, relations only on listed objects or the gripper, no class listed
+twice, `<pad>` after `</node>`; every decoded node fits NODE_LEN.
 
 Shapes: n rows, W beam width (= J proposals), E = EDGE_LEN, L = NODE_LEN, V vocabulary,
 C candidate edges of a task.
@@ -33,6 +34,7 @@ from vinejax.scene import graph as G
 from vinejax.scene import text
 from vinejax.system2 import model as M
 from vinejax.system2.base import Path, SearchModels, SearchRoot
+from vinejax.types import pytree_dataclass
 
 # ----------------------------------------------------------------------------- beam search
 
@@ -219,29 +221,129 @@ def decode_edges(
     return beam_search(step, state, heads.logits, allowed, width, e)
 
 
-# Tokens that never appear inside a node string.
-_NOT_IN_NODE = np.zeros(text.VOCAB_SIZE, bool)
-_NOT_IN_NODE[
+# ----------------------------------------------------------------------------- node grammar
+#
+# A node string is `text.serialise_node`'s layout: a 7-token header (<node> gripper X Y
+# open|closed held class|none), up to O objects of 7 tokens (class colour size X Y X Y),
+# <sep>, up to R relations (subject predicate [object]: the object only for binary
+# predicates), </node>. Greedy decoding follows it with a small state machine, so every
+# decoded node has the layout and fits NODE_LEN; relations name only the gripper or
+# objects the node lists, and no object class is listed twice. (Other consistency, e.g.
+# the held object against `holding`, is left to the model: `text.parse_node` checks it.)
+
+_HEADER, _OBJECTS, _RELATIONS, _ENDED = range(4)
+_MAX_RELATIONS = G.GraphConfig().max_relations
+
+
+def _token_set(ids) -> np.ndarray:
+    out = np.zeros(text.VOCAB_SIZE, bool)
+    out[np.asarray(ids)] = True
+    return out
+
+
+_X, _Y = _token_set(text.X_TOKEN), _token_set(text.Y_TOKEN)
+_HEADER_SETS = np.stack(
     [
-        text.PAD,
-        text.BOS,
-        text.EOS,
-        text.INSTR,
-        text.END_INSTR,
-        text.NODE,
-        text.EDGE,
-        text.END_EDGE,
-        text.DONE_TOKEN,
+        _token_set([text.NODE]),
+        _token_set([text.ID["gripper"]]),
+        _X,
+        _Y,
+        _token_set([text.ID["open"], text.ID["closed"]]),
+        _token_set([text.ID["held"]]),
+        _token_set(list(text.CLASS_TOKEN) + [text.ID["none"]]),
     ]
-] = True
+)
+_OBJECT_SETS = np.stack(
+    [
+        np.zeros(text.VOCAB_SIZE, bool),  # the class: from the state (unlisted classes)
+        _token_set(text.COLOUR_TOKEN),
+        _token_set(text.SIZE_TOKEN),
+        _X,
+        _Y,
+        _X,
+        _Y,
+    ]
+)
+_PREDICATES = _token_set(text.PREDICATE_TOKEN)
+_BINARY = np.zeros(text.VOCAB_SIZE, bool)  # token id -> binary predicate
+_BINARY[np.asarray(text.PREDICATE_TOKEN)] = [
+    G.PREDICATE_ARGS[p][1] is not None for p in G.PREDICATES
+]
+_GRIPPER_TOKEN = np.int32(text.ID["gripper"])
+if list(np.asarray(text.REFERENT_TOKEN)[: len(G.CLASSES)]) != list(text.CLASS_TOKEN):
+    raise RuntimeError("decode's node grammar reads class words as relation referents")
 
 
-def node_allowed(i, ended, length: int) -> jax.Array:
-    """bool[n, V]: tokens allowed at step i of a node whose rows have `ended` (bool[n])."""
+@pytree_dataclass
+class NodeGrammar:
+    """Where each of n rows is in its node string: phase (_HEADER, _OBJECTS, _RELATIONS,
+    _ENDED) int32[n], position in the header / object / relation int32[n], objects or
+    relations so far int32[n], the last predicate is binary bool[n], classes listed
+    bool[n, len(CLASSES)]."""
+
+    phase: jax.Array
+    pos: jax.Array
+    count: jax.Array
+    binary: jax.Array
+    listed: jax.Array
+
+
+def node_grammar(n: int) -> NodeGrammar:
+    """The state of n rows before a node's first token."""
+    z = jnp.zeros((n,), jnp.int32)
+    return NodeGrammar(z, z, z, jnp.zeros((n,), bool), jnp.zeros((n, len(G.CLASSES)), bool))
+
+
+def node_allowed(g: NodeGrammar) -> jax.Array:
+    """bool[n, V]: the tokens the grammar allows next."""
     v = jnp.arange(text.VOCAB_SIZE)
-    first = jnp.where(i == 0, v == text.NODE, ~jnp.asarray(_NOT_IN_NODE))
-    last = jnp.where(i == length - 1, v == text.END_NODE, first)
-    return jnp.where(ended[:, None], (v == text.PAD)[None], last[None])
+    class_tokens = jnp.asarray(text.CLASS_TOKEN)
+    classes = jnp.zeros((g.listed.shape[0], text.VOCAB_SIZE), bool).at[:, class_tokens]
+    header = jnp.asarray(_HEADER_SETS)[jnp.minimum(g.pos, 6)]
+    unlisted = classes.set(~g.listed & (g.count < _OBJECT_SLOTS)[:, None])
+    objects = jnp.where(
+        (g.pos == 0)[:, None], unlisted | (v == text.SEP), jnp.asarray(_OBJECT_SETS)[g.pos]
+    )
+    referents = classes.set(g.listed)
+    subject = (referents | (v == _GRIPPER_TOKEN)) & (g.count < _MAX_RELATIONS)[:, None]
+    relations = jnp.select(
+        [(g.pos == 0)[:, None], (g.pos == 1)[:, None]],
+        [subject | (v == text.END_NODE), jnp.broadcast_to(jnp.asarray(_PREDICATES), subject.shape)],
+        referents,
+    )
+    phase = g.phase[:, None]
+    return jnp.select(
+        [phase == _HEADER, phase == _OBJECTS, phase == _RELATIONS],
+        [header, objects, relations],
+        jnp.broadcast_to(v == text.PAD, header.shape),
+    )
+
+
+def node_grammar_step(g: NodeGrammar, tok) -> NodeGrammar:
+    """The state after each row's token int[n] (one the grammar allowed)."""
+    rows = jnp.arange(tok.shape[0])
+    in_header, in_objects, in_relations = (g.phase == p for p in (_HEADER, _OBJECTS, _RELATIONS))
+    # header: 7 fixed positions, then the objects
+    header_done = in_header & (g.pos == 6)
+    # objects: <sep> at an object's start ends them; the class of a new object is listed
+    sep = in_objects & (g.pos == 0) & (tok == text.SEP)
+    new_object = in_objects & (g.pos == 0) & ~sep
+    cls = jnp.asarray(_CLASS_OF_TOKEN)[tok]
+    listed = g.listed.at[rows, jnp.where(new_object, cls, len(G.CLASSES))].set(True, mode="drop")
+    object_done = in_objects & (g.pos == 6)
+    # relations: </node> at a relation's start ends the node; a unary predicate ends its
+    # relation, a binary one after its object
+    end = in_relations & (g.pos == 0) & (tok == text.END_NODE)
+    binary = jnp.where(in_relations & (g.pos == 1), jnp.asarray(_BINARY)[tok], g.binary)
+    relation_done = in_relations & (((g.pos == 1) & ~binary) | (g.pos == 2))
+    phase = jnp.select(
+        [header_done, sep, end, g.phase == _ENDED],
+        [_OBJECTS, _RELATIONS, _ENDED, _ENDED],
+        g.phase,
+    )
+    pos = jnp.where(header_done | sep | object_done | relation_done | end, 0, g.pos + 1)
+    count = jnp.where(sep, 0, g.count + (object_done | relation_done))
+    return NodeGrammar(phase, pos, count, binary, listed)
 
 
 def decode_node(params, cfg: M.Config, instruction, s0, body):
@@ -255,26 +357,26 @@ def decode_node(params, cfg: M.Config, instruction, s0, body):
     state, heads = M.prefill(params, cfg, instruction, s0, body, extra=length)
 
     def step(carry):
-        i, state, logits, out, ended, value, failure = carry
-        ok = node_allowed(i, ended, length)
+        i, state, logits, out, grammar, value, failure = carry
+        ok = node_allowed(grammar)
         tok = jnp.argmax(jnp.where(ok, logits, -jnp.inf), -1).astype(jnp.int32)
         out = out.at[:, i].set(tok)
         state, h = M.decode_step(params, cfg, state, tok)
         closing = tok == text.END_NODE
         value = jnp.where(closing, h.value, value)
         failure = jnp.where(closing, h.failure, failure)
-        return i + 1, state, h.logits, out, ended | closing, value, failure
+        return i + 1, state, h.logits, out, node_grammar_step(grammar, tok), value, failure
 
     init = (
         jnp.int32(0),
         state,
         heads.logits,
         jnp.zeros((n, length), jnp.int32),  # <pad>
-        jnp.zeros((n,), bool),
+        node_grammar(n),
         jnp.zeros((n,), jnp.float32),
         jnp.zeros((n,), jnp.float32),
     )
-    running = lambda c: (c[0] < length) & ~jnp.all(c[4])
+    running = lambda c: (c[0] < length) & ~jnp.all(c[4].phase == _ENDED)
     _, _, _, out, _, value, failure = jax.lax.while_loop(running, step, init)
     return out, value, failure
 
