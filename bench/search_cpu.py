@@ -7,8 +7,9 @@ the plans' true success against the best path of their configuration (regret).
 Problems: held-out episodes of the run's dataset (its validation split), the first
 --per-config of each configuration; each problem is (n_0, instruction, s0) of the
 episode. The search is `vinejax.system2.search` with the model adapters of
-`system2/decode.py` (constrained beam proposals, greedy world model, learned V; the
-variant of the run), M rounds of B leaves x K children, max depth = the longest plan
+`system2/decode.py` (constrained beam proposals with the gripper preconditions unless
+--no-preconditions, greedy world model under the node grammar, learned V; the variant of
+the run), M rounds of B leaves x K children, max depth = the longest plan
 plus `<done>`. Latency: one problem, jitted, `common.measure` (median of the timed
 calls after a compiling and a warm-up call). Regret: `eval.planning` against level-1
 ground truth; a plan that follows no path of its configuration succeeds with 0.
@@ -58,6 +59,11 @@ def main(argv=None) -> int:
     ap.add_argument("--frontier", type=int, default=2, help="B leaves per round")
     ap.add_argument("--alpha", type=float, default=0.5)
     ap.add_argument("--per-config", type=int, default=4, help="problems per configuration")
+    ap.add_argument(
+        "--no-preconditions",
+        action="store_true",
+        help="edge masks without the gripper preconditions (decode.edge_candidates)",
+    )
     ap.add_argument("--repeats", type=int, default=10)
     ap.add_argument("--out", default=str(REPO / "bench/results/search_cpu.json"))
     args = ap.parse_args(argv)
@@ -80,7 +86,10 @@ def main(argv=None) -> int:
             max_depth=depth,
         ),
     )
-    models = decode.search_models(cfg.model, task, search_cfg.num_proposals, stats, params=params)
+    preconditions = not args.no_preconditions
+    models = decode.search_models(
+        cfg.model, task, search_cfg.num_proposals, stats, params=params, preconditions=preconditions
+    )
     rts = planning.roots(ds, episodes)
     one = jax.tree.map(lambda a: a[0], rts)
     single = jax.jit(lambda m, r, k: search(m, r, k, search_cfg)[0])
@@ -98,6 +107,7 @@ def main(argv=None) -> int:
         "run": args.run,
         "train_time_s": metrics.get("train_time_s"),
         "search": dataclasses.asdict(search_cfg),
+        "preconditions": preconditions,
         "latency_one_problem_s": timing.median_s,
         "compile_s": timing.compile_s,
         "timing": timing.to_json(),

@@ -548,15 +548,11 @@ def test_the_node_grammar_allows_every_token_of_real_nodes(words):
 
 # Reasons a node may still fail to parse: what the grammar leaves to the model.
 _SEMANTIC = (
-    "box lo > hi",
     "held object not in the node",
     "not graspable",
-    "the subject of",
-    "does not take the gripper",
     "takes a socket",
     "is a state of the drawer",
     "on itself",
-    "holding disagrees",
     "repeated relation",
 )
 
@@ -579,7 +575,7 @@ def test_grammar_decoding_of_random_logits_gives_the_node_layout():
             parsed += 1
         except ValueError as e:
             assert any(r in str(e) for r in _SEMANTIC), str(e)
-    assert parsed < n  # random boxes are often inverted: the check above had cases
+    assert parsed < n  # random argument kinds are often wrong: the check above had cases
 
 
 def test_a_done_leaf_is_worth_the_value_of_the_node_it_declares_done():

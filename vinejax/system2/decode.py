@@ -227,9 +227,11 @@ def decode_edges(
 # open|closed held class|none), up to O objects of 7 tokens (class colour size X Y X Y),
 # <sep>, up to R relations (subject predicate [object]: the object only for binary
 # predicates), </node>. Greedy decoding follows it with a small state machine, so every
-# decoded node has the layout and fits NODE_LEN; relations name only the gripper or
-# objects the node lists, and no object class is listed twice. (Other consistency, e.g.
-# the held object against `holding`, is left to the model: `text.parse_node` checks it.)
+# decoded node has the layout and fits NODE_LEN; no object class is listed twice, a box's
+# hi bins are >= its lo bins, relations name only the gripper or objects the node lists,
+# and the gripper is the subject of `holding` alone, once, of the held object. (The
+# argument kinds of other predicates are left to the model: `text.parse_node` checks
+# them.)
 
 _HEADER, _OBJECTS, _RELATIONS, _ENDED = range(4)
 _MAX_RELATIONS = G.GraphConfig().max_relations
@@ -270,6 +272,10 @@ _BINARY[np.asarray(text.PREDICATE_TOKEN)] = [
     G.PREDICATE_ARGS[p][1] is not None for p in G.PREDICATES
 ]
 _GRIPPER_TOKEN = np.int32(text.ID["gripper"])
+_HOLDING_TOKEN = np.int32(text.PREDICATE_TOKEN[G.PREDICATES.index("holding")])
+_BIN_OF_TOKEN = np.full(text.VOCAB_SIZE, -1, np.int32)  # x or y bin of a coordinate word
+_BIN_OF_TOKEN[np.asarray(text.X_TOKEN)] = np.arange(len(text.X_TOKEN))
+_BIN_OF_TOKEN[np.asarray(text.Y_TOKEN)] = np.arange(len(text.Y_TOKEN))
 if list(np.asarray(text.REFERENT_TOKEN)[: len(G.CLASSES)]) != list(text.CLASS_TOKEN):
     raise RuntimeError("decode's node grammar reads class words as relation referents")
 
@@ -279,19 +285,25 @@ class NodeGrammar:
     """Where each of n rows is in its node string: phase (_HEADER, _OBJECTS, _RELATIONS,
     _ENDED) int32[n], position in the header / object / relation int32[n], objects or
     relations so far int32[n], the last predicate is binary bool[n], classes listed
-    bool[n, len(CLASSES)]."""
+    bool[n, len(CLASSES)], the held class int32[n] (-1 none), the lo bins of the current
+    box int32[n, 2], the last subject is the gripper bool[n], `holding` said bool[n]."""
 
     phase: jax.Array
     pos: jax.Array
     count: jax.Array
     binary: jax.Array
     listed: jax.Array
+    held: jax.Array
+    lo: jax.Array
+    gripper: jax.Array
+    holding: jax.Array
 
 
 def node_grammar(n: int) -> NodeGrammar:
     """The state of n rows before a node's first token."""
-    z = jnp.zeros((n,), jnp.int32)
-    return NodeGrammar(z, z, z, jnp.zeros((n,), bool), jnp.zeros((n, len(G.CLASSES)), bool))
+    z, no = jnp.zeros((n,), jnp.int32), jnp.zeros((n,), bool)
+    listed = jnp.zeros((n, len(G.CLASSES)), bool)
+    return NodeGrammar(z, z, z, no, listed, z - 1, jnp.zeros((n, 2), jnp.int32), no, no)
 
 
 def node_allowed(g: NodeGrammar) -> jax.Array:
@@ -301,15 +313,30 @@ def node_allowed(g: NodeGrammar) -> jax.Array:
     classes = jnp.zeros((g.listed.shape[0], text.VOCAB_SIZE), bool).at[:, class_tokens]
     header = jnp.asarray(_HEADER_SETS)[jnp.minimum(g.pos, 6)]
     unlisted = classes.set(~g.listed & (g.count < _OBJECT_SLOTS)[:, None])
+    # a box's hi bins (positions 5, 6) are at least its lo bins (3, 4)
+    bin_ = jnp.asarray(_BIN_OF_TOKEN)[None]
+    lo = jnp.where(g.pos == 5, g.lo[:, 0], jnp.where(g.pos == 6, g.lo[:, 1], -1))[:, None]
     objects = jnp.where(
-        (g.pos == 0)[:, None], unlisted | (v == text.SEP), jnp.asarray(_OBJECT_SETS)[g.pos]
+        (g.pos == 0)[:, None],
+        unlisted | (v == text.SEP),
+        jnp.asarray(_OBJECT_SETS)[g.pos] & (bin_ >= lo),
     )
     referents = classes.set(g.listed)
-    subject = (referents | (v == _GRIPPER_TOKEN)) & (g.count < _MAX_RELATIONS)[:, None]
+    rows = jnp.arange(g.held.shape[0])
+    held_listed = (g.held >= 0) & g.listed[rows, jnp.maximum(g.held, 0)]
+    gripper_ok = held_listed & ~g.holding
+    subject = (referents | ((v == _GRIPPER_TOKEN) & gripper_ok[:, None])) & (
+        g.count < _MAX_RELATIONS
+    )[:, None]
+    predicate = jnp.where(
+        g.gripper[:, None], v == _HOLDING_TOKEN, _PREDICATES & (v != _HOLDING_TOKEN)
+    )
+    held_token = jnp.asarray(text.CLASS_TOKEN)[jnp.maximum(g.held, 0)][:, None]
+    obj = jnp.where(g.gripper[:, None], v == held_token, referents)
     relations = jnp.select(
         [(g.pos == 0)[:, None], (g.pos == 1)[:, None]],
-        [subject | (v == text.END_NODE), jnp.broadcast_to(jnp.asarray(_PREDICATES), subject.shape)],
-        referents,
+        [subject | (v == text.END_NODE), predicate],
+        obj,
     )
     phase = g.phase[:, None]
     return jnp.select(
@@ -336,6 +363,18 @@ def node_grammar_step(g: NodeGrammar, tok) -> NodeGrammar:
     end = in_relations & (g.pos == 0) & (tok == text.END_NODE)
     binary = jnp.where(in_relations & (g.pos == 1), jnp.asarray(_BINARY)[tok], g.binary)
     relation_done = in_relations & (((g.pos == 1) & ~binary) | (g.pos == 2))
+    held = jnp.where(in_header & (g.pos == 6), jnp.asarray(_CLASS_OF_TOKEN)[tok], g.held)
+    bin_ = jnp.asarray(_BIN_OF_TOKEN)[tok]
+    lo = jnp.stack(
+        [
+            jnp.where(in_objects & (g.pos == 3), bin_, g.lo[:, 0]),
+            jnp.where(in_objects & (g.pos == 4), bin_, g.lo[:, 1]),
+        ],
+        1,
+    )
+    subject_now = in_relations & (g.pos == 0)
+    gripper = jnp.where(subject_now, tok == _GRIPPER_TOKEN, g.gripper)
+    holding = g.holding | (in_relations & (g.pos == 1) & (tok == _HOLDING_TOKEN))
     phase = jnp.select(
         [header_done, sep, end, g.phase == _ENDED],
         [_OBJECTS, _RELATIONS, _ENDED, _ENDED],
@@ -343,7 +382,7 @@ def node_grammar_step(g: NodeGrammar, tok) -> NodeGrammar:
     )
     pos = jnp.where(header_done | sep | object_done | relation_done | end, 0, g.pos + 1)
     count = jnp.where(sep, 0, g.count + (object_done | relation_done))
-    return NodeGrammar(phase, pos, count, binary, listed)
+    return NodeGrammar(phase, pos, count, binary, listed, held, lo, gripper, holding)
 
 
 def decode_node(params, cfg: M.Config, instruction, s0, body):
