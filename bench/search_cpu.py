@@ -12,7 +12,8 @@ episode. The search is `vinejax.system2.search` with the model adapters of
 the run), M rounds of B leaves x K children, max depth = the longest plan
 plus `<done>`. Latency: one problem, jitted, `common.measure` (median of the timed
 calls after a compiling and a warm-up call). Regret: `eval.planning` against level-1
-ground truth; a plan that follows no path of its configuration succeeds with 0.
+ground truth; a plan that follows no path of its configuration is executed as it stands
+by the scripted operators (--n fresh episodes, --engine).
 
 The result file keeps one entry per family (a run replaces its family's entry).
 """
@@ -65,6 +66,8 @@ def main(argv=None) -> int:
         help="edge masks without the gripper preconditions (decode.edge_candidates)",
     )
     ap.add_argument("--repeats", type=int, default=10)
+    ap.add_argument("--n", type=int, default=48, help="episodes per simulated off-path plan")
+    ap.add_argument("--engine", choices=("mjx", "c"), default="c", help="for off-path plans")
     ap.add_argument("--out", default=str(REPO / "bench/results/search_cpu.json"))
     args = ap.parse_args(argv)
 
@@ -97,6 +100,8 @@ def main(argv=None) -> int:
     batch = jax.jit(lambda m, r, k: search_batch(m, r, k, search_cfg)[0])
     plans = batch(models, rts, jax.random.split(jax.random.key(1), len(episodes)))
     rows = planning.plan_rows(task, ds, episodes, plans, truth)
+    env = task.make_params(engine=args.engine)
+    rows = planning.simulate_off_path(task, env, rows, truth, args.n, jax.random.key(2))
     per_config = {}
     for r in rows:
         per_config.setdefault(r["config"], []).append(r["regret"])

@@ -3,9 +3,11 @@ success (level-1 ground truth, `eval.truth`) and its regret against the configur
 best path.
 
 A plan follows a path of its configuration when its edges, read from the root node, are
-that path's plan followed by `<done>`. A plan that follows none (incomplete, or an order
-the task does not list) succeeds with probability 0: the scripted operators have no
-other way to execute it, and an unfinished plan does not complete the task.
+that path's plan followed by `<done>`; its true success is then the table's. Any other
+plan (an order or socket the task does not list, or an incomplete plan) is executed as
+it stands by the scripted operators from fresh episodes (`ground_truth.plan_rates`,
+`simulate_off_path`); a plan whose edges do not parse, or longer than the operators'
+plan slots, succeeds with 0.
 """
 
 from __future__ import annotations
@@ -64,10 +66,13 @@ def path_success(r: dict) -> float:
     return r["successes"] / r["n"]
 
 
-def regret(paths: dict, followed: str | None) -> dict:
-    """{"path", "success", "best_path", "best_success", "regret"} of one plan."""
+def regret(paths: dict, followed: str | None, success: float | None = None) -> dict:
+    """{"path", "success", "best_path", "best_success", "regret"} of one plan; success:
+    the plan's own where it follows no path (default 0)."""
     best = max(paths, key=lambda p: path_success(paths[p]))
-    success = 0.0 if followed is None else path_success(paths[followed])
+    if followed is not None:
+        success = path_success(paths[followed])
+    success = 0.0 if success is None else success
     top = path_success(paths[best])
     return {
         "path": followed,
@@ -76,6 +81,41 @@ def regret(paths: dict, followed: str | None) -> dict:
         "best_success": top,
         "regret": top - success,
     }
+
+
+def simulate_off_path(task, params, rows: list[dict], truth: dict, n: int, key) -> list[dict]:
+    """rows (`plan_rows`) with the true success of every parsed plan that follows no path
+    measured by executing it (n episodes per distinct plan and configuration, `<done>`
+    dropped); "success_n" is the episodes behind each row's success (the table's n)."""
+    from vinejax.data import ground_truth
+
+    def executable(r):
+        plan = tuple(tuple(e) for e in r["edges"] if e[0] != text.DONE)
+        return plan if len(plan) <= ground_truth.plan_slots(task, r["config"]) else None
+
+    todo: dict = {}
+    for r in rows:
+        if r["path"] is None and r["edges"] is not None and executable(r) is not None:
+            todo.setdefault(r["config"], set()).add(executable(r))
+    measured = {}
+    for i, (config, plans) in enumerate(sorted(todo.items())):
+        plans = sorted(plans)
+        rates = ground_truth.plan_rates(
+            task, params, config, [list(p) for p in plans], n, jax.random.fold_in(key, i)
+        )
+        measured.update({(config, p): rate for p, rate in zip(plans, rates)})
+    out = []
+    for r in rows:
+        r = dict(r)
+        if r["path"] is not None:
+            r["success_n"] = truth[r["config"]][r["path"]]["n"]
+        elif r["edges"] is not None and executable(r) is not None:
+            rate = measured[(r["config"], executable(r))]
+            r.update(regret(truth[r["config"]], None, rate.p), success_n=rate.n)
+        else:
+            r["success_n"] = 0
+        out.append(r)
+    return out
 
 
 def plan_rows(task, ds: datasets.Dataset, episodes, plans: Plan, truth: dict) -> list[dict]:

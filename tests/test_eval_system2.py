@@ -3,6 +3,7 @@ compute by hand."""
 
 import types
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -11,6 +12,7 @@ from eval import system2 as E
 from eval import truth as T
 from vinejax.data import datasets
 from vinejax.data import ground_truth as GT
+from vinejax.envs import plug
 from vinejax.scene import text
 from vinejax.system2 import model as M
 
@@ -194,3 +196,18 @@ def test_bucketed_model_calls_return_rows_in_their_input_order():
     out = E._batched(fn, None, M.TINY, None, table, rows, buckets=(120, 200, 300), batch=2)
     np.testing.assert_array_equal(out, rows * 10)
     assert all(longest <= bound for bound, longest in seen_bounds)
+
+
+def test_plan_rates_of_a_listed_plan_are_its_path_rates():
+    """An arbitrary plan runs as a path's plan does: for a listed path, the same episodes."""
+    params = plug.make_params(engine="c", threads=1)
+    config = "seen/A/2s"
+    name, (plan, plan_len) = plug.TASK.paths(plug.TASK.config(config))[0]
+    edges = np.asarray(plan)[:plan_len]
+    key = jax.random.key(1)
+    (path,) = GT.continuations(plug, params, config, edges, n=4, key=key)
+    (same,) = GT.plan_rates(plug, params, config, [edges.tolist()], n=4, key=key)
+    assert path.path == name and same.path == "0"
+    assert (same.n, same.successes, same.reached) == (path.n, path.successes, path.reached)
+    with pytest.raises(ValueError, match="plan 0 has 9 edges"):
+        GT.plan_rates(plug, params, config, [[[0, 0, 0]] * 9], n=1)

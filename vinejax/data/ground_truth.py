@@ -120,6 +120,36 @@ def continuations(task, params, config, prefix=(), n: int = 64, key=None, batch:
     ]
     if not paths:
         raise ValueError(f"no {task.name} path of {record.name!r} begins with {prefix.tolist()}")
+    return _path_rates_of(task, params, paths, n, key, batch)
+
+
+def plan_rates(task, params, config, plans, n: int = 64, key=None, batch: int = 256):
+    """Level 1 for any plans of a configuration (each a list of (verb, object, target)
+    edges, e.g. a search's plan without its `<done>`): n fresh episodes of each, executed
+    by the scripted operators as a path's plan is. Returns [Rate] named "0".."P-1"."""
+    task = registry.get(task)
+    record = task.config(config)
+    cid = task.config_names.index(record.name)
+    width = plan_slots(task, config)
+    paths = []
+    for i, plan in enumerate(plans):
+        plan = np.asarray(plan, np.int32).reshape(-1, 3)
+        if len(plan) > width:
+            raise ValueError(f"plan {i} has {len(plan)} edges; plans hold at most {width}")
+        padded = np.zeros((width, 3), np.int32)
+        padded[: len(plan)] = plan
+        paths.append(collect.Path(str(i), (cid,), padded, len(plan)))
+    return _path_rates_of(task, params, paths, n, key, batch)
+
+
+def plan_slots(task, config) -> int:
+    """The most edges a plan of the configuration can hold (its plan array's slots)."""
+    task = registry.get(task)
+    return np.asarray(task.paths(task.config(config))[0][1][0]).shape[0]
+
+
+def _path_rates_of(task, params, paths: list, n: int, key, batch: int) -> list[Rate]:
+    """n fresh episodes of each collect.Path (one configuration each), profiles cycled."""
     i = np.arange(n * len(paths))
     path_ids = (i % len(paths)).astype(np.int32)
     schedule = collect.Schedule(
