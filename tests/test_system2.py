@@ -513,15 +513,15 @@ def test_greedy_node_decoding_over_the_cache_matches_full_forward_passes():
     # so a row padded to full length reads the same at its last visible token).
     seq = jnp.concatenate([body, jnp.zeros((1, text.NODE_LEN), jnp.int32)], 1)
     forward = jax.jit(lambda s: M.apply_model(PARAMS, CFG, *args, s))
-    t, ended, want = body.shape[1], jnp.zeros(1, bool), []
+    t, grammar, want = body.shape[1], D.node_grammar(1), []
     for i in range(text.NODE_LEN):
         heads = forward(seq)
         last = int(np.nonzero(np.asarray(seq[0]))[0].max())
-        ok = D.node_allowed(i, ended, text.NODE_LEN)
+        ok = D.node_allowed(grammar)
         tok = int(jnp.argmax(jnp.where(ok, heads.logits[:, last], -jnp.inf)))
         seq = seq.at[0, t + i].set(tok)
         want.append(tok)
-        ended = ended | (tok == text.END_NODE)
+        grammar = D.node_grammar_step(grammar, jnp.array([tok]))
     np.testing.assert_array_equal(node[0], want)
     end = t + want.index(text.END_NODE)
     heads = forward(seq)
@@ -530,6 +530,52 @@ def test_greedy_node_decoding_over_the_cache_matches_full_forward_passes():
     assert want[0] == text.NODE and all(
         w == text.PAD for w in want[want.index(text.END_NODE) + 1 :]
     )
+
+
+_grammar_step = jax.jit(D.node_grammar_step)
+_grammar_allowed = jax.jit(D.node_allowed)
+
+
+@pytest.mark.parametrize("words", [N0, PUSHED, HOLDING, PUT, CLOSED, BLOCKED, FAILED])
+def test_the_node_grammar_allows_every_token_of_real_nodes(words):
+    tokens = _tokens(words, text.NODE_LEN)
+    g = D.node_grammar(1)
+    for i, tok in enumerate(tokens):
+        assert bool(_grammar_allowed(g)[0, tok]), (i, text.to_words(tokens[: i + 1]))
+        g = _grammar_step(g, jnp.array([tok]))
+    assert int(g.phase[0]) == D._ENDED
+
+
+# Reasons a node may still fail to parse: what the grammar leaves to the model.
+_SEMANTIC = (
+    "held object not in the node",
+    "not graspable",
+    "takes a socket",
+    "is a state of the drawer",
+    "on itself",
+    "repeated relation",
+)
+
+
+def test_grammar_decoding_of_random_logits_gives_the_node_layout():
+    """Tokens drawn by argmax of random logits under the grammar mask, as decode_node
+    draws them: the strings fail to parse only for reasons the grammar leaves open."""
+    n = 64
+    logits = jax.random.normal(jax.random.key(5), (text.NODE_LEN, n, text.VOCAB_SIZE))
+    g, out = D.node_grammar(n), []
+    for i in range(text.NODE_LEN):
+        tok = jnp.argmax(jnp.where(_grammar_allowed(g), logits[i], -jnp.inf), -1)
+        out.append(tok)
+        g = _grammar_step(g, tok.astype(jnp.int32))
+    assert bool(jnp.all(g.phase == D._ENDED))
+    parsed = 0
+    for row in np.stack(out, 1):
+        try:
+            text.parse_node(row)
+            parsed += 1
+        except ValueError as e:
+            assert any(r in str(e) for r in _SEMANTIC), str(e)
+    assert parsed < n  # random argument kinds are often wrong: the check above had cases
 
 
 def test_a_done_leaf_is_worth_the_value_of_the_node_it_declares_done():
@@ -603,6 +649,51 @@ def test_rows_at_follows_the_shuffled_batches_of_datasets():
     got = [T.rows_at(s, 10, 3, key) for s in range(6)]
     for a, b in zip(got, want):
         np.testing.assert_array_equal(a, b)
+
+
+def test_row_lengths_count_the_visible_tokens_of_each_training_row():
+    lengths = T.row_lengths(TABLE)
+    body = np.asarray(_rows(datasets.sys2_batch(TABLE, ALL_ROWS)).body)
+    np.testing.assert_array_equal(lengths, (body != text.PAD).sum(1))
+
+
+def test_bucketed_batches_hold_one_bucket_and_take_each_row_at_most_once_an_epoch():
+    lengths = np.array([2, 3, 5, 5, 6, 8, 9, 9, 1, 4, 7])
+    buckets, batch = (3, 6, 9), 2
+    members = T.bucket_batches(lengths, buckets, batch)
+    per_epoch = sum(len(m) // batch for m in members)  # 1 + 1 + 2
+    key = jax.random.key(4)
+    for epoch in range(2):
+        seen = []
+        for step in range(epoch * per_epoch, (epoch + 1) * per_epoch):
+            rows, b = T.bucketed_rows_at(step, members, batch, key)
+            rows = np.asarray(rows)
+            assert len(rows) == batch and set(rows) <= set(members[b])
+            assert np.all(lengths[rows] <= buckets[b]) and (
+                b == 0 or lengths[rows].min() > buckets[b - 1]
+            )
+            seen.extend(rows.tolist())
+        assert len(seen) == len(set(seen)) == 2 * per_epoch
+
+
+def test_a_row_longer_than_every_bucket_is_refused():
+    with pytest.raises(ValueError, match="9 tokens exceeds the largest length bucket 8"):
+        T.bucket_batches(np.array([3, 9]), (4, 8), 1)
+
+
+def test_bucketed_training_resumes_to_the_parameters_of_an_uninterrupted_run(tmp_path):
+    lengths = T.row_lengths(_data().train)
+    cfg = dataclasses.replace(
+        TRAIN, length_buckets=(int(np.median(lengths)), int(lengths.max())), batch_size=2
+    )
+    full = T.train(cfg, _data(), tmp_path / "a", progress=None)
+    T.train(cfg, _data(), tmp_path / "b", progress=None, stop_at=3)
+    T.train(cfg, _data(), tmp_path / "b", resume=True, progress=None)
+    a, _ = T.load(tmp_path / "a" / T.CHECKPOINT, cfg)
+    b, _ = T.load(tmp_path / "b" / T.CHECKPOINT, cfg)
+    for x, y in zip(jax.tree.leaves(a.params), jax.tree.leaves(b.params)):
+        np.testing.assert_array_equal(x, y)
+    assert full["train"][-1]["step"] == cfg.steps
 
 
 @pytest.fixture(scope="module")
