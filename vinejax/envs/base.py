@@ -18,10 +18,10 @@ episode statistics accumulate.
 
 Geometry that differs between configurations (a resized charger, a capped
 socket, an object variant switched off) or episodes (hidden variation: a shorter charger
-body, a narrower box, a steeper drawer) is a per-environment copy of the model fields `MODEL_FIELDS` carried in
-`state.info`; `env_model`
-substitutes it into the shared MJX model (the C engine writes it into its thread's
-MjModel), so every configuration runs in one batch with one compile.
+body, a narrower box, a steeper drawer) is a per-environment copy of the model fields
+`MODEL_FIELDS` carried in `state.info`; `env_model` substitutes it into the shared MJX
+model (the C engine writes it into its thread's MjModel), so every configuration runs in
+one batch with one compile.
 
 Contact groups (contype / conaffinity bits, `robot.BIT_*`): the table touches object
 bodies; fixtures (the strip, the cabinet) touch bodies and bases; finger pads touch
