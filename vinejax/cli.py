@@ -310,7 +310,7 @@ def _add_train_system2_args(p) -> None:
     p.add_argument("--out", required=True, help="run directory: checkpoint and metrics")
     p.add_argument("--resume", action="store_true", help="continue the run in --out")
     p.add_argument("--variant", choices=("full", "tree", "chain"), default="full")
-    p.add_argument("--model", choices=("tiny", "large"), default="tiny")
+    p.add_argument("--model", choices=("tiny", "small", "large"), default="tiny")
     p.add_argument("--max-len", type=_positive, default=None, help="history tokens per row")
     p.add_argument("--steps", type=_positive, default=1000)
     p.add_argument("--batch", type=_positive, default=8, help="D_sys2 tuples per step")
@@ -354,7 +354,7 @@ def _train_system2_config(args):
     if not args.resume and ck.exists():
         raise UsageError(f"--out {args.out!r} holds a run ({ck}); pass --resume or another --out")
     _output_file(str(Path(args.out) / training.METRICS), "--out", ".json")
-    model = M.LARGE if args.model == "large" else M.TINY
+    model = M.SIZES[args.model]
     try:
         if args.max_len is not None:
             model = dataclasses.replace(model, max_len=args.max_len)

@@ -45,7 +45,8 @@ STATE_DIM = max(t.obs_dim for t in registry.families())
 
 @dataclasses.dataclass(frozen=True)
 class Config:
-    """Model sizes. The default trains on two CPU cores; `LARGE` is for a GPU."""
+    """Model sizes. The default (`TINY`) trains on two CPU cores; `SMALL` trains on a GPU
+    in minutes and still plans on a CPU; `LARGE` is for a GPU only."""
 
     d_model: int = 64
     n_layers: int = 2
@@ -89,6 +90,7 @@ class Config:
 
 
 TINY = Config()
+SMALL = Config(d_model=128, n_layers=4, n_heads=4, n_kv_heads=2, d_ff=384)
 LARGE = Config(
     d_model=512,
     n_layers=8,
@@ -99,6 +101,7 @@ LARGE = Config(
     max_len=1024,
     dtype="bfloat16",
 )
+SIZES = {"tiny": TINY, "small": SMALL, "large": LARGE}
 
 
 @pytree_dataclass
