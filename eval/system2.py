@@ -161,7 +161,7 @@ def _values(params, cfg: M.Config, stats, table, rows):
     heads = M.apply_model(
         params, cfg, batch.instruction, M.normalise_state(stats, batch.s0), r.body
     )
-    return heads.value[jnp.arange(rows.shape[0]), r.node_end]
+    return heads.value[jnp.arange(rows.shape[0]), r.node_end[:, 0]]
 
 
 def _next_nodes(params, cfg: M.Config, stats, table, rows):

@@ -20,13 +20,14 @@ and the best continuation's is P_best(c, z_k) = max_pi s_pi / reached_pi[k].
 
 The table (`truth_table`) is a JSON file: per configuration, per path, its plan and Rate,
 with provenance; `load_or_make` reuses a file made with the same family, configurations,
-n, seed and engine.
+n, seed and engine by the same simulation source (`simulation_digest`).
 """
 
 from __future__ import annotations
 
 import dataclasses
 import datetime
+import hashlib
 import json
 import subprocess
 import sys
@@ -76,6 +77,25 @@ def truth_table(task, params, configs, n: int, seed: int = 0, progress=sys.stder
     return table
 
 
+# What decides an episode's outcome: the environments (MJCF, hidden variation, predicates),
+# the operators and the rollout. Paths are relative to the vinejax package.
+SIMULATION_SOURCES = ("envs", "data/operators.py", "data/collect.py", "data/ground_truth.py")
+
+
+def simulation_digest() -> str:
+    """sha256 of the simulation's source files (`SIMULATION_SOURCES`), so a table made by
+    other physics or operators is remade rather than reused."""
+    root = Path(registry.__file__).resolve().parent.parent
+    files = []
+    for name in SIMULATION_SOURCES:
+        path = root / name
+        files += sorted(path.rglob("*.py")) if path.is_dir() else [path]
+    h = hashlib.sha256()
+    for f in files:
+        h.update(f.relative_to(root).as_posix().encode() + b"\0" + f.read_bytes() + b"\0")
+    return h.hexdigest()
+
+
 def _key(task, params, configs, n: int, seed: int) -> dict:
     return {
         "schema": SCHEMA,
@@ -84,12 +104,13 @@ def _key(task, params, configs, n: int, seed: int) -> dict:
         "n": n,
         "seed": seed,
         "engine": params.engine,
+        "simulation": simulation_digest(),
     }
 
 
 def load_or_make(path, task, params, configs, n: int, seed: int = 0, progress=sys.stderr) -> dict:
     """The truth table of `path` if it was made for the same (family, configs, n, seed,
-    engine); otherwise made afresh (`truth_table`) and written there atomically."""
+    engine, simulation source); otherwise made afresh (`truth_table`) and written there atomically."""
     key = _key(task, params, configs, n, seed)
     path = Path(path)
     if path.exists():

@@ -171,6 +171,20 @@ def test_node_truth_of_a_prefix_no_path_begins_with_is_nan():
     assert all(np.isnan(x) for x in T.node_truth(PATHS, WEIGHTS, [[3, 3, 3]]))
 
 
+def test_a_truth_table_of_other_simulation_source_is_remade(tmp_path, monkeypatch):
+    assert len(T.simulation_digest()) == 64
+    made = []
+    monkeypatch.setattr(T, "truth_table", lambda *a, **k: made.append(1) or {"c": {}})
+    params = types.SimpleNamespace(engine="c")
+    path = tmp_path / "truth.json"
+    T.load_or_make(path, "plug", params, ["c"], n=4, progress=None)
+    T.load_or_make(path, "plug", params, ["c"], n=4, progress=None)
+    assert len(made) == 1  # same key: reused
+    monkeypatch.setattr(T, "simulation_digest", lambda: "other physics")
+    T.load_or_make(path, "plug", params, ["c"], n=4, progress=None)
+    assert len(made) == 2
+
+
 def test_bucketed_model_calls_return_rows_in_their_input_order():
     # histories of 3 episodes with 1, 2 and 3 nodes of 50 tokens (1 edge token each)
     nodes = np.zeros((3, 4, 50), np.int32)

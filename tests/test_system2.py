@@ -245,10 +245,10 @@ def test_first_exit_targets_of_a_three_edge_episode_match_by_hand(episode, termi
     # V_target read at a position: the value of the node whose </node> sits there.
     ends = [np.nonzero(row == text.END_NODE)[0] for row in body]
     for i in range(3):
-        assert body[i, r.node_end[i]] == text.END_NODE
-        assert list(ends[i]).index(int(r.node_end[i])) == i  # the </node> of n_k
+        assert body[i, r.node_end[i, 0]] == text.END_NODE
+        assert list(ends[i]).index(int(r.node_end[i, 0])) == i  # the </node> of n_k
     next_v = np.array(
-        [v_target[list(ends[i]).index(int(r.next_end[i]))] for i in range(3)], np.float32
+        [v_target[list(ends[i]).index(int(r.next_end[i, 0]))] for i in range(3)], np.float32
     )
     y = Lo.td_targets(batch.reward, batch.terminal, jnp.asarray(next_v), gamma)
     np.testing.assert_allclose(y, [gamma * 0.6, gamma * 0.8, terminal_y], rtol=1e-6)
@@ -264,6 +264,58 @@ def test_training_rows_target_exactly_the_edge_and_next_node_tokens():
         want = f"<edge> {edges[k]} </edge>" + ("" if edges[k] == "<done>" else " " + nodes[k + 1])
         got = text.to_words(np.asarray(r.body[i])[np.asarray(r.target[i])])
         assert got == want
+
+
+def _last_tuples(table):
+    """Table rows of each episode's last tuple: the rows episode-row training samples."""
+    e, k = np.asarray(table.episode), np.asarray(table.k)
+    last = np.zeros(e.max() + 1, int)
+    np.maximum.at(last, e, k)
+    return jnp.asarray(np.nonzero(k == last[e])[0], jnp.int32)
+
+
+def test_an_episode_row_holds_exactly_the_targets_and_nodes_of_its_tuple_rows():
+    last = _last_tuples(TABLE)
+    batch = datasets.sys2_batch(TABLE, last)
+    whole = jax.jit(lambda b: Lo.episode_rows(b, CFG.max_len))(batch)
+    for i, row in enumerate(np.asarray(last)):
+        e = int(TABLE.episode[row])
+        tuples = datasets.sys2_batch(TABLE, jnp.nonzero(TABLE.episode == e)[0])
+        r = _rows(tuples)
+        want = " ".join(
+            text.to_words(np.asarray(r.body[j])[np.asarray(r.target[j])])
+            for j in range(len(tuples.k))
+        )
+        got = text.to_words(np.asarray(whole.body[i])[np.asarray(whole.target[i])])
+        assert got == want
+        n = len(tuples.k)
+        assert np.asarray(whole.valid[i]).tolist() == [j < n for j in range(whole.valid.shape[1])]
+        np.testing.assert_array_equal(whole.node_end[i, :n], r.node_end[:, 0])
+        np.testing.assert_array_equal(whole.next_end[i, :n], r.next_end[:, 0])
+
+
+def test_the_episode_row_loss_is_the_tuple_row_loss_of_all_its_tuples():
+    # Causal attention past the prefix: each tuple's terms come out of the shared pass as
+    # out of its own row, so the two means agree (weights: one per tuple, one per token).
+    cfg = Lo.LossConfig(tau=0.3, gamma=0.9)
+    target = jax.tree.map(lambda x: 0.9 * x, PARAMS)
+    last = _last_tuples(TABLE)
+    e = TABLE.episode[last]
+    whole = Lo.loss_fn(
+        PARAMS,
+        target,
+        datasets.sys2_batch(TABLE, last),
+        jnp.ones(len(last)),
+        CFG,
+        cfg,
+        reward=TABLE.reward[e],
+        terminal=TABLE.terminal[e],
+    )[1]
+    tuples = Lo.loss_fn(
+        PARAMS, target, datasets.sys2_batch(TABLE, ALL_ROWS), jnp.ones(len(ALL_ROWS)), CFG, cfg
+    )[1]
+    for name in ("lm", "value", "failure", "v_mean", "y_mean"):
+        assert float(whole[name]) == pytest.approx(float(tuples[name]), rel=1e-5, abs=1e-6), name
 
 
 def test_loss_is_finite_and_the_failure_target_marks_failed_transitions():

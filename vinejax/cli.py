@@ -313,7 +313,13 @@ def _add_train_system2_args(p) -> None:
     p.add_argument("--model", choices=("tiny", "small", "large"), default="tiny")
     p.add_argument("--max-len", type=_positive, default=None, help="history tokens per row")
     p.add_argument("--steps", type=_positive, default=1000)
-    p.add_argument("--batch", type=_positive, default=8, help="D_sys2 tuples per step")
+    p.add_argument("--batch", type=_positive, default=8, help="rows per step")
+    p.add_argument(
+        "--rows",
+        choices=("episode", "tuple"),
+        default="episode",
+        help="a row is a whole episode (all its tuples in one pass) or one D_sys2 tuple",
+    )
     p.add_argument("--lr", type=float, default=3e-4)
     p.add_argument("--tau", type=_unit, default=0.5, help="expectile tau_e of the value")
     p.add_argument("--gamma", type=float, default=1.0, help="discount, in (0, 1]")
@@ -365,6 +371,7 @@ def _train_system2_config(args):
             variant=args.variant,
             steps=args.steps,
             batch_size=args.batch,
+            whole_episodes=args.rows == "episode",
             lr=args.lr,
             val_fraction=args.val_fraction,
             log_every=args.log_every,
@@ -388,10 +395,11 @@ def _train_system2(args, cfg) -> int:
 
     ds = datasets.load(args.data)
     data = training.prepare_data(ds, cfg)
-    rows = int(data.train.episode.shape[0])
+    rows = "episodes" if cfg.whole_episodes else "tuples"
     print(
-        f"System 2 ({cfg.variant}) on {data.source}: {rows} training tuples, "
-        f"{int(data.val.episode.shape[0])} validation; {cfg.steps} steps of {cfg.batch_size}",
+        f"System 2 ({cfg.variant}) on {data.source}: {int(data.train.episode.shape[0])} "
+        f"training tuples, {int(data.val.episode.shape[0])} validation; {cfg.steps} steps "
+        f"of {cfg.batch_size} {rows}",
         flush=True,
     )
     m = training.train(cfg, data, args.out, resume=args.resume, progress=sys.stderr)

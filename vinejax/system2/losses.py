@@ -17,9 +17,13 @@ then the success probability under the data's own continuations (appendix,
 Proposition 1). The minimiser over Bernoulli(p) targets is the tau-expectile
 tau p / (tau p + (1 - tau)(1 - p)).
 
-A training row is one D_sys2 tuple: the episode's history up to n_k+1 (compacted, see
+A tuple row is one D_sys2 tuple: the episode's history up to n_k+1 (compacted, see
 `model.py`), with the LM loss on the tokens of e_k and n_k+1 (of e_k alone after
 `<done>`), V read at the `</node>` of n_k, V_target and the failure head at that of n_k+1.
+An episode row holds every tuple of one episode in one pass: the model is causal past the
+prefix, so each tuple's tokens, V and V_target come out as in its own tuple row, and the
+shared history is run once instead of once per tuple (`test_system2` checks the losses
+agree).
 """
 
 from __future__ import annotations
@@ -72,55 +76,72 @@ def td_targets(reward, terminal, next_value, gamma: float) -> jax.Array:
 
 @pytree_dataclass
 class Rows:
-    """D_sys2 tuples as model inputs. body: int[B, T] compacted history up to n_k+1;
-    target: bool[B, T] tokens the LM loss predicts (those of e_k and n_k+1);
-    node_end / next_end: int[B] positions of the `</node>` of n_k and of n_k+1 (n_k again
-    after `<done>`); done: bool[B] e_k is `<done>`; overflow: bool[B] the history did not
-    fit in T (its loss would be wrong: `history_len` checks a table beforehand)."""
+    """D_sys2 tuples as model inputs, J of them per row: J = 1 for a tuple row (the history
+    up to n_k+1), J = MAX_TUPLES for an episode row (the whole episode: every tuple j <= k
+    of its last tuple k). body: int[B, T] compacted history; target: bool[B, T] tokens the
+    LM loss predicts (those of e_j and n_j+1 of every tuple the row holds);
+    node_end / next_end: int[B, J] positions of the `</node>` of n_j and of n_j+1 (n_j
+    again after `<done>`); done: bool[B, J] e_j is `<done>`; valid: bool[B, J] the row
+    holds tuple j; overflow: bool[B] the history did not fit in T (its loss would be
+    wrong: `history_len` checks a table beforehand)."""
 
     body: jax.Array
     target: jax.Array
     node_end: jax.Array
     next_end: jax.Array
     done: jax.Array
+    valid: jax.Array
     overflow: jax.Array
 
 
-def training_rows(batch: Sys2Batch, length: int) -> Rows:
-    """The rows of a D_sys2 batch, compacted to `length` body tokens."""
+def _rows(batch: Sys2Batch, length: int, whole: bool) -> Rows:
     b, n, node_len = batch.nodes.shape
     e = batch.edges.shape[-1]
     stride = node_len + e
     k = batch.k
-    done = batch.edge[:, 1] == text.DONE_TOKEN
     body = M.fixed_body(batch.nodes, batch.edges)  # [B, N L + (N - 1) E]
     slot = jnp.arange(body.shape[1])[None, :]
     edge_start = (k * stride + node_len)[:, None]
-    cut = edge_start + e + jnp.where(done, 0, node_len)[:, None]  # history ends after n_k+1
+    done_k = batch.edge[:, 1] == text.DONE_TOKEN
+    cut = edge_start + e + jnp.where(done_k, 0, node_len)[:, None]  # history ends after n_k+1
     body = jnp.where(slot < cut, body, text.PAD)
-    target = (slot >= edge_start) & (slot < cut) & (body != text.PAD)
+    first = node_len if whole else edge_start  # whole episodes: every edge and node after n_0
+    target = (slot >= first) & (slot < cut) & (body != text.PAD)
 
-    def end_of(node_index):
-        tokens = batch.nodes[jnp.arange(b), node_index]  # [B, L]
+    j = jnp.arange(batch.edges.shape[1])[None, :] if whole else k[:, None]  # [B or 1, J]
+    j = jnp.broadcast_to(j, (b, j.shape[1]))
+    rows = jnp.arange(b)[:, None]
+    done = batch.edges[rows, j, 1] == text.DONE_TOKEN
+
+    def end_of(node_index):  # [B, J] fixed-slot position of the `</node>` of a node
+        tokens = batch.nodes[rows, node_index]  # [B, J, L]
         return node_index * stride + jnp.argmax(tokens == text.END_NODE, -1)
 
-    fixed_node_end = end_of(k)
-    fixed_next_end = jnp.where(done, fixed_node_end, end_of(jnp.minimum(k + 1, n - 1)))
+    fixed_node_end = end_of(jnp.minimum(j, n - 1))
+    fixed_next_end = jnp.where(done, fixed_node_end, end_of(jnp.minimum(j + 1, n - 1)))
     compacted, where = M.compact(body, length)
-    rows = jnp.arange(b)
     target_c = (
-        jnp.zeros((b, length), bool)
-        .at[rows[:, None], jnp.maximum(where, 0)]
-        .max(target & (where >= 0))
+        jnp.zeros((b, length), bool).at[rows, jnp.maximum(where, 0)].max(target & (where >= 0))
     )
     return Rows(
         body=compacted,
         target=target_c,
-        node_end=where[rows, fixed_node_end],
-        next_end=where[rows, fixed_next_end],
+        node_end=jnp.maximum(where[rows, fixed_node_end], 0),
+        next_end=jnp.maximum(where[rows, fixed_next_end], 0),
         done=done,
+        valid=j <= k[:, None],
         overflow=jnp.any((body != text.PAD) & (where < 0), 1),
     )
+
+
+def training_rows(batch: Sys2Batch, length: int) -> Rows:
+    """The tuple rows (J = 1) of a D_sys2 batch, compacted to `length` body tokens."""
+    return _rows(batch, length, whole=False)
+
+
+def episode_rows(batch: Sys2Batch, length: int) -> Rows:
+    """The episode rows (J = MAX_TUPLES) of a batch of each episode's last tuple."""
+    return _rows(batch, length, whole=True)
 
 
 def history_len(table: Sys2Table) -> int:
@@ -142,15 +163,27 @@ def loss_fn(
     model_cfg: M.Config,
     cfg: LossConfig,
     state_stats: dict | None = None,
+    reward: jax.Array | None = None,
+    terminal: jax.Array | None = None,
 ):
-    """Weighted mean loss over the rows of a batch (weight float[B], 0 for padding rows).
+    """Weighted mean loss over the tuples of a batch (weight float[B], 0 for padding rows).
+
+    With reward and terminal float/bool[B, MAX_TUPLES] (each row's episode), the rows are
+    episode rows (`episode_rows`: batch holds each episode's last tuple) and every tuple of
+    an episode counts once, as it would as a row of its own; without, tuple rows. Both
+    weigh each LM target token and each tuple's value and failure terms alike.
 
     Returns (loss, metrics dict of scalars: loss, lm, value, failure, v_mean, y_mean,
     tokens)."""
-    rows = training_rows(batch, model_cfg.max_len)
+    whole = reward is not None
+    if whole:
+        rows = episode_rows(batch, model_cfg.max_len)
+    else:
+        rows = training_rows(batch, model_cfg.max_len)
+        reward, terminal = batch.reward[:, None], batch.terminal[:, None]
     s0 = M.normalise_state(state_stats, batch.s0)
     heads = M.apply_model(params, model_cfg, batch.instruction, s0, rows.body)
-    r = jnp.arange(rows.body.shape[0])
+    r = jnp.arange(rows.body.shape[0])[:, None]
     w = weight.astype(jnp.float32)
 
     # Tokens of e_k and n_k+1, each predicted from the visible token before it.
@@ -159,24 +192,24 @@ def loss_fn(
     tmask = rows.target[:, 1:] * w[:, None]
     lm = jnp.sum(nll * tmask) / jnp.maximum(jnp.sum(tmask), 1.0)
 
+    wt = w[:, None] * rows.valid  # [B, J] weight of each tuple
+    wmean = lambda x: jnp.sum(wt * x) / jnp.maximum(jnp.sum(wt), 1.0)
     v = heads.value[r, rows.node_end]
     if cfg.value_weight > 0:
         target_heads = M.apply_model(
             jax.lax.stop_gradient(target_params), model_cfg, batch.instruction, s0, rows.body
         )
         v_next = target_heads.value[r, rows.next_end]
-        y = td_targets(batch.reward, batch.terminal, v_next, cfg.gamma)
-        value = jnp.sum(w * expectile(y - v, cfg.tau)) / jnp.maximum(jnp.sum(w), 1.0)
+        y = td_targets(reward, terminal, v_next, cfg.gamma)
+        value = wmean(expectile(y - v, cfg.tau))
     else:
         y, value = jnp.zeros_like(v), jnp.zeros(())
 
-    failed = batch.terminal & (batch.reward == 0) & ~rows.done
+    failed = terminal & (reward == 0) & ~rows.done
     logit = heads.failure[r, rows.next_end]
-    bce = jnp.logaddexp(0.0, logit) - failed * logit  # -log sigmoid(+-logit)
-    failure = jnp.sum(w * bce) / jnp.maximum(jnp.sum(w), 1.0)
+    failure = wmean(jnp.logaddexp(0.0, logit) - failed * logit)  # -log sigmoid(+-logit)
 
     loss = cfg.lm_weight * lm + cfg.value_weight * value + cfg.failure_weight * failure
-    wmean = lambda x: jnp.sum(w * x) / jnp.maximum(jnp.sum(w), 1.0)
     metrics = {
         "loss": loss,
         "lm": lm,

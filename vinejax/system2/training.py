@@ -3,8 +3,9 @@
     cfg = TrainConfig(steps=2000)
     result = train(cfg, datasets.load("runs/data/plug"), "runs/sys2/plug")
 
-Batches are a pure function of (seed, step) (`rows_at`: epoch e is a permutation of the
-training rows drawn from fold_in(key, e), cut into full batches; with length buckets,
+A batch row is a whole episode (`whole_episodes`, the default: every tuple of the episode
+trained in one pass) or a single D_sys2 tuple. Batches are a pure function of (seed,
+step) (`rows_at`: epoch e is a permutation of the training rows drawn from fold_in(key, e), cut into full batches; with length buckets,
 `bucketed_rows_at`: the same within each bucket of history lengths, the batches of all
 buckets then shuffled), and the whole training
 state (params, AdamW moments, EMA target, step) goes into the checkpoint, so a run
@@ -60,6 +61,10 @@ class TrainConfig:
     # histories range from ~150 to ~800 tokens, so one length for all (the default, ()
     # meaning model.max_len) spends most of a CPU step on padding. One compile per bucket.
     length_buckets: tuple[int, ...] = ()
+    # A batch row is a whole episode (its last tuple's history holds every tuple: one pass
+    # trains them all, `losses.episode_rows`) rather than one D_sys2 tuple: the same loss
+    # per tuple at a fraction of the compute (histories are shared by 4-8 tuples).
+    whole_episodes: bool = True
 
     def __post_init__(self):
         variants.variant(self.variant)
@@ -167,9 +172,24 @@ def _at_length(cfg: TrainConfig, length: int) -> TrainConfig:
     return dataclasses.replace(cfg, model=model, length_buckets=())
 
 
+def sample_rows(table: datasets.Sys2Table, cfg: TrainConfig) -> np.ndarray:
+    """Host-side: the table rows batches are drawn from: every tuple, or with
+    whole_episodes each episode's last tuple (its row holds the whole episode)."""
+    e, k = np.asarray(table.episode), np.asarray(table.k)
+    if not cfg.whole_episodes:
+        return np.arange(len(e))
+    last = np.zeros(e.max() + 1, k.dtype)
+    np.maximum.at(last, e, k)
+    return np.nonzero(k == last[e])[0]
+
+
 def _loss(params, target, table, rows, weight, stats, cfg: TrainConfig):
     batch = datasets.sys2_batch(table, rows)
-    return losses.loss_fn(params, target, batch, weight, cfg.model, cfg.loss, stats)
+    episode = {}
+    if cfg.whole_episodes:
+        e = table.episode[rows]
+        episode = {"reward": table.reward[e], "terminal": table.terminal[e]}
+    return losses.loss_fn(params, target, batch, weight, cfg.model, cfg.loss, stats, **episode)
 
 
 def _step(state: TrainState, table, rows, stats, cfg: TrainConfig):
@@ -188,11 +208,13 @@ eval_step = jax.jit(lambda *a, cfg: _loss(*a, cfg=cfg)[1], static_argnames="cfg"
 
 
 def validation(state: TrainState, table, stats, cfg: TrainConfig) -> dict:
-    """Mean validation metrics over every row, in full batches (padding rows weigh 0)."""
-    n, b = int(table.episode.shape[0]), cfg.batch_size
+    """Mean validation metrics over every row (`sample_rows`), in full batches (padding
+    rows weigh 0)."""
+    pool = jnp.asarray(sample_rows(table, cfg), jnp.int32)
+    n, b = int(pool.shape[0]), cfg.batch_size
     sums, total = {}, 0.0
     for lo in range(0, n, b):
-        rows = jnp.arange(lo, lo + b) % n
+        rows = pool[jnp.arange(lo, lo + b) % n]
         weight = (jnp.arange(lo, lo + b) < n).astype(jnp.float32)
         m = eval_step(state.params, state.target, table, rows, weight, stats, cfg=cfg)
         real = float(weight.sum())
@@ -252,10 +274,11 @@ def check_data(data: Data, cfg: TrainConfig) -> None:
             f"{data.source}: an episode's history holds {need} tokens; Config.max_len is "
             f"{cfg.model.max_len} (raise it to at least {need})"
         )
-    rows = int(data.train.episode.shape[0])
+    rows = len(sample_rows(data.train, cfg))
     if rows < cfg.batch_size:
+        what = "episodes" if cfg.whole_episodes else "tuples"
         raise ValueError(
-            f"{data.source}: {rows} training rows, fewer than the batch size {cfg.batch_size}"
+            f"{data.source}: {rows} training {what}, fewer than the batch size {cfg.batch_size}"
         )
 
 
@@ -351,17 +374,19 @@ def train(
             raise checkpoint.CheckpointError(f"{ck_path}: exists; resume it or choose another out")
         state, stats, start = init_train_state(jax.random.fold_in(key, 0), cfg), data.stats, 0
         metrics = {"train": [], "val": []}
+    pool = sample_rows(data.train, cfg)
     metrics.update(
         config=io.config_to_json(cfg),
         data=data.digest,
         dataset=data.source,
-        rows={"train": int(data.train.episode.shape[0]), "val": int(data.val.episode.shape[0])},
+        rows={"train": len(pool), "val": len(sample_rows(data.val, cfg))},
+        tuples={"train": int(data.train.episode.shape[0]), "val": int(data.val.episode.shape[0])},
         device=f"{jax.device_count()} x {jax.devices()[0].device_kind}",
         host_cpus=os.cpu_count(),
     )
-    n_rows = int(data.train.episode.shape[0])
     if cfg.length_buckets:
-        members = bucket_batches(row_lengths(data.train), cfg.length_buckets, cfg.batch_size)
+        lengths = row_lengths(data.train)[pool]
+        members = [pool[m] for m in bucket_batches(lengths, cfg.length_buckets, cfg.batch_size)]
         step_cfgs = [_at_length(cfg, b) for b in cfg.length_buckets]
     end = cfg.steps if stop_at is None else min(stop_at, cfg.steps)
     clock = {"run": time.perf_counter(), "window": None, "window_step": start, "paused": 0.0}
@@ -381,7 +406,7 @@ def train(
                 rows, b = bucketed_rows_at(step, members, cfg.batch_size, data_key)
                 state, m = train_step(state, data.train, rows, stats, cfg=step_cfgs[b])
             else:
-                rows = rows_at(step, n_rows, cfg.batch_size, data_key)
+                rows = jnp.asarray(pool)[rows_at(step, len(pool), cfg.batch_size, data_key)]
                 state, m = train_step(state, data.train, rows, stats, cfg=cfg)
             step += 1
             if clock["window"] is None:  # the first step compiles: rates count from after it
