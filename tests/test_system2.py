@@ -630,7 +630,7 @@ def test_grammar_decoding_of_random_logits_gives_the_node_layout():
     assert parsed < n  # random argument kinds are often wrong: the check above had cases
 
 
-def test_a_done_leaf_is_worth_the_value_of_the_node_it_declares_done():
+def test_a_done_leaf_is_worth_the_lm_probability_of_done_and_others_their_v():
     root, path = _problem(N0)
     done = jnp.asarray(_tokens("<edge> <done> </edge>", text.EDGE_LEN))
     extended = Path(
@@ -641,7 +641,16 @@ def test_a_done_leaf_is_worth_the_value_of_the_node_it_declares_done():
     )
     both = jax.tree.map(lambda a, b: jnp.concatenate([a, b]), path, extended)
     v = jax.jit(_MODELS["drawer"].value)(PARAMS, root, both)
-    np.testing.assert_allclose(v[0], v[1], rtol=1e-6)
+    # by hand: one forward over n_0 <edge> <done> </edge>
+    body = jnp.concatenate([path.nodes[:, 0], done[None]], 1)
+    compacted = M.compact(body, body.shape[1])[0]
+    heads = _forward(PARAMS, root.instruction[None], root.state[None], compacted)
+    words = text.to_words(np.asarray(compacted[0]))
+    n0_end = len(text.to_words(np.asarray(path.nodes[0, 0])).split()) - 1
+    assert words.split()[n0_end] == "</node>" and words.split()[n0_end + 1] == "<edge>"
+    np.testing.assert_allclose(v[0], heads.value[0, n0_end], rtol=1e-5)
+    p_done = jax.nn.softmax(heads.logits[0, n0_end + 1])[text.DONE_TOKEN]
+    np.testing.assert_allclose(v[1], p_done, rtol=1e-5)
 
 
 # ----------------------------------------------------------------------------- search

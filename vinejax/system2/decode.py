@@ -451,7 +451,8 @@ def search_models(
       valid edges), done = `<done>`, valid = the beam holds a valid edge;
     predict: greedy next node; failure = sigmoid(failure head at its `</node>`) > 0.5;
       after `<done>`, the node itself and no failure;
-    value:   V at the `</node>` of the path's last node (of the node before a `<done>`).
+    value:   V at the `</node>` of the path's last node; for a `<done>` leaf, the LM's
+      P(<done> | path), the chance that stopping there completes the task.
     root.state is the raw s0 (normalised here with `state_stats`); preconditions: see
     `edge_candidates`.
     """
@@ -484,20 +485,26 @@ def search_models(
     def value(params, root: SearchRoot, path: Path):
         n = path.length.shape[0]
         instruction, s0 = rows(root, n)
-        # A `<done>` leaf is worth V of the node it declares done (trained with y = 1 on
-        # successful episodes); the node copied after it has no training target.
+        # A `<done>` leaf is worth what stopping there is worth. Demonstrators say `<done>`
+        # exactly when the task is complete, so the LM's P(<done> | path) estimates that;
+        # V of the node would be the worth of going on (a premature `<done>` after a good
+        # first edge would score as high as the whole plan).
         last_edge = path.edges[jnp.arange(n), jnp.maximum(path.length - 1, 0)]
         done = (path.length > 0) & (last_edge[:, 1] == text.DONE_TOKEN)
-        upto = path.length - done
+        upto = path.length - done  # the last real node
         nodes = jnp.where(
             (jnp.arange(path.nodes.shape[1]) <= upto[:, None])[..., None], path.nodes, 0
         )
         edges = jnp.where(
-            (jnp.arange(path.edges.shape[1]) < upto[:, None])[..., None], path.edges, 0
+            (jnp.arange(path.edges.shape[1]) < path.length[:, None])[..., None], path.edges, 0
         )
-        body = path_body(Path(nodes, edges, upto, path.node_ids))
+        body = path_body(Path(nodes, edges, upto, path.node_ids))  # ... n_upto [<done>]
         heads = M.apply_model(params, cfg, instruction, s0, body)
-        last = jnp.argmax(jnp.where(body != text.PAD, jnp.arange(body.shape[1]), -1), 1)
-        return heads.value[jnp.arange(n), last]
+        t = jnp.arange(body.shape[1])
+        node_end = jnp.argmax(jnp.where(body == text.END_NODE, t, -1), 1)
+        edge_open = jnp.argmax((body != text.PAD) & (t > node_end[:, None]), 1)
+        rows_ = jnp.arange(n)
+        p_done = jax.nn.softmax(heads.logits[rows_, edge_open])[:, text.DONE_TOKEN]
+        return jnp.where(done, p_done, heads.value[rows_, node_end])
 
     return SearchModels(propose, predict, value, params)
