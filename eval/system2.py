@@ -196,14 +196,14 @@ def _batched(fn, params, cfg: M.Config, stats, table, rows, buckets=(), batch: i
     return np.stack(out) if out else np.zeros((0,))
 
 
-def node_values(params, cfg: M.Config, stats, table, rows, buckets=()) -> np.ndarray:
+def node_values(params, cfg: M.Config, stats, table, rows, buckets=(), batch=BATCH) -> np.ndarray:
     """float[n]: V(n_k | z, l, s0) of the table rows (int[n])."""
-    return _batched(_values_jit, params, cfg, stats, table, rows, buckets)
+    return _batched(_values_jit, params, cfg, stats, table, rows, buckets, batch)
 
 
-def next_nodes(params, cfg: M.Config, stats, table, rows, buckets=()) -> np.ndarray:
+def next_nodes(params, cfg: M.Config, stats, table, rows, buckets=(), batch=BATCH) -> np.ndarray:
     """int[n, L]: the greedy next node of the table rows (int[n]), teacher-forced."""
-    return _batched(_next_nodes_jit, params, cfg, stats, table, rows, buckets)
+    return _batched(_next_nodes_jit, params, cfg, stats, table, rows, buckets, batch)
 
 
 # ----------------------------------------------------------------------------- ground truth of rows
@@ -265,8 +265,11 @@ def _eval_buckets(cfg: training.TrainConfig, table) -> tuple[int, ...]:
     return b if b and b[-1] >= longest else (*[x for x in b if x < longest], cfg.model.max_len)
 
 
-def evaluate(params, cfg: training.TrainConfig, stats, ds, episodes, truth, weights) -> dict:
-    """The metrics (module docstring) of one model on the given episodes of a dataset."""
+def evaluate(
+    params, cfg: training.TrainConfig, stats, ds, episodes, truth, weights, batch: int = BATCH
+) -> dict:
+    """The metrics (module docstring) of one model on the given episodes of a dataset
+    (batch: rows per model call)."""
     table = datasets.sys2_table(ds, episodes)
     n_rows = int(table.episode.shape[0])
     rows = np.arange(n_rows)
@@ -276,7 +279,7 @@ def evaluate(params, cfg: training.TrainConfig, stats, ds, episodes, truth, weig
     done = np.asarray(ep.edge)[e, k, 0] == text.DONE
     moved = rows[~terminal & ~done]  # successful transitions
     buckets = _eval_buckets(cfg, table)
-    pred = next_nodes(params, cfg.model, stats, table, moved, buckets)
+    pred = next_nodes(params, cfg.model, stats, table, moved, buckets, batch)
     true = np.asarray(ep.node_tokens)[e[moved], np.asarray(ep.next_node)[e[moved], k[moved]]]
     exact, boxes, unparsed = [], [], 0
     for p, t in zip(pred, true):
@@ -294,7 +297,7 @@ def evaluate(params, cfg: training.TrainConfig, stats, ds, episodes, truth, weig
     }
     if variants.successful_only(cfg.variant):
         return {**out, "value_ece": None, "value_spearman": None}
-    v = node_values(params, cfg.model, stats, table, rows, buckets)
+    v = node_values(params, cfg.model, stats, table, rows, buckets, batch)
     t = row_truth(ds, table, truth, weights)
     known = np.isfinite(t["mix"])
     first = known & (t["k"] == 1)
@@ -357,6 +360,7 @@ def main(argv=None) -> int:
     ap.add_argument("--data", nargs="+", required=True, help="seen=DIR [unseen=DIR]")
     ap.add_argument("--truth", nargs="+", required=True, help="seen=JSON [unseen=JSON]")
     ap.add_argument("--out", default=str(REPO / "eval/results/system2.json"))
+    ap.add_argument("--batch", type=int, default=BATCH, help="rows per model call")
     args = ap.parse_args(argv)
     data, truth_files = _pairs(args.data, "--data"), _pairs(args.truth, "--truth")
     if "seen" not in data:
@@ -378,7 +382,14 @@ def main(argv=None) -> int:
                 training.split_episodes(ds, cfg)[1] if split == "seen" else np.arange(len(ds))
             )
             m = evaluate(
-                params, cfg, stats, ds, episodes, truths.get(split, {}), schedule_weights(ds)
+                params,
+                cfg,
+                stats,
+                ds,
+                episodes,
+                truths.get(split, {}),
+                schedule_weights(ds),
+                args.batch,
             )
             row = {
                 "family": args.task,

@@ -1,23 +1,26 @@
 #!/usr/bin/env bash
-# Collects a family's demonstrations (C engine, host threads) and trains System 2 variants
-# side by side on one GPU; copies each run's metrics and chosen checkpoints to $OUT.
+# Collects demonstrations (C engine, host threads), trains System 2 variants side by side
+# on one GPU, optionally evaluates them there; copies results to $OUT.
 #
-#   OUT=/tmp/out train/gpu_system2.sh plug "full:0.5 full:0.3 full:0.7 tree:0.5 chain:0.5"
+#   OUT=/tmp/out train/gpu_system2.sh "plug drawer" "full:0.5 full:0.3 tree:0.5"
 #
-# Knobs (environment): EPISODES (2000), MODEL (small), STEPS (4000), BATCH (64), LR (1e-3),
-# TRAIN_S (a cap on the training stage, seconds), KEEP (runs whose checkpoint comes back,
-# default the first). Small models leave a GPU mostly idle, so the runs train in parallel
-# processes, each allowed a share of its memory. The collection is the README's command
-# with the same seed, so the held-out episodes a run never saw are the same indices in a
-# collection made elsewhere (`eval/system2.py` evaluates a returned checkpoint there).
+# Knobs (environment): EPISODES (2000 seen), UNSEEN (600; 0 skips), MODEL (small), STEPS
+# (1500), BATCH (32 episodes), LR (1e-3), TRAIN_S (a cap on the training stage, seconds),
+# KEEP (specs whose checkpoints come back; default the first), EVAL (1: run eval.system2
+# on every run, seen and unseen, against eval/results/truth_*.json). Small models leave a
+# GPU mostly idle, so the runs train in parallel processes, each given a share of its
+# memory. The collections are the README's commands with the same seeds: the held-out
+# episodes of a run are the same indices in a collection made elsewhere.
+# Back in $OUT: metrics.tgz (every run's metrics.json and log), the kept checkpoints,
+# system2.json (with EVAL=1).
 set -uo pipefail
 cd "$(dirname "$0")/.."
-family=$1
+families=$1
 specs=${2:-"full:0.5"}
-episodes=${EPISODES:-2000} model=${MODEL:-small} steps=${STEPS:-4000} batch=${BATCH:-64}
-lr=${LR:-1e-3} train_s=${TRAIN_S:-420} keep=${KEEP:-${specs%% *}}
+episodes=${EPISODES:-2000} unseen=${UNSEEN:-600} model=${MODEL:-small} steps=${STEPS:-1500}
+batch=${BATCH:-32} lr=${LR:-1e-3} train_s=${TRAIN_S:-420} keep=${KEEP:-${specs%% *}}
 out=${OUT:-/tmp/gpu_system2}
-mkdir -p "$out"
+mkdir -p "$out" runs/eval runs/sys2
 export PYTHONPATH="$PWD${PYTHONPATH:+:$PYTHONPATH}" PYTHONUNBUFFERED=1
 
 if ls .whl/*.whl >/dev/null 2>&1; then
@@ -27,39 +30,64 @@ if ls .whl/*.whl >/dev/null 2>&1; then
 fi
 nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader || true
 
-data=runs/eval/${family}_seen
+collect() {  # family, split, episodes, seed, extra args
+  local data=runs/eval/$1_$2
+  [ -f "$data/manifest.json" ] && return 0
+  JAX_PLATFORMS=cpu python3 -m vinejax.cli collect --task "$1" --episodes "$3" --seed "$4" \
+    --engine c --threads 4 --out "$data" "${@:5}" >"$data.log" 2>&1 || {
+    echo "collect $data failed"; tail -c 2000 "$data.log"; return 1; }
+}
 t0=$(date +%s)
-if [ ! -f "$data/manifest.json" ]; then
-  JAX_PLATFORMS=cpu python3 -m vinejax.cli collect --task "$family" --episodes "$episodes" \
-    --engine c --out "$data" 2>&1 | tr '\r' '\n' | grep -v "simulating" || exit 1
-fi
-echo "=== collected in $(($(date +%s) - t0)) s"
-python3 -c "import json, sys; m = json.load(open(sys.argv[1])); print('shards', [s['sha256'][:12] for s in m['shards']])" \
-  "$data/manifest.json"
-
-mkdir -p runs/sys2
 pids=()
-for spec in $specs; do
-  variant=${spec%%:*} tau=${spec##*:}
-  run=runs/sys2/${family}-${variant}-t${tau/./}
-  XLA_PYTHON_CLIENT_MEM_FRACTION=0.12 timeout -k 10 "$train_s" python3 -m vinejax.cli \
-    train-system2 --data "$data" --out "$run" --variant "$variant" --tau "$tau" \
-    --model "$model" --steps "$steps" --batch "$batch" --lr "$lr" --ema 0.99 \
-    --max-len 1024 --length-buckets 192,320,448,576,768,1024 --eval-every 500 \
-    --save-every 500 --log-every 100 >"$run.log" 2>&1 &
-  pids+=($!)
+for f in $families; do
+  collect "$f" seen "$episodes" 0 & pids+=($!)
+  [ "$unseen" -gt 0 ] && { collect "$f" unseen "$unseen" 1 --configs unseen & pids+=($!); }
 done
-for p in "${pids[@]}"; do wait "$p"; echo "=== a run exited $?"; done
+for p in "${pids[@]}"; do wait "$p" || exit 1; done
+echo "=== collected in $(($(date +%s) - t0)) s"
+for f in runs/eval/*/manifest.json; do
+  python3 -c "import json, sys; m = json.load(open(sys.argv[1])); print(sys.argv[1], [s['sha256'][:12] for s in m['shards']])" "$f"
+done
+
+names=() pids=()
+n_runs=$(($(echo $families | wc -w) * $(echo $specs | wc -w)))
+share=$(python3 -c "print(round(0.85 / $n_runs, 3))")
+for f in $families; do
+  for spec in $specs; do
+    variant=${spec%%:*} tau=${spec##*:}
+    name=$f-$variant-t${tau/./}
+    XLA_PYTHON_CLIENT_MEM_FRACTION=$share timeout -k 10 "$train_s" python3 -m vinejax.cli \
+      train-system2 --data "runs/eval/${f}_seen" --out "runs/sys2/$name" --variant "$variant" \
+      --tau "$tau" --model "$model" --steps "$steps" --batch "$batch" --lr "$lr" --ema 0.99 \
+      --max-len 800 --length-buckets 320,448,640,800 --eval-every 250 --save-every 250 \
+      --log-every 50 >"runs/sys2/$name.log" 2>&1 &
+    names+=("$name") pids+=($!)
+  done
+done
+for i in "${!pids[@]}"; do wait "${pids[$i]}"; echo "=== ${names[$i]} exited $?"; done
 echo "=== trained in $(($(date +%s) - t0)) s"
 
-for spec in $specs; do
-  variant=${spec%%:*} tau=${spec##*:}
-  name=${family}-${variant}-t${tau/./}
-  run=runs/sys2/$name
-  echo "--- $name"; tr '\r' '\n' <"$run.log" | grep -v "^$" | tail -n 4
-  [ -f "$run/metrics.json" ] && cp "$run/metrics.json" "$out/metrics-$name.json"
-  case " $keep " in
-    *" $spec "*) [ -f "$run/checkpoint.safetensors" ] && cp "$run/checkpoint.safetensors" "$out/checkpoint-$name.safetensors" ;;
-  esac
+for name in "${names[@]}"; do
+  echo "--- $name"; tr '\r' '\n' <"runs/sys2/$name.log" | grep -v "^$" | tail -n 3
 done
+tar czf "$out/metrics.tgz" runs/sys2/*.log runs/sys2/*/metrics.json 2>/dev/null
+for f in $families; do
+  for spec in $keep; do
+    variant=${spec%%:*} tau=${spec##*:}
+    ck=runs/sys2/$f-$variant-t${tau/./}/checkpoint.safetensors
+    [ -f "$ck" ] && cp "$ck" "$out/checkpoint-$f-$variant-t${tau/./}.safetensors"
+  done
+done
+
+if [ "${EVAL:-0}" = 1 ]; then
+  for f in $families; do
+    runs=$(ls -d runs/sys2/$f-*/ | tr '\n' ' ')
+    split_args="--data seen=runs/eval/${f}_seen --truth seen=eval/results/truth_${f}_seen.json"
+    [ "$unseen" -gt 0 ] && split_args="--data seen=runs/eval/${f}_seen unseen=runs/eval/${f}_unseen --truth seen=eval/results/truth_${f}_seen.json unseen=eval/results/truth_${f}_unseen.json"
+    # shellcheck disable=SC2086
+    python3 -m eval.system2 --task "$f" --runs $runs $split_args --batch 256 2>&1 | grep -v "^{" | tail -n 3
+  done
+  cp eval/results/system2.json "$out/"
+  echo "=== evaluated in $(($(date +%s) - t0)) s"
+fi
 ls -la "$out"
