@@ -12,7 +12,8 @@
 # memory. The collections are the README's commands with the same seeds: the held-out
 # episodes of a run are the same indices in a collection made elsewhere.
 # Back in $OUT: metrics.tgz (every run's metrics.json and log), the kept checkpoints,
-# system2.json (with EVAL=1).
+# system2.json (with EVAL=1). TRAIN=0 skips training (to evaluate the runs of an earlier
+call on a machine still warm).
 set -uo pipefail
 cd "$(dirname "$0")/.."
 families=$1
@@ -56,12 +57,14 @@ for f in $families; do
   for spec in $specs; do
     variant=${spec%%:*} tau=${spec##*:}
     name=$f-$variant-t${tau/./}
+    names+=("$name")
+    [ "${TRAIN:-1}" = 1 ] || continue
     XLA_PYTHON_CLIENT_MEM_FRACTION=$share timeout -k 10 "$train_s" python3 -m vinejax.cli \
       train-system2 --data "runs/eval/${f}_seen" --out "runs/sys2/$name" --variant "$variant" \
       --tau "$tau" --model "$model" --steps "$steps" --batch "$batch" --lr "$lr" --ema 0.99 \
       --max-len 800 --length-buckets 320,448,640,800 --eval-every 250 --save-every 250 \
       --log-every 50 >"runs/sys2/$name.log" 2>&1 &
-    names+=("$name") pids+=($!)
+    pids+=($!)
   done
 done
 for i in "${!pids[@]}"; do wait "${pids[$i]}"; echo "=== ${names[$i]} exited $?"; done
