@@ -598,14 +598,13 @@ def test_the_node_grammar_allows_every_token_of_real_nodes(words):
     assert int(g.phase[0]) == D._ENDED
 
 
-# Reasons a node may still fail to parse: what the grammar leaves to the model.
+# Reasons a node may still fail to parse: what the grammar leaves to the model (argument
+# kinds). A relation of an object to itself or a repeated one never gets through.
 _SEMANTIC = (
     "held object not in the node",
     "not graspable",
     "takes a socket",
     "is a state of the drawer",
-    "on itself",
-    "repeated relation",
 )
 
 
@@ -620,14 +619,16 @@ def test_grammar_decoding_of_random_logits_gives_the_node_layout():
         out.append(tok)
         g = _grammar_step(g, tok.astype(jnp.int32))
     assert bool(jnp.all(g.phase == D._ENDED))
-    parsed = 0
+    parsed = relations = 0
     for row in np.stack(out, 1):
+        relations += " <sep> </node>" not in text.to_words(row)
         try:
             text.parse_node(row)
             parsed += 1
         except ValueError as e:
             assert any(r in str(e) for r in _SEMANTIC), str(e)
     assert parsed < n  # random argument kinds are often wrong: the check above had cases
+    assert relations > n // 2  # and most strings had relations to order
 
 
 def test_a_done_leaf_is_worth_the_lm_probability_of_done_and_others_their_v():

@@ -229,7 +229,9 @@ def decode_edges(
 # predicates), </node>. Greedy decoding follows it with a small state machine, so every
 # decoded node has the layout and fits NODE_LEN; no object class is listed twice, a box's
 # hi bins are >= its lo bins, relations name only the gripper or objects the node lists,
-# and the gripper is the subject of `holding` alone, once, of the held object. (The
+# the gripper is the subject of `holding` alone, once, of the held object, a binary
+# relation never relates an object to itself, and relations come in phi's order:
+# (subject, predicate, object) ids strictly increasing, so none is repeated. (The
 # argument kinds of other predicates are left to the model: `text.parse_node` checks
 # them.)
 
@@ -272,6 +274,11 @@ _BINARY[np.asarray(text.PREDICATE_TOKEN)] = [
     G.PREDICATE_ARGS[p][1] is not None for p in G.PREDICATES
 ]
 _GRIPPER_TOKEN = np.int32(text.ID["gripper"])
+_REFERENT_OF_TOKEN = np.full(text.VOCAB_SIZE, -1, np.int32)  # token id -> referent id
+_REFERENT_OF_TOKEN[np.asarray(text.REFERENT_TOKEN)] = np.arange(len(G.REFERENTS))
+_PREDICATE_OF_TOKEN = np.full(text.VOCAB_SIZE, -1, np.int32)  # token id -> predicate id
+_PREDICATE_OF_TOKEN[np.asarray(text.PREDICATE_TOKEN)] = np.arange(len(G.PREDICATES))
+_LAST_PREDICATE = len(G.PREDICATES) - 1
 _HOLDING_TOKEN = np.int32(text.PREDICATE_TOKEN[G.PREDICATES.index("holding")])
 _BIN_OF_TOKEN = np.full(text.VOCAB_SIZE, -1, np.int32)  # x or y bin of a coordinate word
 _BIN_OF_TOKEN[np.asarray(text.X_TOKEN)] = np.arange(len(text.X_TOKEN))
@@ -286,7 +293,9 @@ class NodeGrammar:
     _ENDED) int32[n], position in the header / object / relation int32[n], objects or
     relations so far int32[n], the last predicate is binary bool[n], classes listed
     bool[n, len(CLASSES)], the held class int32[n] (-1 none), the lo bins of the current
-    box int32[n, 2], the last subject is the gripper bool[n], `holding` said bool[n]."""
+    box int32[n, 2], the last subject is the gripper bool[n], `holding` said bool[n], the
+    (subject, predicate, object) ids of the last finished relation int32[n, 3] (-1 none;
+    object -1 for a unary one) and of the one being written int32[n, 3]."""
 
     phase: jax.Array
     pos: jax.Array
@@ -297,13 +306,16 @@ class NodeGrammar:
     lo: jax.Array
     gripper: jax.Array
     holding: jax.Array
+    last: jax.Array
+    current: jax.Array
 
 
 def node_grammar(n: int) -> NodeGrammar:
     """The state of n rows before a node's first token."""
     z, no = jnp.zeros((n,), jnp.int32), jnp.zeros((n,), bool)
     listed = jnp.zeros((n, len(G.CLASSES)), bool)
-    return NodeGrammar(z, z, z, no, listed, z - 1, jnp.zeros((n, 2), jnp.int32), no, no)
+    none = jnp.full((n, 3), -1, jnp.int32)
+    return NodeGrammar(z, z, z, no, listed, z - 1, jnp.zeros((n, 2), jnp.int32), no, no, none, none)
 
 
 def node_allowed(g: NodeGrammar) -> jax.Array:
@@ -325,14 +337,36 @@ def node_allowed(g: NodeGrammar) -> jax.Array:
     rows = jnp.arange(g.held.shape[0])
     held_listed = (g.held >= 0) & g.listed[rows, jnp.maximum(g.held, 0)]
     gripper_ok = held_listed & ~g.holding
-    subject = (referents | ((v == _GRIPPER_TOKEN) & gripper_ok[:, None])) & (
-        g.count < _MAX_RELATIONS
-    )[:, None]
+    # phi's order: a subject no earlier than the last one, and the last one again only
+    # while a later predicate can follow it
+    ref = jnp.asarray(_REFERENT_OF_TOKEN)[None]
+    last_s, last_p, last_o = g.last[:, :1], g.last[:, 1:2], g.last[:, 2:]
+    in_order = (ref > last_s) | ((ref == last_s) & (last_p < _LAST_PREDICATE))
+    subject = (
+        (referents | ((v == _GRIPPER_TOKEN) & gripper_ok[:, None]))
+        & in_order
+        & (g.count < _MAX_RELATIONS)[:, None]
+    )
+    # a binary predicate needs an object other than the subject, and after the same
+    # (subject, predicate) one later than the last object
+    s_cur = g.current[:, :1]
+    ids = jnp.arange(len(G.CLASSES))[None]
+    same_subject = s_cur == last_s
+    others = g.listed & (ids != s_cur)
+    any_other = others.any(1, keepdims=True)
+    any_later = (others & (ids > last_o)).any(1, keepdims=True)
+    pred = jnp.asarray(_PREDICATE_OF_TOKEN)[None]
+    binary = jnp.asarray(_BINARY)[None]
+    pred_ok = (~binary | any_other) & (
+        ~same_subject | (pred > last_p) | ((pred == last_p) & binary & any_later)
+    )
     predicate = jnp.where(
-        g.gripper[:, None], v == _HOLDING_TOKEN, _PREDICATES & (v != _HOLDING_TOKEN)
+        g.gripper[:, None], v == _HOLDING_TOKEN, _PREDICATES & (v != _HOLDING_TOKEN) & pred_ok
     )
     held_token = jnp.asarray(text.CLASS_TOKEN)[jnp.maximum(g.held, 0)][:, None]
-    obj = jnp.where(g.gripper[:, None], v == held_token, referents)
+    repeat = same_subject & (g.current[:, 1:2] == last_p)
+    obj_ok = (ref != s_cur) & (~repeat | (ref > last_o))
+    obj = jnp.where(g.gripper[:, None], v == held_token, referents & obj_ok)
     relations = jnp.select(
         [(g.pos == 0)[:, None], (g.pos == 1)[:, None]],
         [subject | (v == text.END_NODE), predicate],
@@ -372,9 +406,21 @@ def node_grammar_step(g: NodeGrammar, tok) -> NodeGrammar:
         ],
         1,
     )
-    subject_now = in_relations & (g.pos == 0)
+    subject_now = in_relations & (g.pos == 0) & ~end
     gripper = jnp.where(subject_now, tok == _GRIPPER_TOKEN, g.gripper)
     holding = g.holding | (in_relations & (g.pos == 1) & (tok == _HOLDING_TOKEN))
+    ref, pred = jnp.asarray(_REFERENT_OF_TOKEN)[tok], jnp.asarray(_PREDICATE_OF_TOKEN)[tok]
+    current = jnp.stack(
+        [
+            jnp.where(subject_now, ref, g.current[:, 0]),
+            jnp.where(in_relations & (g.pos == 1), pred, g.current[:, 1]),
+            jnp.where(
+                subject_now, -1, jnp.where(in_relations & (g.pos == 2), ref, g.current[:, 2])
+            ),
+        ],
+        1,
+    )
+    last = jnp.where(relation_done[:, None], current, g.last)
     phase = jnp.select(
         [header_done, sep, end, g.phase == _ENDED],
         [_OBJECTS, _RELATIONS, _ENDED, _ENDED],
@@ -382,7 +428,7 @@ def node_grammar_step(g: NodeGrammar, tok) -> NodeGrammar:
     )
     pos = jnp.where(header_done | sep | object_done | relation_done | end, 0, g.pos + 1)
     count = jnp.where(sep, 0, g.count + (object_done | relation_done))
-    return NodeGrammar(phase, pos, count, binary, listed, held, lo, gripper, holding)
+    return NodeGrammar(phase, pos, count, binary, listed, held, lo, gripper, holding, last, current)
 
 
 def decode_node(params, cfg: M.Config, instruction, s0, body):
