@@ -460,6 +460,19 @@ def test_edge_candidates_follow_the_grammar_and_the_node():
     assert all(not w.startswith("<edge> insert") for w in words)
 
 
+def test_an_occupied_socket_takes_no_insert():
+    plugged = (
+        "<node> gripper x8 y3 open held none small white little x8 y7 x8 y8 "
+        "round blue little x5 y8 x6 y8 strip white large x7 y7 x10 y9 "
+        "socket_0 white little x8 y8 x8 y8 socket_1 white little x9 y8 x9 y8 <sep> "
+        "small inside_socket socket_0 round on_table strip on_table </node>"
+    )
+    tokens, valid = _candidates(PLUG, jnp.asarray(_tokens(plugged, text.NODE_LEN)))
+    words = {text.to_words(t) for t, v in zip(np.asarray(tokens), np.asarray(valid)) if v}
+    assert "<edge> insert round socket_1 </edge>" in words
+    assert not any(w.startswith("<edge> insert") and "socket_0" in w for w in words)
+
+
 @pytest.mark.parametrize("preconditions", [False, True])
 def test_every_demonstrated_edge_is_a_valid_candidate_of_its_node(preconditions):
     for nodes, edges, _ in EPISODES:

@@ -118,9 +118,10 @@ def edge_triples(task) -> np.ndarray:
     return np.array(out, np.int32)
 
 
-def node_facts(node) -> tuple[jax.Array, jax.Array]:
+def node_facts(node) -> tuple[jax.Array, jax.Array, jax.Array]:
     """What the edge masks need from a node string int[L]: (present bool[len(CLASSES)],
-    held class int32[], -1 for none). Robust to malformed strings (a decoded node)."""
+    held class int32[], -1 for none, occupied bool[len(CLASSES)]: the sockets some object
+    is inside_socket of). Robust to malformed strings (a decoded node)."""
     node = jnp.asarray(node)
     sep = jnp.argmax(node == text.SEP)
     sep = jnp.where(jnp.any(node == text.SEP), sep, node.shape[0])
@@ -133,7 +134,15 @@ def node_facts(node) -> tuple[jax.Array, jax.Array]:
         .set(True, mode="drop")
     )
     held = jnp.asarray(_CLASS_OF_TOKEN)[node[6]]
-    return present, held
+    after = jnp.arange(node.shape[0] - 1) > sep
+    inside = after & (node[:-1] == _INSIDE_TOKEN)
+    target = jnp.asarray(_CLASS_OF_TOKEN)[node[1:]]
+    occupied = (
+        jnp.zeros(len(G.CLASSES), bool)
+        .at[jnp.where(inside & (target >= 0), target, len(G.CLASSES))]
+        .set(True, mode="drop")
+    )
+    return present, held, occupied
 
 
 def edge_candidates(task, node, preconditions: bool = False) -> tuple[jax.Array, jax.Array]:
@@ -145,7 +154,7 @@ def edge_candidates(task, node, preconditions: bool = False) -> tuple[jax.Array,
     none of the plug edges checked); off by default."""
     task = registry.get(task)
     triples = jnp.asarray(edge_triples(task))
-    present, held = node_facts(node)
+    present, held, occupied = node_facts(node)
     # The one node field serialise_edge reads: which classes are there (by class id,
     # the canonical order, so the first of a role is the one edge_object_class picks).
     classes = jnp.arange(len(G.CLASSES), dtype=jnp.int32)
@@ -155,9 +164,9 @@ def edge_candidates(task, node, preconditions: bool = False) -> tuple[jax.Array,
     verb, target = triples[:, 0], triples[:, 2]
     socket = jnp.asarray(G.SOCKET_CLASSES)[jnp.clip(target, 0, len(G.SOCKETS) - 1)]
     takes = (verb == _GRASP) | (verb == _PICK)
-    valid = (
-        (obj_class >= 0) & ((verb != _INSERT) | present[socket]) & ~(takes & (obj_class == held))
-    )
+    # an insert needs its socket there and free (no object inside_socket of it)
+    free = present[socket] & ~occupied[socket]
+    valid = (obj_class >= 0) & ((verb != _INSERT) | free) & ~(takes & (obj_class == held))
     if preconditions:
         sets_down = (verb == _INSERT) | (verb == _PLACE) | (verb == _PUT)
         valid = valid & ~(takes & (held >= 0)) & ~(sets_down & (obj_class != held))
@@ -280,6 +289,7 @@ _PREDICATE_OF_TOKEN = np.full(text.VOCAB_SIZE, -1, np.int32)  # token id -> pred
 _PREDICATE_OF_TOKEN[np.asarray(text.PREDICATE_TOKEN)] = np.arange(len(G.PREDICATES))
 _LAST_PREDICATE = len(G.PREDICATES) - 1
 _HOLDING_TOKEN = np.int32(text.PREDICATE_TOKEN[G.PREDICATES.index("holding")])
+_INSIDE_TOKEN = np.int32(text.PREDICATE_TOKEN[G.PREDICATES.index("inside_socket")])
 _BIN_OF_TOKEN = np.full(text.VOCAB_SIZE, -1, np.int32)  # x or y bin of a coordinate word
 _BIN_OF_TOKEN[np.asarray(text.X_TOKEN)] = np.arange(len(text.X_TOKEN))
 _BIN_OF_TOKEN[np.asarray(text.Y_TOKEN)] = np.arange(len(text.Y_TOKEN))
