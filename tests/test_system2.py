@@ -268,10 +268,7 @@ def test_training_rows_target_exactly_the_edge_and_next_node_tokens():
 
 def _last_tuples(table):
     """Table rows of each episode's last tuple: the rows episode-row training samples."""
-    e, k = np.asarray(table.episode), np.asarray(table.k)
-    last = np.zeros(e.max() + 1, int)
-    np.maximum.at(last, e, k)
-    return jnp.asarray(np.nonzero(k == last[e])[0], jnp.int32)
+    return jnp.asarray(T.sample_rows(table, T.TrainConfig()), jnp.int32)
 
 
 def test_an_episode_row_holds_exactly_the_targets_and_nodes_of_its_tuple_rows():

@@ -5,12 +5,12 @@
 
 A batch row is a whole episode (`whole_episodes`, the default: every tuple of the episode
 trained in one pass) or a single D_sys2 tuple. Batches are a pure function of (seed,
-step) (`rows_at`: epoch e is a permutation of the training rows drawn from fold_in(key, e), cut into full batches; with length buckets,
-`bucketed_rows_at`: the same within each bucket of history lengths, the batches of all
-buckets then shuffled), and the whole training
-state (params, AdamW moments, EMA target, step) goes into the checkpoint, so a run
-resumed from its checkpoint at step s takes exactly the steps an uninterrupted run would:
-the same parameters, bit for bit. Checkpoints are written atomically (`checkpoint.py`)
+step) (`rows_at`: epoch e is a permutation of the training rows drawn from
+fold_in(key, e), cut into full batches; with length buckets, `bucketed_rows_at`: the
+same within each bucket of history lengths, the batches of all buckets then shuffled),
+and the whole training state (params, AdamW moments, EMA target, step) goes into the
+checkpoint, so a run resumed from its checkpoint at step s takes exactly the steps an
+uninterrupted run would: the same parameters, bit for bit. Checkpoints are written atomically (`checkpoint.py`)
 every `save_every` steps, at the end, and on Ctrl-C.
 
 Files in the run directory: `checkpoint.safetensors` (the latest state, the TrainConfig,
