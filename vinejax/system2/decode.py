@@ -303,8 +303,7 @@ class NodeGrammar:
     _ENDED) int32[n], position in the header / object / relation int32[n], objects or
     relations so far int32[n], the last predicate is binary bool[n], classes listed
     bool[n, len(CLASSES)], the held class int32[n] (-1 none), the lo bins of the current
-    box int32[n, 2], the last subject is the gripper bool[n], `holding` said bool[n], the
-    (subject, predicate, object) ids of the last finished relation int32[n, 3] (-1 none;
+    box int32[n, 2], `holding` said bool[n], the (subject, predicate, object) ids of the last finished relation int32[n, 3] (-1 none;
     object -1 for a unary one) and of the one being written int32[n, 3]."""
 
     phase: jax.Array
@@ -314,7 +313,6 @@ class NodeGrammar:
     listed: jax.Array
     held: jax.Array
     lo: jax.Array
-    gripper: jax.Array
     holding: jax.Array
     last: jax.Array
     current: jax.Array
@@ -325,7 +323,7 @@ def node_grammar(n: int) -> NodeGrammar:
     z, no = jnp.zeros((n,), jnp.int32), jnp.zeros((n,), bool)
     listed = jnp.zeros((n, len(G.CLASSES)), bool)
     none = jnp.full((n, 3), -1, jnp.int32)
-    return NodeGrammar(z, z, z, no, listed, z - 1, jnp.zeros((n, 2), jnp.int32), no, no, none, none)
+    return NodeGrammar(z, z, z, no, listed, z - 1, jnp.zeros((n, 2), jnp.int32), no, none, none)
 
 
 def node_allowed(g: NodeGrammar) -> jax.Array:
@@ -360,6 +358,7 @@ def node_allowed(g: NodeGrammar) -> jax.Array:
     # a binary predicate needs an object other than the subject, and after the same
     # (subject, predicate) one later than the last object
     s_cur = g.current[:, :1]
+    gripper = s_cur[:, 0] == G.GRIPPER  # the relation being written is the gripper's
     ids = jnp.arange(len(G.CLASSES))[None]
     same_subject = s_cur == last_s
     others = g.listed & (ids != s_cur)
@@ -371,12 +370,12 @@ def node_allowed(g: NodeGrammar) -> jax.Array:
         ~same_subject | (pred > last_p) | ((pred == last_p) & binary & any_later)
     )
     predicate = jnp.where(
-        g.gripper[:, None], v == _HOLDING_TOKEN, _PREDICATES & (v != _HOLDING_TOKEN) & pred_ok
+        gripper[:, None], v == _HOLDING_TOKEN, _PREDICATES & (v != _HOLDING_TOKEN) & pred_ok
     )
     held_token = jnp.asarray(text.CLASS_TOKEN)[jnp.maximum(g.held, 0)][:, None]
     repeat = same_subject & (g.current[:, 1:2] == last_p)
     obj_ok = (ref != s_cur) & (~repeat | (ref > last_o))
-    obj = jnp.where(g.gripper[:, None], v == held_token, referents & obj_ok)
+    obj = jnp.where(gripper[:, None], v == held_token, referents & obj_ok)
     relations = jnp.select(
         [(g.pos == 0)[:, None], (g.pos == 1)[:, None]],
         [subject | (v == text.END_NODE), predicate],
@@ -417,7 +416,6 @@ def node_grammar_step(g: NodeGrammar, tok) -> NodeGrammar:
         1,
     )
     subject_now = in_relations & (g.pos == 0) & ~end
-    gripper = jnp.where(subject_now, tok == _GRIPPER_TOKEN, g.gripper)
     holding = g.holding | (in_relations & (g.pos == 1) & (tok == _HOLDING_TOKEN))
     ref, pred = jnp.asarray(_REFERENT_OF_TOKEN)[tok], jnp.asarray(_PREDICATE_OF_TOKEN)[tok]
     current = jnp.stack(
@@ -438,7 +436,7 @@ def node_grammar_step(g: NodeGrammar, tok) -> NodeGrammar:
     )
     pos = jnp.where(header_done | sep | object_done | relation_done | end, 0, g.pos + 1)
     count = jnp.where(sep, 0, g.count + (object_done | relation_done))
-    return NodeGrammar(phase, pos, count, binary, listed, held, lo, gripper, holding, last, current)
+    return NodeGrammar(phase, pos, count, binary, listed, held, lo, holding, last, current)
 
 
 def decode_node(params, cfg: M.Config, instruction, s0, body):
