@@ -65,6 +65,12 @@ def main(argv=None) -> int:
         action="store_true",
         help="edge masks without the gripper preconditions (decode.edge_candidates)",
     )
+    ap.add_argument(
+        "--min-edge-prob",
+        type=float,
+        default=0.05,
+        help="proposals below this P(e | path) are dropped, all but the best (decode.search_models)",
+    )
     ap.add_argument("--repeats", type=int, default=10)
     ap.add_argument("--n", type=int, default=48, help="episodes per simulated off-path plan")
     ap.add_argument("--engine", choices=("mjx", "c"), default="c", help="for off-path plans")
@@ -91,7 +97,13 @@ def main(argv=None) -> int:
     )
     preconditions = not args.no_preconditions
     models = decode.search_models(
-        cfg.model, task, search_cfg.num_proposals, stats, params=params, preconditions=preconditions
+        cfg.model,
+        task,
+        search_cfg.num_proposals,
+        stats,
+        params=params,
+        preconditions=preconditions,
+        min_edge_prob=args.min_edge_prob,
     )
     rts = planning.roots(ds, episodes)
     one = jax.tree.map(lambda a: a[0], rts)
@@ -113,6 +125,7 @@ def main(argv=None) -> int:
         "train_time_s": metrics.get("train_time_s"),
         "search": dataclasses.asdict(search_cfg),
         "preconditions": preconditions,
+        "min_edge_prob": args.min_edge_prob,
         "latency_one_problem_s": timing.median_s,
         "compile_s": timing.compile_s,
         "timing": timing.to_json(),

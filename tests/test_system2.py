@@ -526,6 +526,22 @@ def test_proposal_log_probabilities_match_teacher_forced_scoring():
     assert len({tuple(np.asarray(t)) for t in tokens[0]}) == J  # distinct edges
 
 
+def test_proposals_below_the_support_threshold_are_invalid_but_the_best():
+    root, path = _problem(N0)
+    _, prob, _, _ = _propose["drawer"](PARAMS, root, path)
+    prob = np.asarray(prob[0])
+    between, above_all = (prob[1] + prob[2]) / 2, (1 + prob[0]) / 2
+    for threshold, want in ((between, [1, 1, 0, 0]), (above_all, [1, 0, 0, 0])):
+        m = D.search_models(CFG, DRAWER, J, min_edge_prob=float(threshold))
+        _, p, _, valid = jax.jit(lambda p, r, pa, m=m: m.propose(p, None, r, pa))(
+            PARAMS, root, path
+        )
+        np.testing.assert_array_equal(valid[0], np.array(want, bool))
+        np.testing.assert_allclose(p[0], np.where(want, prob, 0.0), rtol=1e-6)
+    with pytest.raises(ValueError, match="min_edge_prob=1.0"):
+        D.search_models(CFG, DRAWER, J, min_edge_prob=1.0)
+
+
 def _node_words(task, present, held, boxes):
     head = f"<node> gripper x3 y3 {'closed' if held else 'open'} held {held or 'none'}"
     objects = " ".join(

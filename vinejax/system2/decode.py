@@ -498,6 +498,7 @@ def search_models(
     state_stats: dict | None = None,
     params=None,
     preconditions: bool = False,
+    min_edge_prob: float = 0.0,
 ) -> SearchModels:
     """The three SearchModels calls served by the System 2 model of `cfg` for `task`.
 
@@ -508,8 +509,11 @@ def search_models(
     value:   V at the `</node>` of the path's last node; for a `<done>` leaf, the LM's
       P(<done> | path), the chance that stopping there completes the task.
     root.state is the raw s0 (normalised here with `state_stats`); preconditions: see
-    `edge_candidates`.
+    `edge_candidates`; min_edge_prob: proposals below this P(e | path) are invalid, all
+    but the most probable (the data's support: see `propose`).
     """
+    if not 0.0 <= min_edge_prob < 1.0:
+        raise ValueError(f"min_edge_prob={min_edge_prob!r}; expected a number in [0, 1)")
     task = registry.get(task)
 
     def rows(root: SearchRoot, n: int):
@@ -526,7 +530,14 @@ def search_models(
             params, cfg, task, instruction, s0, path_body(path), node, proposals, preconditions
         )
         done = tokens[..., 1] == text.DONE_TOKEN
-        return tokens, jnp.where(valid, jnp.exp(logp), 0.0), done, valid
+        # An edge the demonstrators (almost) never take after this path has no data
+        # behind the node the world model predicts for it nor behind V there, and both
+        # come out as if the usual edge had been taken (a second charger "inserted" into
+        # a taken socket scored V = 0.996). Keeping to the data's support is the offline
+        # RL remedy; the best beam always stays, so no leaf loses all its proposals.
+        prob = jnp.exp(logp)
+        valid = valid & ((prob >= min_edge_prob) | (jnp.arange(proposals) == 0))
+        return tokens, jnp.where(valid, prob, 0.0), done, valid
 
     def predict(params, root: SearchRoot, path: Path, edge):
         instruction, s0 = rows(root, edge.shape[0])
