@@ -457,7 +457,7 @@ def test_edge_candidates_follow_the_grammar_and_the_node():
     assert all(not w.startswith("<edge> insert") for w in words)
 
 
-def test_an_occupied_socket_takes_no_insert():
+def test_an_occupied_socket_takes_no_insert_and_a_seated_charger_is_not_grasped():
     plugged = (
         "<node> gripper x8 y3 open held none small white little x8 y7 x8 y8 "
         "round blue little x5 y8 x6 y8 strip white large x7 y7 x10 y9 "
@@ -468,6 +468,9 @@ def test_an_occupied_socket_takes_no_insert():
     words = {text.to_words(t) for t, v in zip(np.asarray(tokens), np.asarray(valid)) if v}
     assert "<edge> insert round socket_1 </edge>" in words
     assert not any(w.startswith("<edge> insert") and "socket_0" in w for w in words)
+    # the seated charger is not taken again, the others are
+    assert "<edge> grasp small </edge>" not in words
+    assert "<edge> grasp round </edge>" in words
 
 
 @pytest.mark.parametrize("preconditions", [False, True])

@@ -6,7 +6,9 @@ Edges. Every edge a task can take is one of a few (verb, object, target) triples
 does and marks it valid when
 - its verb is one of the task's, with an object role that verb takes (the triples);
 - the object (and an insert's socket) exists in the node;
-- a grasp / pick does not name the object already held.
+- a grasp / pick does not name the object already held, nor a charger seated in a
+  socket (no edge unplugs);
+- an insert names a free socket.
 `<edge> <done> </edge>` is always a candidate. Beam search then allows, after a prefix,
 exactly the tokens that continue some valid candidate, so every finished beam is a
 valid edge; token log-probabilities are renormalised over the allowed tokens, so the
@@ -118,31 +120,42 @@ def edge_triples(task) -> np.ndarray:
     return np.array(out, np.int32)
 
 
-def node_facts(node) -> tuple[jax.Array, jax.Array, jax.Array]:
-    """What the edge masks need from a node string int[L]: (present bool[len(CLASSES)],
-    held class int32[], -1 for none, occupied bool[len(CLASSES)]: the sockets some object
-    is inside_socket of). Robust to malformed strings (a decoded node)."""
+@pytree_dataclass
+class NodeFacts:
+    """What the edge masks read from a node string (per class: bool[len(CLASSES)])."""
+
+    present: jax.Array  # the class is listed
+    held: jax.Array  # int32[] the held class, -1 for none
+    occupied: jax.Array  # a socket some object is inside_socket of
+    seated: jax.Array  # an object inside_socket of some socket
+
+
+def node_facts(node) -> NodeFacts:
+    """The `NodeFacts` of a node string int[L]; robust to malformed strings (a decoded
+    node)."""
     node = jnp.asarray(node)
     sep = jnp.argmax(node == text.SEP)
     sep = jnp.where(jnp.any(node == text.SEP), sep, node.shape[0])
+    class_of = jnp.asarray(_CLASS_OF_TOKEN)
     starts = text.HEADER_LEN + text.OBJECT_LEN * jnp.arange(_OBJECT_SLOTS)
-    cls = jnp.asarray(_CLASS_OF_TOKEN)[node[jnp.minimum(starts, node.shape[0] - 1)]]
-    ok = (starts < sep) & (cls >= 0)
-    present = (
-        jnp.zeros(len(G.CLASSES), bool)
-        .at[jnp.where(ok, cls, len(G.CLASSES))]
-        .set(True, mode="drop")
+    cls = class_of[node[jnp.minimum(starts, node.shape[0] - 1)]]
+
+    def mark(where, classes):
+        return (
+            jnp.zeros(len(G.CLASSES), bool)
+            .at[jnp.where(where & (classes >= 0), classes, len(G.CLASSES))]
+            .set(True, mode="drop")
+        )
+
+    # "subject inside_socket socket" at positions p - 1, p, p + 1 of the relations
+    inside = (jnp.arange(node.shape[0] - 1) > sep) & (node[:-1] == _INSIDE_TOKEN)
+    before = jnp.concatenate([jnp.full((1,), text.PAD, node.dtype), node[:-2]])
+    return NodeFacts(
+        present=mark((starts < sep), cls),
+        held=class_of[node[6]],
+        occupied=mark(inside, class_of[node[1:]]),
+        seated=mark(inside, class_of[before]),
     )
-    held = jnp.asarray(_CLASS_OF_TOKEN)[node[6]]
-    after = jnp.arange(node.shape[0] - 1) > sep
-    inside = after & (node[:-1] == _INSIDE_TOKEN)
-    target = jnp.asarray(_CLASS_OF_TOKEN)[node[1:]]
-    occupied = (
-        jnp.zeros(len(G.CLASSES), bool)
-        .at[jnp.where(inside & (target >= 0), target, len(G.CLASSES))]
-        .set(True, mode="drop")
-    )
-    return present, held, occupied
 
 
 def edge_candidates(task, node, preconditions: bool = False) -> tuple[jax.Array, jax.Array]:
@@ -154,7 +167,8 @@ def edge_candidates(task, node, preconditions: bool = False) -> tuple[jax.Array,
     none of the plug edges checked); off by default."""
     task = registry.get(task)
     triples = jnp.asarray(edge_triples(task))
-    present, held, occupied = node_facts(node)
+    facts = node_facts(node)
+    present, held = facts.present, facts.held
     # The one node field serialise_edge reads: which classes are there (by class id,
     # the canonical order, so the first of a role is the one edge_object_class picks).
     classes = jnp.arange(len(G.CLASSES), dtype=jnp.int32)
@@ -164,9 +178,11 @@ def edge_candidates(task, node, preconditions: bool = False) -> tuple[jax.Array,
     verb, target = triples[:, 0], triples[:, 2]
     socket = jnp.asarray(G.SOCKET_CLASSES)[jnp.clip(target, 0, len(G.SOCKETS) - 1)]
     takes = (verb == _GRASP) | (verb == _PICK)
-    # an insert needs its socket there and free (no object inside_socket of it)
-    free = present[socket] & ~occupied[socket]
-    valid = (obj_class >= 0) & ((verb != _INSERT) | free) & ~(takes & (obj_class == held))
+    # an insert needs its socket there and free (no object inside_socket of it); nothing
+    # takes a seated charger (no edge unplugs: 0 of 2,328 demonstrated grasps did)
+    free = present[socket] & ~facts.occupied[socket]
+    taken_ok = (obj_class != held) & ~facts.seated[jnp.maximum(obj_class, 0)]
+    valid = (obj_class >= 0) & ((verb != _INSERT) | free) & (~takes | taken_ok)
     if preconditions:
         sets_down = (verb == _INSERT) | (verb == _PLACE) | (verb == _PUT)
         valid = valid & ~(takes & (held >= 0)) & ~(sets_down & (obj_class != held))
