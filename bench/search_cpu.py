@@ -68,7 +68,7 @@ def main(argv=None) -> int:
     ap.add_argument(
         "--min-edge-prob",
         type=float,
-        default=0.05,
+        default=decode.PLAN_MIN_EDGE_PROB,
         help="proposals below this P(e | path) are dropped, all but the best (decode.search_models)",
     )
     ap.add_argument("--repeats", type=int, default=10)

@@ -507,6 +507,11 @@ def path_body(path: Path, edge: jax.Array | None = None) -> jax.Array:
     return pairs if edge is not None else pairs[:, : -edges.shape[-1]]
 
 
+# min_edge_prob for planning: well below the share of any choice the demonstrations make
+# (balanced schedules of 2-6 paths a configuration), well above edges they never show
+PLAN_MIN_EDGE_PROB = 0.05
+
+
 def search_models(
     cfg: M.Config,
     task,
