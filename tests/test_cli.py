@@ -437,3 +437,10 @@ def test_the_readme_install_is_the_ci_install_and_the_license_is_spdx():
     project = tomllib.loads((REPO / "pyproject.toml").read_text())
     assert project["project"]["license"] == "Apache-2.0"
     assert "setuptools>=77" in project["build-system"]["requires"]
+
+
+@pytest.mark.parametrize("script", ["train/gpu_system2.sh", ".ci/run"])
+def test_shell_scripts_parse(script):
+    # a GPU lease is too rare to find a syntax error on the device
+    r = subprocess.run(["bash", "-n", str(REPO / script)], capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr

@@ -5,21 +5,21 @@
 #   OUT=/tmp/out train/gpu_system2.sh "plug drawer" "full:0.5 full:0.3 tree:0.5"
 #
 # Knobs (environment): EPISODES (2000 seen), UNSEEN (600; 0 skips), MODEL (small), STEPS
-# (1500), BATCH (32 episodes), LR (1e-3), TRAIN_S (a cap on the training stage, seconds),
-# KEEP (specs whose checkpoints come back; default the first), EVAL (1: run eval.system2
-# on every run, seen and unseen, against eval/results/truth_*.json). Small models leave a
-# GPU mostly idle, so the runs train in parallel processes, each given a share of its
-# memory. The collections are the README's commands with the same seeds: the held-out
-# episodes of a run are the same indices in a collection made elsewhere.
-# Back in $OUT: metrics.tgz (every run's metrics.json and log), the kept checkpoints,
-# system2.json (with EVAL=1). TRAIN=0 skips training (to evaluate the runs of an earlier
-call on a machine still warm).
+# (1500), BATCH (32 episodes), LR (1e-3), EMA (0.99), TRAIN_S (a cap on the training
+# stage, seconds), KEEP (specs whose checkpoints come back; default the first), EVAL (1:
+# run eval.system2 on every run, seen and unseen, against eval/results/truth_*.json),
+# TRAIN (0 skips training: to evaluate the runs of an earlier call on a machine still
+# warm). Small models leave a GPU mostly idle, so the runs train in parallel processes,
+# each given a share of its memory. The collections are the README's commands with the
+# same seeds: the held-out episodes of a run are the same indices in a collection made
+# elsewhere. Back in $OUT: metrics.tgz (every run's metrics.json and log), the kept
+# checkpoints, system2.json (with EVAL=1).
 set -uo pipefail
 cd "$(dirname "$0")/.."
 families=$1
 specs=${2:-"full:0.5"}
 episodes=${EPISODES:-2000} unseen=${UNSEEN:-600} model=${MODEL:-small} steps=${STEPS:-1500}
-batch=${BATCH:-32} lr=${LR:-1e-3} train_s=${TRAIN_S:-420} keep=${KEEP:-${specs%% *}}
+batch=${BATCH:-32} lr=${LR:-1e-3} ema=${EMA:-0.99} train_s=${TRAIN_S:-420} keep=${KEEP:-${specs%% *}}
 out=${OUT:-/tmp/gpu_system2}
 mkdir -p "$out" runs/eval runs/sys2
 export PYTHONPATH="$PWD${PYTHONPATH:+:$PYTHONPATH}" PYTHONUNBUFFERED=1
@@ -61,7 +61,7 @@ for f in $families; do
     [ "${TRAIN:-1}" = 1 ] || continue
     XLA_PYTHON_CLIENT_MEM_FRACTION=$share timeout -k 10 "$train_s" python3 -m vinejax.cli \
       train-system2 --data "runs/eval/${f}_seen" --out "runs/sys2/$name" --variant "$variant" \
-      --tau "$tau" --model "$model" --steps "$steps" --batch "$batch" --lr "$lr" --ema 0.99 \
+      --tau "$tau" --model "$model" --steps "$steps" --batch "$batch" --lr "$lr" --ema "$ema" \
       --max-len 800 --length-buckets 320,448,640,800 --eval-every 250 --save-every 250 \
       --log-every 50 >"runs/sys2/$name.log" 2>&1 &
     pids+=($!)
