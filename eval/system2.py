@@ -22,7 +22,9 @@ Metrics of one (run, dataset), each over the held-out D_sys2 rows named:
   continuation's P_best (what an optimistic tau_e > 0.5 leans to).
 - value_spearman: Spearman correlation, over (configuration, first edge) groups, between
   the mean V of the first-step children n_1 and their P_mix (value_spearman_best: P_best).
-Tree and Chain train no value: their rows carry the world-model metrics only.
+Tree and Chain train no value: their rows carry the world-model metrics only. They train
+the same model (the same episodes and losses, `system2/variants.py`; they differ only in
+the search), so a run of either gives both rows.
 
 The result JSON (`eval/results/system2.json`) keeps one row per (family, split, variant,
 tau_e); a run replaces its own rows and keeps the others, written atomically with the
@@ -391,22 +393,24 @@ def main(argv=None) -> int:
                 schedule_weights(ds),
                 args.batch,
             )
-            row = {
-                "family": args.task,
-                "split": split,
-                "variant": variants.variant(cfg.variant).name.title(),
-                "tau_e": cfg.loss.tau if not variants.successful_only(cfg.variant) else None,
-                **m,
-                "train_time_s": facts["train_time_s"],
-                "train_hardware": f"{facts['train_device']}, {facts['train_host_cpus']} host CPUs",
-                "run": str(run_dir),
-                "dataset": str(ds.root),
-                "truth": truth_files.get(split),
-            }
-            print(json.dumps({k: row[k] for k in row if k not in ("run", "dataset", "truth")}))
-            ident = ("family", "split", "variant", "tau_e")
-            kept = [r for r in result["rows"] if any(r[f] != row[f] for f in ident)]
-            result["rows"] = kept + [row]
+            shared = ("Tree", "Chain") if variants.successful_only(cfg.variant) else ("Full",)
+            for variant in shared:
+                row = {
+                    "family": args.task,
+                    "split": split,
+                    "variant": variant,
+                    "tau_e": None if variant != "Full" else cfg.loss.tau,
+                    **m,
+                    "train_time_s": facts["train_time_s"],
+                    "train_hardware": f"{facts['train_device']}, {facts['train_host_cpus']} host CPUs",
+                    "run": str(run_dir),
+                    "dataset": str(ds.root),
+                    "truth": truth_files.get(split),
+                }
+                print(json.dumps({k: row[k] for k in row if k not in ("run", "dataset", "truth")}))
+                ident = ("family", "split", "variant", "tau_e")
+                kept = [r for r in result["rows"] if any(r[f] != row[f] for f in ident)]
+                result["rows"] = kept + [row]
         result["runs"] = [r for r in result["runs"] if r["run"] != str(run_dir)] + [facts]
         write_result(out, result)
     write_result(out, result, complete=True)

@@ -720,6 +720,12 @@ def test_variants_map_to_their_data_and_search():
     np.testing.assert_array_equal(variants.select_episodes("tree", success, [0, 1, 3]), [0])
     assert variants.loss_config("chain").value_weight == 0.0
     assert variants.loss_config("full").value_weight > 0.0
+    # Tree and Chain train one model (eval.system2 reports a run of either as both)
+    assert variants.loss_config("tree") == variants.loss_config("chain")
+    np.testing.assert_array_equal(
+        variants.select_episodes("tree", success, [0, 1, 2]),
+        variants.select_episodes("chain", success, [0, 1, 2]),
+    )
     with pytest.raises(ValueError, match="unknown System 2 variant 'bush'"):
         variants.variant("bush")
 
