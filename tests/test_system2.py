@@ -247,6 +247,8 @@ def test_first_exit_targets_of_a_three_edge_episode_match_by_hand(episode, termi
     for i in range(3):
         assert body[i, r.node_end[i, 0]] == text.END_NODE
         assert list(ends[i]).index(int(r.node_end[i, 0])) == i  # the </node> of n_k
+        edge_ends = list(np.nonzero(body[i] == text.END_EDGE)[0])
+        assert edge_ends.index(int(r.edge_end[i, 0])) == i  # the </edge> of e_k
     next_v = np.array(
         [v_target[list(ends[i]).index(int(r.next_end[i, 0]))] for i in range(3)], np.float32
     )
@@ -289,6 +291,7 @@ def test_an_episode_row_holds_exactly_the_targets_and_nodes_of_its_tuple_rows():
         assert np.asarray(whole.valid[i]).tolist() == [j < n for j in range(whole.valid.shape[1])]
         np.testing.assert_array_equal(whole.node_end[i, :n], r.node_end[:, 0])
         np.testing.assert_array_equal(whole.next_end[i, :n], r.next_end[:, 0])
+        np.testing.assert_array_equal(whole.edge_end[i, :n], r.edge_end[:, 0])
 
 
 def test_the_episode_row_loss_is_the_tuple_row_loss_of_all_its_tuples():
@@ -607,7 +610,8 @@ def test_greedy_node_decoding_over_the_cache_matches_full_forward_passes():
     end = t + want.index(text.END_NODE)
     heads = forward(seq)
     np.testing.assert_allclose(value[0], heads.value[0, end], atol=1e-6)
-    np.testing.assert_allclose(failure[0], heads.failure[0, end], atol=1e-5)
+    edge_end = int(np.nonzero(np.asarray(body[0]) == text.END_EDGE)[0].max())
+    np.testing.assert_allclose(failure[0], heads.failure[0, edge_end], atol=1e-5)  # the edge's
     assert want[0] == text.NODE and all(
         w == text.PAD for w in want[want.index(text.END_NODE) + 1 :]
     )
@@ -660,27 +664,44 @@ def test_grammar_decoding_of_random_logits_gives_the_node_layout():
     assert relations > n // 2  # and most strings had relations to order
 
 
-def test_a_done_leaf_is_worth_the_lm_probability_of_done_and_others_their_v():
+def test_a_leaf_is_worth_its_v_or_p_done_times_the_survival_of_its_edges():
     root, path = _problem(N0)
+    push = jnp.asarray(_tokens("<edge> push box </edge>", text.EDGE_LEN))
     done = jnp.asarray(_tokens("<edge> <done> </edge>", text.EDGE_LEN))
-    extended = Path(
-        nodes=path.nodes.at[0, 1].set(path.nodes[0, 0]),
-        edges=path.edges.at[0, 0].set(done),
-        length=path.length + 1,
-        node_ids=path.node_ids,
+    n0 = path.nodes[0, 0]
+
+    def extend(p, edge):  # the leaf after `edge` (the node stays N0: any node will do)
+        k = int(p.length[0])
+        return dataclasses.replace(
+            p,
+            nodes=p.nodes.at[0, k + 1].set(n0),
+            edges=p.edges.at[0, k].set(edge),
+            length=p.length + 1,
+        )
+
+    pushed = extend(path, push)
+    leaves = [path, extend(path, done), pushed, extend(pushed, done)]
+    v = jax.jit(_MODELS["drawer"].value)(
+        PARAMS, root, jax.tree.map(lambda *a: jnp.concatenate(a), *leaves)
     )
-    both = jax.tree.map(lambda a, b: jnp.concatenate([a, b]), path, extended)
-    v = jax.jit(_MODELS["drawer"].value)(PARAMS, root, both)
-    # by hand: one forward over n_0 <edge> <done> </edge>
-    body = jnp.concatenate([path.nodes[:, 0], done[None]], 1)
+    # by hand: one causal forward over n_0 <edge> push box </edge> n_1 <edge> <done> </edge>
+    body = jnp.concatenate([n0, push, n0, done])[None]
     compacted = M.compact(body, body.shape[1])[0]
     heads = _forward(PARAMS, root.instruction[None], root.state[None], compacted)
-    words = text.to_words(np.asarray(compacted[0]))
-    n0_end = len(text.to_words(np.asarray(path.nodes[0, 0])).split()) - 1
-    assert words.split()[n0_end] == "</node>" and words.split()[n0_end + 1] == "<edge>"
-    np.testing.assert_allclose(v[0], heads.value[0, n0_end], rtol=1e-5)
-    p_done = jax.nn.softmax(heads.logits[0, n0_end + 1])[text.DONE_TOKEN]
-    np.testing.assert_allclose(v[1], p_done, rtol=1e-5)
+    words = text.to_words(np.asarray(compacted[0])).split()
+    n0_end, n1_end = [i for i, w in enumerate(words) if w == "</node>"]
+    push_end = words.index("</edge>")
+    assert n0_end < push_end < n1_end and words[n1_end + 1] == "<edge>"
+    p_done = lambda end: jax.nn.softmax(heads.logits[0, end + 1])[text.DONE_TOKEN]
+    survival = 1.0 - jax.nn.sigmoid(heads.failure[0, push_end])
+    assert 0.1 < survival < 0.9  # an untrained head: the product is visible
+    want = [
+        heads.value[0, n0_end],
+        p_done(n0_end),
+        survival * heads.value[0, n1_end],
+        survival * p_done(n1_end),
+    ]
+    np.testing.assert_allclose(v, np.array(want), rtol=1e-5)
 
 
 # ----------------------------------------------------------------------------- search

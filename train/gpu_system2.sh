@@ -6,14 +6,15 @@
 #
 # Knobs (environment): EPISODES (2000 seen), UNSEEN (600; 0 skips), MODEL (small), STEPS
 # (1500), BATCH (32 episodes), LR (1e-3), EMA (0.99), TRAIN_S (a cap on the training
-# stage, seconds), KEEP (specs whose checkpoints come back; default the first), EVAL (1:
+# stage, seconds), TRAIN_UNTIL (instead of TRAIN_S: training stops this many seconds after
+# the script started, whatever the collection took), KEEP (specs whose checkpoints come back; default the first), EVAL (1:
 # run eval.system2 on every run, seen and unseen, against eval/results/truth_*.json),
 # TRAIN (0 skips training: to evaluate the runs of an earlier call on a machine still
 # warm). Small models leave a GPU mostly idle, so the runs train in parallel processes,
 # each given a share of its memory. The collections are the README's commands with the
 # same seeds: the held-out episodes of a run are the same indices in a collection made
 # elsewhere. Back in $OUT: metrics.tgz (every run's metrics.json and log), the kept
-# checkpoints, system2.json (with EVAL=1).
+# checkpoints, system2-FAMILY.json (with EVAL=1; the families are evaluated in parallel).
 set -uo pipefail
 cd "$(dirname "$0")/.."
 families=$1
@@ -31,43 +32,51 @@ if ls .whl/*.whl >/dev/null 2>&1; then
 fi
 nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader || true
 
-collect() {  # family, split, episodes, seed, extra args
+collect() {  # family, split, episodes, seed, threads, extra args
   local data=runs/eval/$1_$2
   [ -f "$data/manifest.json" ] && return 0
   JAX_PLATFORMS=cpu python3 -m vinejax.cli collect --task "$1" --episodes "$3" --seed "$4" \
-    --engine c --threads 4 --out "$data" "${@:5}" >"$data.log" 2>&1 || {
+    --engine c --threads "$5" --out "$data" "${@:6}" >"$data.log" 2>&1 || {
     echo "collect $data failed"; tail -c 2000 "$data.log"; return 1; }
 }
-t0=$(date +%s)
-pids=()
-for f in $families; do
-  collect "$f" seen "$episodes" 0 & pids+=($!)
-  [ "$unseen" -gt 0 ] && { collect "$f" unseen "$unseen" 1 --configs unseen & pids+=($!); }
-done
-for p in "${pids[@]}"; do wait "$p" || exit 1; done
-echo "=== collected in $(($(date +%s) - t0)) s"
-for f in runs/eval/*/manifest.json; do
-  python3 -c "import json, sys; m = json.load(open(sys.argv[1])); print(sys.argv[1], [s['sha256'][:12] for s in m['shards']])" "$f"
-done
-
-names=() pids=()
 n_runs=$(($(echo $families | wc -w) * $(echo $specs | wc -w)))
 share=$(python3 -c "print(round(0.85 / $n_runs, 3))")
-for f in $families; do
+family() {  # collects one family, then trains its variants (each family starts on its own)
+  local f=$1 pids=() names=() name variant tau limit=$train_s
+  # the seen set is 3x the unseen one: 6 + 2 threads a family fill 16 cores
+  collect "$f" seen "$episodes" 0 6 & pids+=($!)
+  [ "$unseen" -gt 0 ] && { collect "$f" unseen "$unseen" 1 2 --configs unseen & pids+=($!); }
+  for p in "${pids[@]}"; do wait "$p" || return 1; done
+  echo "=== $f collected at $(($(date +%s) - t0)) s"
+  [ "${TRAIN:-1}" = 1 ] || return 0
+  [ -n "${TRAIN_UNTIL:-}" ] && limit=$((TRAIN_UNTIL - $(date +%s) + t0))
+  local lengths="--max-len 800 --length-buckets 320,448,640,800"
+  [ "$f" = drawer ] && lengths="--max-len 448 --length-buckets 192,256,336,448"
+  pids=()
   for spec in $specs; do
-    variant=${spec%%:*} tau=${spec##*:}
-    name=$f-$variant-t${tau/./}
+    variant=${spec%%:*} tau=${spec##*:} name=$f-${spec%%:*}-t${tau/./}
     names+=("$name")
-    [ "${TRAIN:-1}" = 1 ] || continue
-    XLA_PYTHON_CLIENT_MEM_FRACTION=$share timeout -k 10 "$train_s" python3 -m vinejax.cli \
+    # shellcheck disable=SC2086
+    XLA_PYTHON_CLIENT_MEM_FRACTION=$share timeout -k 10 "$limit" python3 -m vinejax.cli \
       train-system2 --data "runs/eval/${f}_seen" --out "runs/sys2/$name" --variant "$variant" \
       --tau "$tau" --model "$model" --steps "$steps" --batch "$batch" --lr "$lr" --ema "$ema" \
-      --max-len 800 --length-buckets 320,448,640,800 --eval-every 250 --save-every 250 \
+      $lengths --eval-every 250 --save-every 250 \
       --log-every 50 >"runs/sys2/$name.log" 2>&1 &
     pids+=($!)
   done
+  for i in "${!pids[@]}"; do wait "${pids[$i]}"; echo "=== ${names[$i]} exited $? at $(($(date +%s) - t0)) s"; done
+}
+t0=$(date +%s)
+pids=()
+for f in $families; do family "$f" & pids+=($!); done
+for p in "${pids[@]}"; do wait "$p" || exit 1; done
+for f in runs/eval/*/manifest.json; do
+  python3 -c "import json, sys; m = json.load(open(sys.argv[1])); print(sys.argv[1], [s['sha256'][:12] for s in m['shards']])" "$f"
 done
-for i in "${!pids[@]}"; do wait "${pids[$i]}"; echo "=== ${names[$i]} exited $?"; done
+names=()
+for f in $families; do
+  for spec in $specs; do tau=${spec##*:}; names+=("$f-${spec%%:*}-t${tau/./}"); done
+done
 echo "=== trained in $(($(date +%s) - t0)) s"
 
 for name in "${names[@]}"; do
@@ -88,9 +97,11 @@ if [ "${EVAL:-0}" = 1 ]; then
     split_args="--data seen=runs/eval/${f}_seen --truth seen=eval/results/truth_${f}_seen.json"
     [ "$unseen" -gt 0 ] && split_args="--data seen=runs/eval/${f}_seen unseen=runs/eval/${f}_unseen --truth seen=eval/results/truth_${f}_seen.json unseen=eval/results/truth_${f}_unseen.json"
     # shellcheck disable=SC2086
-    python3 -m eval.system2 --task "$f" --runs $runs $split_args --batch 256 2>&1 | grep -v "^{" | tail -n 3
+    python3 -m eval.system2 --task "$f" --runs $runs $split_args --batch 256 \
+      --out "$out/system2-$f.json" >"runs/eval-$f.log" 2>&1 &
   done
-  cp eval/results/system2.json "$out/"
+  wait
+  for f in $families; do echo "--- eval $f"; grep -v "^{" "runs/eval-$f.log" | tail -n 5; done
   echo "=== evaluated in $(($(date +%s) - t0)) s"
 fi
 ls -la "$out"

@@ -460,21 +460,19 @@ def decode_node(params, cfg: M.Config, instruction, s0, body):
 
     Stops once every row has closed its node (the rest of each slot is `<pad>`), so a
     short node costs its own length, not NODE_LEN steps.
-    Returns (node int[n, L], value float[n] and failure logit float[n] read at its
-    `</node>`)."""
+    Returns (node int[n, L], value float[n] read at its `</node>`, failure logit float[n]
+    of the edge, read at its `</edge>`)."""
     n, length = body.shape[0], text.NODE_LEN
     state, heads = M.prefill(params, cfg, instruction, s0, body, extra=length)
 
     def step(carry):
-        i, state, logits, out, grammar, value, failure = carry
+        i, state, logits, out, grammar, value = carry
         ok = node_allowed(grammar)
         tok = jnp.argmax(jnp.where(ok, logits, -jnp.inf), -1).astype(jnp.int32)
         out = out.at[:, i].set(tok)
         state, h = M.decode_step(params, cfg, state, tok)
-        closing = tok == text.END_NODE
-        value = jnp.where(closing, h.value, value)
-        failure = jnp.where(closing, h.failure, failure)
-        return i + 1, state, h.logits, out, node_grammar_step(grammar, tok), value, failure
+        value = jnp.where(tok == text.END_NODE, h.value, value)
+        return i + 1, state, h.logits, out, node_grammar_step(grammar, tok), value
 
     init = (
         jnp.int32(0),
@@ -483,11 +481,10 @@ def decode_node(params, cfg: M.Config, instruction, s0, body):
         jnp.zeros((n, length), jnp.int32),  # <pad>
         node_grammar(n),
         jnp.zeros((n,), jnp.float32),
-        jnp.zeros((n,), jnp.float32),
     )
     running = lambda c: (c[0] < length) & ~jnp.all(c[4].phase == _ENDED)
-    _, _, _, out, _, value, failure = jax.lax.while_loop(running, step, init)
-    return out, value, failure
+    _, _, _, out, _, value = jax.lax.while_loop(running, step, init)
+    return out, value, heads.failure
 
 
 # ----------------------------------------------------------------------------- SearchModels
@@ -525,10 +522,11 @@ def search_models(
 
     propose: constrained beam search of `proposals` edges, P(e | path) = exp(logp) (over
       valid edges), done = `<done>`, valid = the beam holds a valid edge;
-    predict: greedy next node; failure = sigmoid(failure head at its `</node>`) > 0.5;
-      after `<done>`, the node itself and no failure;
-    value:   V at the `</node>` of the path's last node; for a `<done>` leaf, the LM's
-      P(<done> | path), the chance that stopping there completes the task.
+    predict: greedy next node; failure = sigmoid(failure head at the edge's `</edge>`)
+      > 0.5; after `<done>`, the node itself and no failure;
+    value:   V at the `</node>` of the path's last node (for a `<done>` leaf, the LM's
+      P(<done> | path), the chance that stopping there completes the task), times the
+      chance that no edge of the path fails, prod_j (1 - sigmoid(failure at e_j)).
     root.state is the raw s0 (normalised here with `state_stats`); preconditions: see
     `edge_candidates`; min_edge_prob: proposals below this P(e | path) are invalid, all
     but the most probable (the data's support: see `propose`).
@@ -591,6 +589,17 @@ def search_models(
         edge_open = jnp.argmax((body != text.PAD) & (t > node_end[:, None]), 1)
         rows_ = jnp.arange(n)
         p_done = jax.nn.softmax(heads.logits[rows_, edge_open])[:, text.DONE_TOKEN]
-        return jnp.where(done, p_done, heads.value[rows_, node_end])
+        worth = jnp.where(done, p_done, heads.value[rows_, node_end])
+        # The predicted nodes are the likeliest outcomes of their edges, successes where
+        # an edge mostly works; V there assumes the edge worked. A leaf is worth V times
+        # the chance that every edge on the way works: P(no failure) from the failure
+        # head at each edge's `</edge>` (without it a 30%-success push scored 1.0).
+        l_node, l_edge = path.nodes.shape[-1], path.edges.shape[-1]
+        slot = jnp.arange(path.edges.shape[1])
+        edge_end = slot * (l_node + l_edge) + l_node + jnp.argmax(edges == text.END_EDGE, -1)
+        fail = heads.failure[rows_[:, None], edge_end]
+        taken = slot[None, :] < upto[:, None]  # edges followed by a node
+        survival = jnp.exp(jnp.sum(jnp.where(taken, jax.nn.log_sigmoid(-fail), 0.0), 1))
+        return survival * worth
 
     return SearchModels(propose, predict, value, params)

@@ -19,7 +19,8 @@ tau p / (tau p + (1 - tau)(1 - p)).
 
 A tuple row is one D_sys2 tuple: the episode's history up to n_k+1 (compacted, see
 `model.py`), with the LM loss on the tokens of e_k and n_k+1 (of e_k alone after
-`<done>`), V read at the `</node>` of n_k, V_target and the failure head at that of n_k+1.
+`<done>`), V read at the `</node>` of n_k, V_target at that of n_k+1 and the failure head
+at the `</edge>` of e_k.
 An episode row holds every tuple of one episode in one pass: the model is causal past the
 prefix, so each tuple's tokens, V and V_target come out as in its own tuple row, and the
 shared history is run once instead of once per tuple (`test_system2` checks the losses
@@ -81,7 +82,7 @@ class Rows:
     of its last tuple k). body: int[B, T] compacted history; target: bool[B, T] tokens the
     LM loss predicts (those of e_j and n_j+1 of every tuple the row holds);
     node_end / next_end: int[B, J] positions of the `</node>` of n_j and of n_j+1 (n_j
-    again after `<done>`); done: bool[B, J] e_j is `<done>`; valid: bool[B, J] the row
+    again after `<done>`); edge_end: int[B, J] that of the `</edge>` of e_j; done: bool[B, J] e_j is `<done>`; valid: bool[B, J] the row
     holds tuple j; overflow: bool[B] the history did not fit in T (its loss would be
     wrong: `history_len` checks a table beforehand)."""
 
@@ -89,6 +90,7 @@ class Rows:
     target: jax.Array
     node_end: jax.Array
     next_end: jax.Array
+    edge_end: jax.Array
     done: jax.Array
     valid: jax.Array
     overflow: jax.Array
@@ -119,6 +121,8 @@ def _rows(batch: Sys2Batch, length: int, whole: bool) -> Rows:
 
     fixed_node_end = end_of(jnp.minimum(j, n - 1))
     fixed_next_end = jnp.where(done, fixed_node_end, end_of(jnp.minimum(j + 1, n - 1)))
+    fixed_edge_end = j * stride + node_len + jnp.argmax(batch.edges[rows, j] == text.END_EDGE, -1)
+    fixed_edge_end = jnp.minimum(fixed_edge_end, body.shape[1] - 1)  # slots past the body
     compacted, where = M.compact(body, length)
     target_c = (
         jnp.zeros((b, length), bool).at[rows, jnp.maximum(where, 0)].max(target & (where >= 0))
@@ -128,6 +132,7 @@ def _rows(batch: Sys2Batch, length: int, whole: bool) -> Rows:
         target=target_c,
         node_end=jnp.maximum(where[rows, fixed_node_end], 0),
         next_end=jnp.maximum(where[rows, fixed_next_end], 0),
+        edge_end=jnp.maximum(where[rows, fixed_edge_end], 0),
         done=done,
         valid=j <= k[:, None],
         overflow=jnp.any((body != text.PAD) & (where < 0), 1),
@@ -205,8 +210,10 @@ def loss_fn(
     else:
         y, value = jnp.zeros_like(v), jnp.zeros(())
 
+    # The failure head reads the edge, not the node it leads to: the world model decodes
+    # the likeliest next node, and the search needs the chance that it is a failure.
     failed = terminal & (reward == 0) & ~rows.done
-    logit = heads.failure[r, rows.next_end]
+    logit = heads.failure[r, rows.edge_end]
     failure = wmean(jnp.logaddexp(0.0, logit) - failed * logit)  # -log sigmoid(+-logit)
 
     loss = cfg.lm_weight * lm + cfg.value_weight * value + cfg.failure_weight * failure

@@ -16,10 +16,12 @@ token, and decoding may write `<pad>` into the KV cache without changing anythin
 Heads, at every position t of the body:
 - logits[t]: the next visible token after t (P(e_k | ...) on edges, P(n_k+1 | ...) on nodes);
 - value[t] = sigmoid(.): read at each `</node>`, V(n_k | z, l, s0), the success probability;
-- failure[t] (a logit): read at each `</node>`, whether the node is in the failure set F.
-  The search's world model must say when a predicted node is a failure (`base.PredictFn`);
-  V is never trained on failure nodes (first-exit targets stop there), so a head of its
-  own learns it, from the terminal flags of D_sys2.
+- failure[t] (a logit): read at each `</edge>`, whether the node the edge leads to is in
+  the failure set F: the edge's risk. The world model decodes the likeliest next node, so
+  a 30%-success push comes out as the pushed scene and V there as if it had worked; the
+  search needs the chance that it does not (`decode.search_models`). V is never trained
+  on failure nodes (first-exit targets stop there), so a head of its own learns it, from
+  the terminal flags of D_sys2.
 
 Shapes: B rows, I = INSTR_LEN, S = state tokens, P = I + S, T body tokens, V vocabulary,
 d = d_model, C = cache slots.
