@@ -82,9 +82,10 @@ class Rows:
     of its last tuple k). body: int[B, T] compacted history; target: bool[B, T] tokens the
     LM loss predicts (those of e_j and n_j+1 of every tuple the row holds);
     node_end / next_end: int[B, J] positions of the `</node>` of n_j and of n_j+1 (n_j
-    again after `<done>`); edge_end: int[B, J] that of the `</edge>` of e_j; done: bool[B, J] e_j is `<done>`; valid: bool[B, J] the row
-    holds tuple j; overflow: bool[B] the history did not fit in T (its loss would be
-    wrong: `history_len` checks a table beforehand)."""
+    again after `<done>`); edge_end: int[B, J] that of the `</edge>` of e_j; done:
+    bool[B, J] e_j is `<done>`; valid: bool[B, J] the row holds tuple j; overflow: bool[B]
+    the history did not fit in T (its loss would be wrong: `history_len` checks a table
+    beforehand)."""
 
     body: jax.Array
     target: jax.Array
