@@ -7,10 +7,11 @@
 # Knobs (environment): EPISODES (2000 seen), UNSEEN (600; 0 skips), MODEL (small), STEPS
 # (1500), BATCH (32 episodes), LR (1e-3), EMA (0.99), TRAIN_S (a cap on the training
 # stage, seconds), TRAIN_UNTIL (instead of TRAIN_S: training stops this many seconds after
-# the script started, whatever the collection took), KEEP (specs whose checkpoints come back; default the first), EVAL (1:
-# run eval.system2 on every run, seen and unseen, against eval/results/truth_*.json),
-# TRAIN (0 skips training: to evaluate the runs of an earlier call on a machine still
-# warm). Small models leave a GPU mostly idle, so the runs train in parallel processes,
+# the script started, whatever the collection took), KEEP (specs whose checkpoints come
+# back; default the first), EVAL (1: run eval.system2 on every run, seen and unseen,
+# against eval/results/truth_*.json), TRAIN (0 skips training: to evaluate the runs of an
+# earlier call on a machine still warm). Small models leave a GPU mostly idle, so the
+# runs train in parallel processes,
 # each given a share of its memory. The collections are the README's commands with the
 # same seeds: the held-out episodes of a run are the same indices in a collection made
 # elsewhere. Back in $OUT: metrics.tgz (every run's metrics.json and log), the kept
@@ -41,6 +42,7 @@ collect() {  # family, split, episodes, seed, threads, extra args
 }
 n_runs=$(($(echo $families | wc -w) * $(echo $specs | wc -w)))
 share=$(python3 -c "print(round(0.85 / $n_runs, 3))")
+run_name() { echo "$1-${2%%:*}-t$(echo "${2##*:}" | tr -d .)"; }  # family, spec
 family() {  # collects one family, then trains its variants (each family starts on its own)
   local f=$1 pids=() names=() name variant tau limit=$train_s
   # the seen set is 3x the unseen one: 6 + 2 threads a family fill 16 cores
@@ -54,7 +56,7 @@ family() {  # collects one family, then trains its variants (each family starts 
   [ "$f" = drawer ] && lengths="--max-len 448 --length-buckets 192,256,336,448"
   pids=()
   for spec in $specs; do
-    variant=${spec%%:*} tau=${spec##*:} name=$f-${spec%%:*}-t${tau/./}
+    variant=${spec%%:*} tau=${spec##*:} name=$(run_name "$f" "$spec")
     names+=("$name")
     # shellcheck disable=SC2086
     XLA_PYTHON_CLIENT_MEM_FRACTION=$share timeout -k 10 "$limit" python3 -m vinejax.cli \
@@ -75,7 +77,7 @@ for f in runs/eval/*/manifest.json; do
 done
 names=()
 for f in $families; do
-  for spec in $specs; do tau=${spec##*:}; names+=("$f-${spec%%:*}-t${tau/./}"); done
+  for spec in $specs; do names+=("$(run_name "$f" "$spec")"); done
 done
 echo "=== trained in $(($(date +%s) - t0)) s"
 
@@ -85,9 +87,9 @@ done
 tar czf "$out/metrics.tgz" runs/sys2/*.log runs/sys2/*/metrics.json 2>/dev/null
 for f in $families; do
   for spec in $keep; do
-    variant=${spec%%:*} tau=${spec##*:}
-    ck=runs/sys2/$f-$variant-t${tau/./}/checkpoint.safetensors
-    [ -f "$ck" ] && cp "$ck" "$out/checkpoint-$f-$variant-t${tau/./}.safetensors"
+    name=$(run_name "$f" "$spec")
+    ck=runs/sys2/$name/checkpoint.safetensors
+    [ -f "$ck" ] && cp "$ck" "$out/checkpoint-$name.safetensors"
   done
 done
 

@@ -594,11 +594,8 @@ def search_models(
         # an edge mostly works; V there assumes the edge worked. A leaf is worth V times
         # the chance that every edge on the way works: P(no failure) from the failure
         # head at each edge's `</edge>` (without it a 30%-success push scored 1.0).
-        l_node, l_edge = path.nodes.shape[-1], path.edges.shape[-1]
-        slot = jnp.arange(path.edges.shape[1])
-        edge_end = slot * (l_node + l_edge) + l_node + jnp.argmax(edges == text.END_EDGE, -1)
-        fail = heads.failure[rows_[:, None], edge_end]
-        taken = slot[None, :] < upto[:, None]  # edges followed by a node
+        fail = heads.failure[rows_[:, None], M.fixed_edge_ends(edges, path.nodes.shape[-1])]
+        taken = jnp.arange(edges.shape[1])[None, :] < upto[:, None]  # edges followed by a node
         survival = jnp.exp(jnp.sum(jnp.where(taken, jax.nn.log_sigmoid(-fail), 0.0), 1))
         return survival * worth
 

@@ -122,7 +122,7 @@ def _rows(batch: Sys2Batch, length: int, whole: bool) -> Rows:
 
     fixed_node_end = end_of(jnp.minimum(j, n - 1))
     fixed_next_end = jnp.where(done, fixed_node_end, end_of(jnp.minimum(j + 1, n - 1)))
-    fixed_edge_end = j * stride + node_len + jnp.argmax(batch.edges[rows, j] == text.END_EDGE, -1)
+    fixed_edge_end = M.fixed_edge_ends(batch.edges, node_len)[rows, j]
     fixed_edge_end = jnp.minimum(fixed_edge_end, body.shape[1] - 1)  # slots past the body
     compacted, where = M.compact(body, length)
     target_c = (

@@ -280,6 +280,13 @@ def fixed_body(nodes, edges) -> jax.Array:
     return jnp.concatenate([pairs, nodes[:, -1]], -1)
 
 
+def fixed_edge_ends(edges, node_len: int) -> jax.Array:
+    """int[B, N - 1]: the position of each edge's `</edge>` in `fixed_body` (edges int[B,
+    N - 1, E]; a slot past the body's edges points past its end)."""
+    slot = jnp.arange(edges.shape[1]) * (node_len + edges.shape[-1])
+    return slot + node_len + jnp.argmax(edges == text.END_EDGE, -1)
+
+
 def compact(tokens, length: int):
     """Visible tokens of each row moved to the front, in order, `<pad>` after.
 
