@@ -81,6 +81,26 @@ def test_a_diverged_environment_fails_alone_and_keeps_its_last_good_state(params
     np.testing.assert_array_equal(np.asarray(again.data.qpos[bad]), np.asarray(out.data.qpos[bad]))
 
 
+def test_engines_of_one_scene_share_one_compiled_rollout(params, schedule):
+    """make_params builds a fresh engine each call; one of the same scene and thread
+    count is equal to it, so the rollout compiled for `params` serves it unchanged."""
+    other = plug.make_params(engine="c", threads=1)
+    assert other.c_engine is not params.c_engine
+    assert other.c_engine == params.c_engine and hash(other.c_engine) == hash(params.c_engine)
+    assert plug.make_params(engine="c", threads=2).c_engine != params.c_engine
+    want = _rollout(params, schedule)
+    compiles = []
+    listener = lambda event, secs, **_: compiles.append(event)
+    jax.monitoring.register_event_duration_secs_listener(listener)
+    try:
+        got = _rollout(other, schedule)
+    finally:
+        jax.monitoring.unregister_event_duration_listener(listener)
+    assert "/jax/core/compile/backend_compile_duration" not in compiles
+    for a, b in zip(jax.tree.leaves(want), jax.tree.leaves(got), strict=True):
+        np.testing.assert_array_equal(a, b)
+
+
 def test_the_default_engine_follows_the_platform():
     assert engine.default_engine() == (engine.C if jax.default_backend() == "cpu" else engine.MJX)
 

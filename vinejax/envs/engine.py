@@ -40,6 +40,7 @@ from __future__ import annotations
 import concurrent.futures
 import copy
 import dataclasses
+import hashlib
 import os
 import threading
 
@@ -127,15 +128,19 @@ def _shapes(mj: mujoco.MjModel) -> dict[str, tuple[int, ...]]:
 class CEngine:
     """MuJoCo C stepping of environment batches for one compiled scene, on host threads.
 
-    A resource holder (thread pool, scratch MjModel/MjData per thread), hashed by
-    identity so that it can sit in `EnvParams` as a static field: one jit cache entry
-    per engine. threads: worker threads (default: every core this process may use).
+    A resource holder (thread pool, scratch MjModel/MjData per thread) that sits in
+    `EnvParams` as a static field. Engines of one scene (the same compiled model, byte
+    for byte) and thread count are interchangeable and compare equal, so a program
+    compiled for one serves every `make_params` of that scene: a rollout compiles once
+    per process, not once per EnvParams (its host callback keeps it out of the
+    persistent cache). threads: worker threads (default: every core this process may use).
     """
 
     def __init__(self, mj: mujoco.MjModel, threads: int | None = None):
         cores = _cores()
         self.threads = max(1, int(threads or len(cores)))
         self.model = mj
+        self._identity = (_fingerprint(mj), self.threads)
         self.shapes = _shapes(mj)
         self._scratch = [_scratch(copy.deepcopy(mj)) for _ in range(self.threads)]
         self._pool = None
@@ -147,6 +152,12 @@ class CEngine:
 
     def __repr__(self) -> str:
         return f"CEngine(threads={self.threads}, nq={self.model.nq}, ngeom={self.model.ngeom})"
+
+    def __eq__(self, other) -> bool:
+        return isinstance(other, CEngine) and self._identity == other._identity
+
+    def __hash__(self) -> int:
+        return hash(self._identity)
 
     # -- host side (numpy in, numpy out) -------------------------------------------
 
@@ -241,6 +252,13 @@ class CEngine:
 def _flat_shape(shape: tuple[int, ...]) -> tuple[int, ...]:
     """MuJoCo C's layout of a field: frames as rows of 9."""
     return shape[:-2] + (9,) if shape[-2:] == (3, 3) else shape
+
+
+def _fingerprint(m: mujoco.MjModel) -> str:
+    """sha256 of the model's binary (MJB) form: equal for models compiled from one MJCF."""
+    buf = np.empty(mujoco.mj_sizeModel(m), np.uint8)
+    mujoco.mj_saveModel(m, None, buf)
+    return hashlib.sha256(buf).hexdigest()
 
 
 def _scratch(m: mujoco.MjModel):
