@@ -10,7 +10,9 @@
 # the script started, whatever the collection took), KEEP (specs whose checkpoints come
 # back; default the first), EVAL (1: run eval.system2 on every run, seen and unseen,
 # against eval/results/truth_*.json), TRAIN (0 skips training: to evaluate the runs of an
-# earlier call on a machine still warm). Small models leave a GPU mostly idle, so the
+# earlier call on a machine still warm). A run whose checkpoint exists (an earlier call on a
+# machine still warm) is resumed: a second call with the same STEPS finishes its schedule.
+# Small models leave a GPU mostly idle, so the
 # runs train in parallel processes, each given a share of its memory. The collections
 # are the README's commands with the same seeds: the held-out episodes of a run are the
 # same indices in a collection made elsewhere. Back in $OUT: metrics.tgz (every run's
@@ -44,7 +46,7 @@ n_runs=$(($(echo $families | wc -w) * $(echo $specs | wc -w)))
 share=$(python3 -c "print(round(0.85 / $n_runs, 3))")
 run_name() { echo "$1-${2%%:*}-t$(echo "${2##*:}" | tr -d .)"; }  # family, spec
 family() {  # collects one family, then trains its variants (each family starts on its own)
-  local f=$1 pids=() names=() name variant tau limit=$train_s
+  local f=$1 pids=() names=() name variant tau resume limit=$train_s
   # the seen set is 3x the unseen one: 6 + 2 threads a family fill 16 cores
   collect "$f" seen "$episodes" 0 6 & pids+=($!)
   [ "$unseen" -gt 0 ] && { collect "$f" unseen "$unseen" 1 2 --configs unseen & pids+=($!); }
@@ -52,18 +54,20 @@ family() {  # collects one family, then trains its variants (each family starts 
   echo "=== $f collected at $(($(date +%s) - t0)) s"
   [ "${TRAIN:-1}" = 1 ] || return 0
   [ -n "${TRAIN_UNTIL:-}" ] && limit=$((TRAIN_UNTIL - $(date +%s) + t0))
+  [ "$limit" -ge 1 ] || limit=1  # timeout 0 would mean no limit
   local lengths="--max-len 800 --length-buckets 320,448,640,800"
   [ "$f" = drawer ] && lengths="--max-len 448 --length-buckets 192,256,336,448"
   pids=()
   for spec in $specs; do
-    variant=${spec%%:*} tau=${spec##*:} name=$(run_name "$f" "$spec")
+    variant=${spec%%:*} tau=${spec##*:} name=$(run_name "$f" "$spec") resume=
     names+=("$name")
+    [ -f "runs/sys2/$name/checkpoint.safetensors" ] && resume=--resume
     # shellcheck disable=SC2086
     XLA_PYTHON_CLIENT_MEM_FRACTION=$share timeout -k 10 "$limit" python3 -m vinejax.cli \
       train-system2 --data "runs/eval/${f}_seen" --out "runs/sys2/$name" --variant "$variant" \
       --tau "$tau" --model "$model" --steps "$steps" --batch "$batch" --lr "$lr" --ema "$ema" \
-      $lengths --eval-every 250 --save-every 250 \
-      --log-every 50 >"runs/sys2/$name.log" 2>&1 &
+      $lengths --eval-every 250 --save-every 250 --log-every 50 $resume \
+      >>"runs/sys2/$name.log" 2>&1 &
     pids+=($!)
   done
   for i in "${!pids[@]}"; do wait "${pids[$i]}"; echo "=== ${names[$i]} exited $? at $(($(date +%s) - t0)) s"; done
@@ -94,12 +98,13 @@ for f in $families; do
 done
 
 if [ "${EVAL:-0}" = 1 ]; then
+  eval_share=$(python3 -c "print(round(0.85 / $(echo $families | wc -w), 3))")
   for f in $families; do
     runs=$(ls -d runs/sys2/$f-*/ | tr '\n' ' ')
     split_args="--data seen=runs/eval/${f}_seen --truth seen=eval/results/truth_${f}_seen.json"
     [ "$unseen" -gt 0 ] && split_args="--data seen=runs/eval/${f}_seen unseen=runs/eval/${f}_unseen --truth seen=eval/results/truth_${f}_seen.json unseen=eval/results/truth_${f}_unseen.json"
     # shellcheck disable=SC2086
-    python3 -m eval.system2 --task "$f" --runs $runs $split_args --batch 256 \
+    XLA_PYTHON_CLIENT_MEM_FRACTION=$eval_share python3 -m eval.system2 --task "$f" --runs $runs $split_args --batch 256 \
       --out "$out/system2-$f.json" >"runs/eval-$f.log" 2>&1 &
   done
   wait
