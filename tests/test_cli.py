@@ -21,6 +21,7 @@ import time
 import tomllib
 from pathlib import Path
 
+import jax
 import numpy as np
 import pytest
 
@@ -337,17 +338,40 @@ def test_progress_counts_episodes_within_a_batch_with_meaningful_digits():
 
 def test_the_step_callback_counts_real_episodes_and_ends_the_loop_on_request():
     p = pipeline.Progress(total=3, batches=1, batch=1, batch_episodes=2)
-    counting = pipeline._counting(plug.TASK, p)
+    counting, listener = pipeline._take_counting(plug.TASK, p)
     assert counting.name == plug.NAME and counting.step is not plug.TASK.step
     done = np.array([True, False, True])  # the third is padding
-    np.testing.assert_array_equal(pipeline._report_done(p, done), done)
+    np.testing.assert_array_equal(pipeline._report_done(listener.progress, done), done)
     assert p.batch_done == 1
     p.stop = True  # every episode reads as done: the rollout's loop ends at the next step
     np.testing.assert_array_equal(pipeline._report_done(p, done), [True, True, True])
+    pipeline._return_counting(plug.TASK, counting, listener)
+    assert listener.progress is None  # idle: it reports nowhere and never stops a loop
+    again, listener = pipeline._take_counting(plug.TASK, pipeline.Progress(total=1, batches=1))
+    assert again is counting  # the next collection reuses it, and so its compiled rollout
+    pipeline._return_counting(plug.TASK, again, listener)
 
 
-def test_one_batch_reports_its_rate_without_claiming_a_first_batch(original, tmp_path):
-    code, out, err = run(["collect", "--episodes", 1, *TINY, "--out", tmp_path / "one"])
+def test_a_second_collection_of_the_same_shapes_compiles_nothing(original, tmp_path):
+    compiles = []
+    listener = lambda event, secs, **_: compiles.append(event)
+    jax.monitoring.register_event_duration_secs_listener(listener)
+    try:
+        args = ["collect", "--episodes", 2, "--batch", 1, *TINY, "--out", tmp_path / "again"]
+        code, out, err = run(args)
+    finally:
+        jax.monitoring.unregister_event_duration_listener(listener)
+    assert code == 0, err
+    assert "/jax/core/compile/backend_compile_duration" not in compiles
+    shards = lambda hashes: {k: v for k, v in hashes.items() if k != "manifest.json"}
+    assert shards(files(tmp_path / "again")) == shards(original[1])  # the same shards
+
+
+def test_one_batch_reports_its_rate_without_claiming_a_first_batch(tmp_path):
+    # one step more than TINY: a rollout this process has not compiled, so the compile shows
+    code, out, err = run(
+        ["collect", "--episodes", 1, *TINY, "--steps", 41, "--out", tmp_path / "one"]
+    )
     assert code == 0, err
     timing = [line for line in out.splitlines() if "episodes/s" in line]
     assert len(timing) == 1 and "in its only batch, compile excluded" in timing[0]

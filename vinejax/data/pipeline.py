@@ -56,31 +56,38 @@ class Interrupted(Exception):
     """Raised by the worker when an interrupt asked the running batch to stop."""
 
 
-def _report_done(progress: Progress, done) -> np.ndarray:
+def _report_done(progress: Progress | None, done) -> np.ndarray:
     """The host side of `_counting`: counts the batch's real episodes that are done, and
     answers all done once asked to stop (the rollout's loop ends; the batch is discarded)."""
     done = np.asarray(done)
+    if progress is None:  # a counting task run outside a collection
+        return done
     if progress.stop:
         return np.ones_like(done)
     progress.batch_done = int(done.reshape(-1)[: progress.batch_episodes].sum())
     return done
 
 
-def _counting(task: Task, progress: Progress) -> Task:
-    """The task with a `step` that also reports finished episodes to the host.
+class _Listener:
+    """Where a counting task's callback reports: the Progress of the collection holding it."""
+
+    progress: Progress | None = None
+
+
+def _counting(task: Task, listener: _Listener) -> Task:
+    """The task with a `step` that also reports finished episodes to `listener.progress`.
 
     Only for the C engine, whose physics already makes a host call every control
     period; the callback returns `done` unchanged (so the results are those of the plain
     task), or all true when asked to stop, which ends the rollout's loop at the next
     control period (an exception in a callback would end it too, but JAX logs it with a
-    traceback). A new Task per collection (hashed by identity), so every batch reuses
-    one compile.
+    traceback).
     """
 
     def step(params, state, action):
         state = task.step(params, state, action)
         done = jax.pure_callback(
-            lambda done: _report_done(progress, done),
+            lambda done: _report_done(listener.progress, done),
             jax.ShapeDtypeStruct(state.done.shape, jnp.bool_),
             state.done,
             vmap_method="expand_dims",
@@ -88,6 +95,31 @@ def _counting(task: Task, progress: Progress) -> Task:
         return dataclasses.replace(state, done=done)
 
     return dataclasses.replace(task, step=step)
+
+
+# Counting tasks not in use, per task: kept for the process so that a collection reuses the
+# rollout an earlier one compiled (tasks hash by identity, so a new counting task would
+# compile again, and the host callback keeps the program out of the persistent cache).
+_idle_counting: dict[Task, list[tuple[Task, _Listener]]] = {}
+_idle_lock = threading.Lock()
+
+
+def _take_counting(task: Task, progress: Progress) -> tuple[Task, _Listener]:
+    """A counting task of `task` reporting to `progress`, held by one collection at a time
+    (concurrent collections get their own); `_return_counting` gives it back."""
+    with _idle_lock:
+        idle = _idle_counting.get(task)
+        counting, listener = idle.pop() if idle else (None, _Listener())
+    listener.progress = progress
+    return (_counting(task, listener) if counting is None else counting), listener
+
+
+def _return_counting(task: Task, counting: Task, listener: _Listener) -> None:
+    """Only after a collection that finished: an interrupted one's batch may still be
+    running, and its callback must go on answering "stop"."""
+    listener.progress = None
+    with _idle_lock:
+        _idle_counting.setdefault(task, []).append((counting, listener))
 
 
 def significant(x: float, digits: int = 3) -> str:
@@ -226,7 +258,7 @@ def collect_dataset(
     state = Progress(total=n, batches=n_batches)
     report = _Reporter(progress)
     counting = mesh is None and params.engine == engine.C
-    sim_task = _counting(task, state) if counting else task
+    sim_task, listener = _take_counting(task, state) if counting else (task, None)
     program = None
 
     def batch_args(b, lo):
@@ -274,6 +306,8 @@ def collect_dataset(
             state.phase = "written"
             report(state, force=True)
         writer.close()
+        if counting:
+            _return_counting(task, sim_task, listener)
     except BaseException as e:
         report.end()
         writer.abandon()
