@@ -43,13 +43,15 @@ collect() {  # family, split, episodes, seed, threads, extra args
     echo "collect $data failed"; tail -c 2000 "$data.log"; return 1; }
 }
 n_runs=$(($(echo $families | wc -w) * $(echo $specs | wc -w)))
+cores=$(($(nproc) / $(echo $families | wc -w)))  # per family
+[ "$cores" -ge 4 ] || cores=4
 share=$(python3 -c "print(round(0.85 / $n_runs, 3))")
 run_name() { echo "$1-${2%%:*}-t$(echo "${2##*:}" | tr -d .)"; }  # family, spec
 family() {  # collects one family, then trains its variants (each family starts on its own)
   local f=$1 pids=() names=() name variant tau resume limit=$train_s
-  # the seen set is 3x the unseen one: 6 + 2 threads a family fill 16 cores
-  collect "$f" seen "$episodes" 0 6 & pids+=($!)
-  [ "$unseen" -gt 0 ] && { collect "$f" unseen "$unseen" 1 2 --configs unseen & pids+=($!); }
+  # the seen set is 3x the unseen one: 3/4 and 1/4 of a family's share of the cores
+  collect "$f" seen "$episodes" 0 $((cores * 3 / 4)) & pids+=($!)
+  [ "$unseen" -gt 0 ] && { collect "$f" unseen "$unseen" 1 $((cores / 4)) --configs unseen & pids+=($!); }
   for p in "${pids[@]}"; do wait "$p" || return 1; done
   echo "=== $f collected at $(($(date +%s) - t0)) s"
   [ "${TRAIN:-1}" = 1 ] || return 0
