@@ -12,11 +12,11 @@
 # against eval/results/truth_*.json), TRAIN (0 skips training: to evaluate the runs of an
 # earlier call on a machine still warm). A run whose checkpoint exists (from such a call) is
 # resumed: a second call with the same STEPS finishes its schedule. Small models leave a
-# GPU mostly idle, so the runs train in parallel processes, each given a share of its memory. The collections
-# are the README's commands with the same seeds: the held-out episodes of a run are the
-# same indices in a collection made elsewhere. Back in $OUT: metrics.tgz (every run's
-# metrics.json and log), the kept checkpoints, system2-FAMILY.json (with EVAL=1; the
-# families are evaluated in parallel).
+# GPU mostly idle, so the runs train in parallel processes, each given a share of its
+# memory. The collections are the README's commands with the same seeds: the held-out
+# episodes of a run are the same indices in a collection made elsewhere. Back in $OUT:
+# metrics.tgz (every run's metrics.json and log), the kept checkpoints, system2-FAMILY.json
+# (with EVAL=1; the families are evaluated in parallel).
 set -uo pipefail
 cd "$(dirname "$0")/.."
 families=$1
