@@ -41,8 +41,9 @@ collect() {  # family, split, episodes, seed, threads, extra args
     --engine c --threads "$5" --out "$data" "${@:6}" >"$data.log" 2>&1 || {
     echo "collect $data failed"; tail -c 2000 "$data.log"; return 1; }
 }
-n_runs=$(($(echo $families | wc -w) * $(echo $specs | wc -w)))
-cores=$(($(nproc) / $(echo $families | wc -w)))  # per family
+n_families=$(echo $families | wc -w)
+n_runs=$((n_families * $(echo $specs | wc -w)))
+cores=$(($(nproc) / n_families))  # per family
 [ "$cores" -ge 4 ] || cores=4
 share=$(python3 -c "print(round(0.85 / $n_runs, 3))")
 run_name() { echo "$1-${2%%:*}-t$(echo "${2##*:}" | tr -d .)"; }  # family, spec
@@ -99,7 +100,7 @@ for f in $families; do
 done
 
 if [ "${EVAL:-0}" = 1 ]; then
-  eval_share=$(python3 -c "print(round(0.85 / $(echo $families | wc -w), 3))")
+  eval_share=$(python3 -c "print(round(0.85 / $n_families, 3))")
   for f in $families; do
     runs=$(ls -d runs/sys2/$f-*/ | tr '\n' ' ')
     split_args="--data seen=runs/eval/${f}_seen --truth seen=eval/results/truth_${f}_seen.json"

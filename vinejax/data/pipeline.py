@@ -109,9 +109,12 @@ def _take_counting(task: Task, progress: Progress) -> tuple[Task, _Listener]:
     (concurrent collections get their own); `_return_counting` gives it back."""
     with _idle_lock:
         idle = _idle_counting.get(task)
-        counting, listener = idle.pop() if idle else (None, _Listener())
-    listener.progress = progress
-    return (_counting(task, listener) if counting is None else counting), listener
+        held = idle.pop() if idle else None
+    if held is None:
+        listener = _Listener()
+        held = _counting(task, listener), listener
+    held[1].progress = progress
+    return held
 
 
 def _return_counting(task: Task, counting: Task, listener: _Listener) -> None:
