@@ -6,6 +6,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from monitoring import CACHE_HIT, CACHE_MISS, jax_events
 
 from vinejax.data import collect
 from vinejax.envs import base, engine, plug
@@ -108,3 +109,18 @@ def test_the_default_engine_follows_the_platform():
 def test_an_unknown_engine_is_named():
     with pytest.raises(ValueError, match=r"unknown engine 'bullet'; valid: mjx, c"):
         plug.make_params(engine="bullet")
+
+
+def test_a_fresh_process_loads_the_rollout_from_the_persistent_cache(params, schedule):
+    """The physics host call names only a key (vinejax/hostcall.py), so the rollout is
+    cacheable: with JAX's in-memory caches cleared, as in a new process, it loads
+    instead of compiling, and gives the same episodes. Last in this file: the clear
+    costs the tests after it a reload."""
+    expected = _rollout(params, schedule)
+    jax.clear_caches()
+    with jax_events() as events:
+        again = _rollout(params, schedule)
+    # the rollout's program came from the cache (one with a pure_callback never does)
+    assert CACHE_HIT in events and CACHE_MISS not in events, events
+    for x, y in zip(jax.tree.leaves(expected), jax.tree.leaves(again)):
+        np.testing.assert_array_equal(x, y)

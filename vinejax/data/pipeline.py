@@ -26,7 +26,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from vinejax import parallel
+from vinejax import hostcall, parallel
 from vinejax.data import collect, datasets
 from vinejax.data import operators as ops
 from vinejax.envs import base, engine, registry
@@ -74,21 +74,25 @@ class _Listener:
     progress: Progress | None = None
 
 
-def _counting(task: Task, listener: _Listener) -> Task:
+def _counting(task: Task, listener: _Listener, slot: int) -> Task:
     """The task with a `step` that also reports finished episodes to `listener.progress`.
 
     Only for the C engine, whose physics already makes a host call every control
     period; the callback returns `done` unchanged (so the results are those of the plain
     task), or all true when asked to stop, which ends the rollout's loop at the next
     control period (an exception in a callback would end it too, but JAX logs it with a
-    traceback).
+    traceback). slot: which of the process's counting tasks of `task` this is; the host
+    call's key names it, so that the first collection of every process compiles the
+    same, cacheable, program.
     """
+    key = f"vinejax.counting/{task.name}/{slot}"
 
     def step(params, state, action):
         state = task.step(params, state, action)
-        done = jax.pure_callback(
-            lambda done: _report_done(listener.progress, done),
-            jax.ShapeDtypeStruct(state.done.shape, jnp.bool_),
+        (done,) = hostcall.call(
+            key,
+            lambda done: [_report_done(listener.progress, done)],
+            [jax.ShapeDtypeStruct(state.done.shape, jnp.bool_)],
             state.done,
             vmap_method="expand_dims",
         )
@@ -98,9 +102,10 @@ def _counting(task: Task, listener: _Listener) -> Task:
 
 
 # Counting tasks not in use, per task: kept for the process so that a collection reuses the
-# rollout an earlier one compiled (tasks hash by identity, so a new counting task would
-# compile again, and the host callback keeps the program out of the persistent cache).
+# rollout an earlier one compiled (tasks hash by identity: a new counting task would
+# trace and compile again).
 _idle_counting: dict[Task, list[tuple[Task, _Listener]]] = {}
+_made_counting: dict[Task, int] = {}
 _idle_lock = threading.Lock()
 
 
@@ -110,9 +115,12 @@ def _take_counting(task: Task, progress: Progress) -> tuple[Task, _Listener]:
     with _idle_lock:
         idle = _idle_counting.get(task)
         held = idle.pop() if idle else None
+        if held is None:
+            slot = _made_counting.get(task, 0)
+            _made_counting[task] = slot + 1
     if held is None:
         listener = _Listener()
-        held = _counting(task, listener), listener
+        held = _counting(task, listener, slot), listener
     held[1].progress = progress
     return held
 

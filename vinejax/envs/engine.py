@@ -12,7 +12,9 @@ With `mjx` these are `mjx.make_data`, `mjx.forward` and a `fori_loop` of `mjx.st
 so everything stays inside one XLA program. With `c` the data record is
 `KinematicData`: the physics state (qpos, qvel, act, qacc_warmstart, time, ctrl) and
 the kinematic arrays the task code reads (body, geom and site poses), shaped as MJX
-shapes them. A `jax.pure_callback` hands a batch of them to `CEngine`, which steps
+shapes them. A host call (`vinejax.hostcall`: an XLA FFI custom call into Python,
+which, unlike `jax.pure_callback`, leaves the program cacheable) hands a batch of
+them to `CEngine`, which steps
 each environment in MuJoCo C (`mj_step` per substep) on a pool of host threads, one
 MjModel copy and MjData per thread. Per-environment model fields (the geometry a
 configuration or the hidden variation sets, `base.MODEL_FIELDS`) are written into
@@ -41,6 +43,7 @@ import concurrent.futures
 import copy
 import dataclasses
 import hashlib
+import math
 import os
 import threading
 
@@ -49,6 +52,7 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 
+from vinejax import hostcall
 from vinejax.types import pytree_dataclass
 
 MJX, C = "mjx", "c"
@@ -132,8 +136,10 @@ class CEngine:
     `EnvParams` as a static field. Engines of one scene (the same compiled model, byte
     for byte) and thread count are interchangeable and compare equal, so a program
     compiled for one serves every `make_params` of that scene: a rollout compiles once
-    per process, not once per EnvParams (its host callback keeps it out of the
-    persistent cache). threads: worker threads (default: every core this process may use).
+    per process, not once per EnvParams, and later processes load it from the
+    persistent cache (the host call's key names the scene, the thread count, the
+    substeps and the model fields). threads: worker threads (default: every core this
+    process may use).
     """
 
     def __init__(self, mj: mujoco.MjModel, threads: int | None = None):
@@ -225,27 +231,35 @@ class CEngine:
         """(data after `substeps` physics steps, unstable bool[]) for one environment;
         vmaps into one host call for the whole batch. A frozen environment is not stepped
         (its outputs are zeros: the caller keeps its state)."""
-        state = {k: getattr(data, k) for k in STATE_FIELDS}
         frozen = jnp.asarray(frozen, bool)
-        result = (
-            {k: jax.ShapeDtypeStruct(s, jnp.float32) for k, s in self.shapes.items()},
-            jax.ShapeDtypeStruct((), jnp.bool_),
-        )
+        names = sorted(fields)
+        key = f"mujoco-c/{self._identity[0][:16]}/{self.threads}/{substeps}/{','.join(names)}"
 
-        def host(state, fields, frozen):
+        def host(*arrays):  # STATE_FIELDS, the model fields by name, frozen
+            state = dict(zip(STATE_FIELDS, arrays))
             lead = state["qpos"].shape[:-1]  # vmapped axes, flattened for the engine
-            n = int(np.prod(lead))
-            flat = lambda tree: {
-                k: np.asarray(v).reshape((n,) + np.shape(v)[len(lead) :]) for k, v in tree.items()
-            }
-            frozen = np.asarray(frozen).reshape(n)
-            out, unstable = self.run(flat(state), flat(fields), substeps, frozen)
-            out = {k: v.reshape(lead + v.shape[1:]) for k, v in out.items()}
-            return out, unstable.reshape(lead)
+            n = math.prod(lead)
+            flat = lambda v, s: v.reshape((n,) + s)
+            out, unstable = self.run(
+                {k: flat(v, self.shapes[k]) for k, v in state.items()},
+                {k: flat(v, v.shape[len(lead) :]) for k, v in zip(names, arrays[len(state) :])},
+                substeps,
+                arrays[-1].reshape(n),
+            )
+            return [out[k].reshape(lead + s) for k, s in self.shapes.items()] + [
+                unstable.reshape(lead)
+            ]
 
-        out, unstable = jax.pure_callback(
-            host, result, state, fields, frozen, vmap_method="broadcast_all"
+        results = hostcall.call(
+            key,
+            host,
+            [jax.ShapeDtypeStruct(s, jnp.float32) for s in self.shapes.values()]
+            + [jax.ShapeDtypeStruct((), jnp.bool_)],
+            *(getattr(data, k) for k in STATE_FIELDS),
+            *(fields[k] for k in names),
+            frozen,
         )
+        out, unstable = dict(zip(self.shapes, results[:-1])), results[-1]
         return KinematicData(**out), unstable
 
 
