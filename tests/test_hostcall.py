@@ -79,3 +79,16 @@ def test_a_program_with_a_host_call_is_kept_by_the_persistent_cache():
     cache = pathlib.Path(jax.config.jax_compilation_cache_dir)
     assert list(cache.glob("jit_host_call_cache_probe-*")), f"no entry in {cache}"
     assert CACHE_HIT in events and CACHE_MISS not in events, events
+
+
+def test_an_accelerator_program_falls_back_to_pure_callback(monkeypatch):
+    """Where the program is not for a CPU the handler cannot read its buffers: the call
+    lowers to a pure_callback instead (the platform faked here; the results are the same)."""
+    monkeypatch.setattr(hostcall, "_default_platform", lambda: "gpu")
+    x = jnp.arange(6, dtype=jnp.float32).reshape(2, 3)
+    flags, counts = jnp.array([True, False]), jnp.zeros(2, jnp.int32)
+    text = jax.jit(jax.vmap(_program)).lower(x, flags, counts).as_text()
+    assert hostcall.TARGET not in text and "callback" in text
+    y, f, c = jax.jit(jax.vmap(_program))(x, flags, counts)
+    np.testing.assert_array_equal(y, 2 * np.asarray(x) + 1)
+    np.testing.assert_array_equal(c, [2, 2])

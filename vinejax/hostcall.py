@@ -239,6 +239,23 @@ def call(key: str, fn: Callable, result_shapes, *args, vmap_method: str = "broad
     flat list of array arguments and results, but the program names only `key`, so it
     is cacheable. The key must identify fn's behaviour (equal keys, the same results
     for the same inputs): a program cached by another process calls whatever fn this
-    process bound to its key. Returns a list of arrays shaped as result_shapes."""
+    process bound to its key. fn's arguments are views of XLA's buffers, valid during
+    the call. Programs for an accelerator (the default device is not a CPU) fall back
+    to `jax.pure_callback`, which moves the arrays to the host and back. Returns a list
+    of arrays shaped as result_shapes."""
+    result_shapes = list(result_shapes)
+    if _default_platform() != "cpu":
+        return list(
+            jax.pure_callback(
+                lambda *a: tuple(fn(*a)), result_shapes, *args, vmap_method=vmap_method
+            )
+        )
     bind(key, fn)
-    return jax.ffi.ffi_call(TARGET, list(result_shapes), vmap_method=vmap_method)(*args, key=key)
+    return jax.ffi.ffi_call(TARGET, result_shapes, vmap_method=vmap_method)(*args, key=key)
+
+
+def _default_platform() -> str:
+    device = jax.config.jax_default_device  # a Device, a platform name or None
+    if device is None:
+        return jax.default_backend()
+    return device if isinstance(device, str) else device.platform
