@@ -256,6 +256,26 @@ def test_first_exit_targets_of_a_three_edge_episode_match_by_hand(episode, termi
     np.testing.assert_allclose(y, [gamma * 0.6, gamma * 0.8, terminal_y], rtol=1e-6)
 
 
+@pytest.mark.parametrize("terminal_y", [1.0, 0.0])
+def test_lambda_targets_of_a_three_edge_episode_row_match_by_hand(terminal_y):
+    gamma, v_next = 0.9, [0.6, 0.8, 0.3, 0.5]  # V_target(n_j+1); j = 2 is terminal
+    valid = jnp.array([[True, True, True, False]])
+    reward = jnp.array([[0.0, 0.0, terminal_y, 0.0]])
+    terminal = jnp.array([[False, False, True, False]])
+    y = lambda lam: Lo.lambda_targets(reward, terminal, jnp.array([v_next]), valid, gamma, lam)
+    np.testing.assert_allclose(y(0.0)[0, :3], [gamma * 0.6, gamma * 0.8, terminal_y], rtol=1e-6)
+    np.testing.assert_allclose(
+        y(1.0)[0, :3], [gamma**2 * terminal_y, gamma * terminal_y, terminal_y], rtol=1e-6
+    )
+    y1 = gamma * (0.5 * 0.8 + 0.5 * terminal_y)
+    np.testing.assert_allclose(
+        y(0.5)[0, :3], [gamma * (0.5 * 0.6 + 0.5 * y1), y1, terminal_y], rtol=1e-6
+    )
+    # a row whose last tuple is not terminal (the history was cut) bootstraps there
+    cut = Lo.lambda_targets(reward * 0, terminal & False, jnp.array([v_next]), valid, gamma, 1.0)
+    np.testing.assert_allclose(cut[0, :3], [gamma**3 * 0.3, gamma**2 * 0.3, gamma * 0.3], rtol=1e-6)
+
+
 def test_training_rows_target_exactly_the_edge_and_next_node_tokens():
     batch = datasets.sys2_batch(TABLE, ALL_ROWS)
     r = _rows(batch)
@@ -878,6 +898,7 @@ def test_training_checks_the_context_against_the_data():
     [
         (["--tau", "1.5"], ["--tau", "1.5", "(0, 1)"]),
         (["--gamma", "0"], ["gamma=0.0", "(0, 1]"]),
+        (["--td-lambda", "1.5"], ["td_lambda=1.5", "[0, 1]"]),
         (["--variant", "bush"], ["--variant", "'bush'", "full", "chain"]),
         (["--steps", "0"], ["--steps", "1 or more"]),
         (["--resume"], ["--resume", "checkpoint.safetensors does not exist"]),

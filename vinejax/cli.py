@@ -323,6 +323,9 @@ def _add_train_system2_args(p) -> None:
     p.add_argument("--lr", type=float, default=3e-4)
     p.add_argument("--tau", type=_unit, default=0.5, help="expectile tau_e of the value")
     p.add_argument("--gamma", type=float, default=1.0, help="discount, in (0, 1]")
+    p.add_argument(
+        "--td-lambda", type=float, default=0.0, help="TD(lambda) of the value targets, in [0, 1]"
+    )
     p.add_argument("--ema", type=_unit, default=0.995, help="target-parameter EMA decay")
     p.add_argument("--val-fraction", type=_unit, default=0.1)
     p.add_argument("--log-every", type=_positive, default=10)
@@ -364,7 +367,9 @@ def _train_system2_config(args):
     try:
         if args.max_len is not None:
             model = dataclasses.replace(model, max_len=args.max_len)
-        loss = losses.LossConfig(tau=args.tau, gamma=args.gamma, ema=args.ema)
+        loss = losses.LossConfig(
+            tau=args.tau, gamma=args.gamma, ema=args.ema, td_lambda=args.td_lambda
+        )
         cfg = training.TrainConfig(
             model=model,
             loss=variants.loss_config(args.variant, loss),

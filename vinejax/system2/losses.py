@@ -10,6 +10,9 @@ For a D_sys2 tuple (n_k, e_k, n_k+1, z, l, s0, r_k, terminal) (paper, Node Evalu
 
     L_val = E[ |tau_e - 1(u < 0)| u^2 ],  u = y_k - V(n_k | z_0:k-1, l, s0)
 
+With `td_lambda` > 0 (episode rows only) the target mixes in the episode's own
+continuation: y_k = gamma ((1 - lambda) V_target(n_k+1) + lambda y_k+1) before a terminal
+tuple (`lambda_targets`); 0, the default, is the paper's one-step target above.
 V_target is the value head under an EMA of the parameters (`optim.ema_update`). With
 u = y - V, tau_e > 0.5 weighs under-estimates more (optimistic), tau_e < 0.5
 over-estimates (conservative); tau_e = 0.5 is mean regression, and with gamma = 1 V is
@@ -45,6 +48,10 @@ from vinejax.types import pytree_dataclass
 class LossConfig:
     tau: float = 0.5  # tau_e; the paper's main text uses 0.7, its appendix argues for < 0.5
     gamma: float = 1.0  # 1: V is the first-exit success probability (appendix)
+    # TD(lambda) over an episode row's tuples: 0 is the one-step target above; lambda > 0
+    # mixes in the episode's own continuation (1: its outcome), which does not wait for
+    # V_target to carry success back one edge at a time
+    td_lambda: float = 0.0
     ema: float = 0.995  # per-step decay of the target parameters
     lm_weight: float = 1.0
     value_weight: float = 1.0  # 0 for variants that never read V (Tree, Chain)
@@ -55,6 +62,10 @@ class LossConfig:
             raise ValueError(f"LossConfig.tau={self.tau!r}; expected a number in (0, 1)")
         if not 0.0 < self.gamma <= 1.0:
             raise ValueError(f"LossConfig.gamma={self.gamma!r}; expected a number in (0, 1]")
+        if not 0.0 <= self.td_lambda <= 1.0:
+            raise ValueError(
+                f"LossConfig.td_lambda={self.td_lambda!r}; expected a number in [0, 1]"
+            )
         if not 0.0 <= self.ema < 1.0:
             raise ValueError(f"LossConfig.ema={self.ema!r}; expected a number in [0, 1)")
         for name in ("lm_weight", "value_weight", "failure_weight"):
@@ -70,6 +81,28 @@ def expectile(u: jax.Array, tau: float) -> jax.Array:
 def td_targets(reward, terminal, next_value, gamma: float) -> jax.Array:
     """First-exit targets y = r + gamma (1 - terminal) V_target(n_k+1), all [B]."""
     return jnp.where(terminal, reward.astype(jnp.float32), gamma * next_value)
+
+
+def lambda_targets(reward, terminal, next_value, valid, gamma: float, lam: float) -> jax.Array:
+    """First-exit TD(lambda) targets over the tuples of episode rows, all [B, J]:
+
+        y_j = r_j                                                  terminal_j
+              gamma ((1 - lam) V_target(n_j+1) + lam y_j+1)        tuple j+1 in the row
+              gamma V_target(n_j+1)                                otherwise
+
+    lam = 0 gives `td_targets`; lam = 1 the discounted outcome of the episode."""
+    reward = reward.astype(jnp.float32)
+    has_next = jnp.concatenate([valid[:, 1:], jnp.zeros_like(valid[:, :1])], axis=1)
+
+    def back(y_next, x):
+        r, term, v_next, more = x
+        boot = jnp.where(more, (1.0 - lam) * v_next + lam * y_next, v_next)
+        y = jnp.where(term, r, gamma * boot)
+        return y, y
+
+    columns = (reward.T, terminal.T, next_value.T, has_next.T)
+    _, y = jax.lax.scan(back, jnp.zeros_like(reward[:, 0]), columns, reverse=True)
+    return y.T
 
 
 # ----------------------------------------------------------------------------- training rows
@@ -184,6 +217,8 @@ def loss_fn(
     whole = reward is not None
     if whole:
         rows = episode_rows(batch, model_cfg.max_len)
+    elif cfg.td_lambda > 0:
+        raise ValueError("LossConfig.td_lambda > 0 needs episode rows (reward and terminal)")
     else:
         rows = training_rows(batch, model_cfg.max_len)
         reward, terminal = batch.reward[:, None], batch.terminal[:, None]
@@ -206,7 +241,7 @@ def loss_fn(
             jax.lax.stop_gradient(target_params), model_cfg, batch.instruction, s0, rows.body
         )
         v_next = target_heads.value[r, rows.next_end]
-        y = td_targets(reward, terminal, v_next, cfg.gamma)
+        y = lambda_targets(reward, terminal, v_next, rows.valid, cfg.gamma, cfg.td_lambda)
         value = wmean(expectile(y - v, cfg.tau))
     else:
         y, value = jnp.zeros_like(v), jnp.zeros(())
