@@ -5,8 +5,8 @@
 #   OUT=/tmp/out train/gpu_system2.sh "plug drawer" "full:0.5 full:0.3 tree:0.5"
 #
 # Knobs (environment): EPISODES (2000 seen), UNSEEN (600; 0 skips), MODEL (small), STEPS
-# (1500), BATCH (32 episodes), LR (1e-3), EMA (0.99), TRAIN_S (a cap on the training
-# stage, seconds), TRAIN_UNTIL (instead of TRAIN_S: training stops this many seconds after
+# (1500), BATCH (32 episodes), LR (1e-3), EMA (0.99), TD_LAMBDA (0), TRAIN_S (a cap on
+# the training stage, seconds), TRAIN_UNTIL (instead of TRAIN_S: training stops this many seconds after
 # the script started, whatever the collection took), KEEP (specs whose checkpoints come
 # back; default the first), EVAL (1: run eval.system2 on every run, seen and unseen,
 # against eval/results/truth_*.json), TRAIN (0 skips training: to evaluate the runs of an
@@ -22,7 +22,7 @@ cd "$(dirname "$0")/.."
 families=$1
 specs=${2:-"full:0.5"}
 episodes=${EPISODES:-2000} unseen=${UNSEEN:-600} model=${MODEL:-small} steps=${STEPS:-1500}
-batch=${BATCH:-32} lr=${LR:-1e-3} ema=${EMA:-0.99} train_s=${TRAIN_S:-420} keep=${KEEP:-${specs%% *}}
+batch=${BATCH:-32} lr=${LR:-1e-3} ema=${EMA:-0.99} td_lambda=${TD_LAMBDA:-0} train_s=${TRAIN_S:-420} keep=${KEEP:-${specs%% *}}
 out=${OUT:-/tmp/gpu_system2}
 mkdir -p "$out" runs/eval runs/sys2
 export PYTHONPATH="$PWD${PYTHONPATH:+:$PYTHONPATH}" PYTHONUNBUFFERED=1
@@ -68,7 +68,7 @@ family() {  # collects one family, then trains its variants (each family starts 
     XLA_PYTHON_CLIENT_MEM_FRACTION=$share timeout -k 10 "$limit" python3 -m vinejax.cli \
       train-system2 --data "runs/eval/${f}_seen" --out "runs/sys2/$name" --variant "$variant" \
       --tau "$tau" --model "$model" --steps "$steps" --batch "$batch" --lr "$lr" --ema "$ema" \
-      $lengths --eval-every 250 --save-every 250 --log-every 50 $resume \
+      --td-lambda "$td_lambda" $lengths --eval-every 250 --save-every 250 --log-every 50 $resume \
       >>"runs/sys2/$name.log" 2>&1 &
     pids+=($!)
   done
