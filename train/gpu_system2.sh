@@ -6,17 +6,17 @@
 #
 # Knobs (environment): EPISODES (2000 seen), UNSEEN (600; 0 skips), MODEL (small), STEPS
 # (1500), BATCH (32 episodes), LR (1e-3), EMA (0.99), TD_LAMBDA (0), TRAIN_S (a cap on
-# the training stage, seconds), TRAIN_UNTIL (instead of TRAIN_S: training stops this many seconds after
-# the script started, whatever the collection took), KEEP (specs whose checkpoints come
-# back; default the first), EVAL (1: run eval.system2 on every run, seen and unseen,
-# against eval/results/truth_*.json), TRAIN (0 skips training: to evaluate the runs of an
-# earlier call on a machine still warm). A run whose checkpoint exists (from such a call) is
-# resumed: a second call with the same STEPS finishes its schedule. Small models leave a
-# GPU mostly idle, so the runs train in parallel processes, each given a share of its
-# memory. The collections are the README's commands with the same seeds: the held-out
-# episodes of a run are the same indices in a collection made elsewhere. Back in $OUT:
-# metrics.tgz (every run's metrics.json and log), the kept checkpoints, system2-FAMILY.json
-# (with EVAL=1; the families are evaluated in parallel).
+# the training stage, seconds), TRAIN_UNTIL (instead of TRAIN_S: training stops this many
+# seconds after the script started, whatever the collection took), KEEP (specs whose
+# checkpoints come back; default the first), EVAL (1: run eval.system2 on every run, seen
+# and unseen, against eval/results/truth_*.json), TRAIN (0 skips training: to evaluate the
+# runs of an earlier call on a machine still warm). A run whose checkpoint exists (from
+# such a call) is resumed: a second call with the same STEPS finishes its schedule. Small
+# models leave a GPU mostly idle, so the runs train in parallel processes, each given a
+# share of its memory. The collections are the README's commands with the same seeds: the
+# held-out episodes of a run are the same indices in a collection made elsewhere. Back in
+# $OUT: metrics.tgz (every run's metrics.json and log), the kept checkpoints,
+# system2-FAMILY.json (with EVAL=1; the families are evaluated in parallel).
 set -uo pipefail
 cd "$(dirname "$0")/.."
 families=$1
