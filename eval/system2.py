@@ -19,7 +19,11 @@ Metrics of one (run, dataset), each over the held-out D_sys2 rows named:
   the level-1 truth of the node under the collection's mix of continuations
   (`truth.node_truth`, P_mix), over every node whose recorded edges so far are its plan
   (segmentation recovered them); value_ece_best: the same against the best
-  continuation's P_best (what an optimistic tau_e > 0.5 leans to).
+  continuation's P_best (what an optimistic tau_e > 0.5 leans to); value_ece_outcomes:
+  the same against the held-out episodes' own outcomes. V also reads s0, the episode's
+  first observation, which can show what the level-1 truth averages over (object sizes,
+  poses); where V is calibrated against the outcomes but not against the truth, it knows
+  more than the truth's conditioning, rather than less.
 - value_spearman: Spearman correlation, over (configuration, first edge) groups, between
   the mean V of the first-step children n_1 and their P_mix (value_spearman_best: P_best).
 Tree and Chain train no value: their rows carry the world-model metrics only. They train
@@ -302,6 +306,7 @@ def evaluate(
     v = node_values(params, cfg.model, stats, table, rows, buckets, batch)
     t = row_truth(ds, table, truth, weights)
     known = np.isfinite(t["mix"])
+    success = np.asarray(ep.success, np.float64)[e]  # each row's episode outcome
     first = known & (t["k"] == 1)
     rho, groups = _grouped_spearman(v, t["mix"], t["group"], first)
     rho_best, _ = _grouped_spearman(v, t["best"], t["group"], first)
@@ -310,6 +315,7 @@ def evaluate(
         **out,
         "value_ece": expected_calibration_error(v[known], t["mix"][known]),
         "value_ece_best": expected_calibration_error(v[keep_best], t["best"][keep_best]),
+        "value_ece_outcomes": expected_calibration_error(v[known], success[known]),
         "value_spearman": rho,
         "value_spearman_best": rho_best,
         "n_nodes": int(known.sum()),
