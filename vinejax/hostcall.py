@@ -25,7 +25,7 @@ import jax
 import numpy as np
 
 TARGET = "vinejax_host_call"
-_FFI_API = (0, 1)  # the oldest FFI API whose call frame has every field read here
+_FFI_API = (0, 1)  # the version the handler declares: XLA takes an older minor of its major
 
 _functions: dict[str, Callable] = {}  # key -> host function (process-wide, like JAX's own)
 _registered = False
