@@ -21,9 +21,9 @@ import time
 import tomllib
 from pathlib import Path
 
-import jax
 import numpy as np
 import pytest
+from monitoring import jax_events
 
 from vinejax import cli
 from vinejax.data import datasets, pipeline
@@ -353,16 +353,11 @@ def test_the_step_callback_counts_real_episodes_and_ends_the_loop_on_request():
 
 
 def test_a_second_collection_of_the_same_shapes_compiles_nothing(original, tmp_path):
-    compiles = []
-    listener = lambda event, secs, **_: compiles.append(event)
-    jax.monitoring.register_event_duration_secs_listener(listener)
-    try:
-        args = ["collect", "--episodes", 2, "--batch", 1, *TINY, "--out", tmp_path / "again"]
+    args = ["collect", "--episodes", 2, "--batch", 1, *TINY, "--out", tmp_path / "again"]
+    with jax_events() as events:
         code, out, err = run(args)
-    finally:
-        jax.monitoring.unregister_event_duration_listener(listener)
     assert code == 0, err
-    assert "/jax/core/compile/backend_compile_duration" not in compiles
+    assert "/jax/core/compile/backend_compile_duration" not in events
     shards = lambda hashes: {k: v for k, v in hashes.items() if k != "manifest.json"}
     assert shards(files(tmp_path / "again")) == shards(original[1])  # the same shards
 

@@ -22,7 +22,8 @@ cd "$(dirname "$0")/.."
 families=$1
 specs=${2:-"full:0.5"}
 episodes=${EPISODES:-2000} unseen=${UNSEEN:-600} model=${MODEL:-small} steps=${STEPS:-1500}
-batch=${BATCH:-32} lr=${LR:-1e-3} ema=${EMA:-0.99} td_lambda=${TD_LAMBDA:-0} train_s=${TRAIN_S:-420} keep=${KEEP:-${specs%% *}}
+batch=${BATCH:-32} lr=${LR:-1e-3} ema=${EMA:-0.99} td_lambda=${TD_LAMBDA:-0}
+train_s=${TRAIN_S:-420} keep=${KEEP:-${specs%% *}}
 out=${OUT:-/tmp/gpu_system2}
 mkdir -p "$out" runs/eval runs/sys2
 export PYTHONPATH="$PWD${PYTHONPATH:+:$PYTHONPATH}" PYTHONUNBUFFERED=1

@@ -114,13 +114,13 @@ def _take_counting(task: Task, progress: Progress) -> tuple[Task, _Listener]:
     (concurrent collections get their own); `_return_counting` gives it back."""
     with _idle_lock:
         idle = _idle_counting.get(task)
-        held = idle.pop() if idle else None
-        if held is None:
+        if idle:
+            held = idle.pop()
+        else:  # building one only wraps `step`: nothing is traced under the lock
             slot = _made_counting.get(task, 0)
             _made_counting[task] = slot + 1
-    if held is None:
-        listener = _Listener()
-        held = _counting(task, listener, slot), listener
+            listener = _Listener()
+            held = _counting(task, listener, slot), listener
     held[1].progress = progress
     return held
 

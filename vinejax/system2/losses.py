@@ -97,7 +97,7 @@ def lambda_targets(reward, terminal, next_value, valid, gamma: float, lam: float
     def back(y_next, x):
         r, term, v_next, more = x
         boot = jnp.where(more, (1.0 - lam) * v_next + lam * y_next, v_next)
-        y = jnp.where(term, r, gamma * boot)
+        y = td_targets(r, term, boot, gamma)
         return y, y
 
     columns = (reward.T, terminal.T, next_value.T, has_next.T)
