@@ -363,7 +363,7 @@ def test_a_second_collection_of_the_same_shapes_compiles_nothing(original, tmp_p
 
 
 def test_one_batch_reports_its_rate_without_claiming_a_first_batch(tmp_path):
-    # one step more than TINY: a rollout this process has not compiled, so the compile shows
+    # the compile is announced as it starts, whether it compiles or loads from the cache
     code, out, err = run(
         ["collect", "--episodes", 1, *TINY, "--steps", 41, "--out", tmp_path / "one"]
     )

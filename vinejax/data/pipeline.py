@@ -166,23 +166,26 @@ def format_progress(p: Progress) -> str:
 
 
 class _Reporter:
-    """Writes progress lines: rewritten in place on a terminal, every REPORT_EVERY_S else."""
+    """Writes progress lines: rewritten in place on a terminal, every REPORT_EVERY_S else.
+    The batch's worker thread may report too (a compile starting), hence the lock."""
 
     def __init__(self, stream):
         self.stream = stream
         self.tty = stream is not None and getattr(stream, "isatty", lambda: False)()
         self.last = -float("inf")
+        self.lock = threading.Lock()
 
     def __call__(self, p: Progress, force: bool = False) -> None:
         if self.stream is None:
             return
-        now = time.perf_counter()
-        if not force and now - self.last < (0.5 if self.tty else REPORT_EVERY_S):
-            return
-        self.last = now
-        line = format_progress(p)
-        self.stream.write(f"\r{line:100}" if self.tty else line + "\n")
-        self.stream.flush()
+        with self.lock:
+            now = time.perf_counter()
+            if not force and now - self.last < (0.5 if self.tty else REPORT_EVERY_S):
+                return
+            self.last = now
+            line = format_progress(p)
+            self.stream.write(f"\r{line:100}" if self.tty else line + "\n")
+            self.stream.flush()
 
     def end(self) -> None:
         if self.stream is not None and self.tty:
@@ -281,6 +284,7 @@ def collect_dataset(
         idx, args = batch_args(b, lo)
         if mesh is None and program is None:
             state.phase = "compiling the rollout"
+            report(state, force=True)  # at once: a compile can take minutes (MJX)
             t0 = time.perf_counter()
             program = collect.rollout.lower(
                 sim_task, params, *args, n_steps=n_steps, record=True
