@@ -23,7 +23,9 @@ Metrics of one (run, dataset), each over the held-out D_sys2 rows named:
   the same against the held-out episodes' own outcomes. V also reads s0, the episode's
   first observation, which can show what the level-1 truth averages over (object sizes,
   poses); where V is calibrated against the outcomes but not against the truth, it knows
-  more than the truth's conditioning, rather than less.
+  more than the truth's conditioning, rather than less. value_ece_episode (with
+  --episode-truth): the same against level 2, each held-out episode's own P_mix from the
+  state it started from (`truth.episode_table`), which conditions on what s0 can show.
 - value_spearman: Spearman correlation, over (configuration, first edge) groups, between
   the mean V of the first-step children n_1 and their P_mix (value_spearman_best: P_best).
 Tree and Chain train no value: their rows carry the world-model metrics only. They train
@@ -48,6 +50,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from eval.truth import load_or_make_episodes as episode_truth
 from eval.truth import node_truth
 from vinejax import checkpoint
 from vinejax.data import datasets
@@ -227,13 +230,16 @@ def schedule_weights(ds: datasets.Dataset) -> dict:
     return {c: {p: n / sum(per.values()) for p, n in per.items()} for c, per in out.items()}
 
 
-def row_truth(ds: datasets.Dataset, table, truth: dict, weights: dict) -> dict:
+def row_truth(ds: datasets.Dataset, table, truth: dict, weights: dict, own=None) -> dict:
     """Per table row: its node's P_mix and P_best (nan where unknown), whether its recorded
-    edges so far are its plan (aligned), k, and the (configuration, first edge) group."""
+    edges so far are its plan (aligned), k, and the (configuration, first edge) group.
+    own: level-2 tables of episodes (`truth.episode_table`); "own" is then each row's P_mix
+    from its episode's own initial state (nan for episodes without one)."""
     task = registry.get(ds.manifest["task"])
     ep = ds.episodes
     e, k = np.asarray(table.episode), np.asarray(table.k)
     mix, best = np.full(len(e), np.nan), np.full(len(e), np.nan)
+    mine = np.full(len(e), np.nan)
     aligned = np.zeros(len(e), bool)
     group = []
     for i, (ei, ki) in enumerate(zip(e, k)):
@@ -243,9 +249,12 @@ def row_truth(ds: datasets.Dataset, table, truth: dict, weights: dict) -> dict:
         if ki > plan_len or not np.array_equal(ep.edge[ei, :ki], plan[:ki]):
             continue
         aligned[i] = True
+        prefix, w = plan[:ki].tolist(), weights.get(config, {})
         if config in truth:
-            mix[i], best[i] = node_truth(truth[config], weights.get(config, {}), plan[:ki].tolist())
-    return {"mix": mix, "best": best, "aligned": aligned, "k": k, "group": group}
+            mix[i], best[i] = node_truth(truth[config], w, prefix)
+        if own is not None and str(int(ei)) in own:
+            mine[i] = node_truth(own[str(int(ei))], w, prefix)[0]
+    return {"mix": mix, "best": best, "own": mine, "aligned": aligned, "k": k, "group": group}
 
 
 # ----------------------------------------------------------------------------- one evaluation
@@ -272,10 +281,18 @@ def _eval_buckets(cfg: training.TrainConfig, table) -> tuple[int, ...]:
 
 
 def evaluate(
-    params, cfg: training.TrainConfig, stats, ds, episodes, truth, weights, batch: int = BATCH
+    params,
+    cfg: training.TrainConfig,
+    stats,
+    ds,
+    episodes,
+    truth,
+    weights,
+    batch: int = BATCH,
+    own_truth: dict | None = None,
 ) -> dict:
     """The metrics (module docstring) of one model on the given episodes of a dataset
-    (batch: rows per model call)."""
+    (batch: rows per model call; own_truth: level-2 tables of some of the episodes)."""
     table = datasets.sys2_table(ds, episodes)
     n_rows = int(table.episode.shape[0])
     rows = np.arange(n_rows)
@@ -304,13 +321,21 @@ def evaluate(
     if variants.successful_only(cfg.variant):
         return {**out, "value_ece": None, "value_spearman": None}
     v = node_values(params, cfg.model, stats, table, rows, buckets, batch)
-    t = row_truth(ds, table, truth, weights)
+    t = row_truth(ds, table, truth, weights, own_truth)
     known = np.isfinite(t["mix"])
     success = np.asarray(ep.success, np.float64)[e]  # each row's episode outcome
     first = known & (t["k"] == 1)
     rho, groups = _grouped_spearman(v, t["mix"], t["group"], first)
     rho_best, _ = _grouped_spearman(v, t["best"], t["group"], first)
     keep_best = np.isfinite(t["best"])
+    own = known & np.isfinite(t["own"])
+    level2 = {}
+    if own.any():
+        level2 = {
+            "value_ece_episode": expected_calibration_error(v[own], t["own"][own]),
+            "n_nodes_episode": int(own.sum()),
+            "truth_episode_mean": float(t["own"][own].mean()),
+        }
     return {
         **out,
         "value_ece": expected_calibration_error(v[known], t["mix"][known]),
@@ -323,6 +348,7 @@ def evaluate(
         "n_spearman_groups": groups,
         "v_mean": float(v[known].mean()),
         "truth_mean": float(t["mix"][known].mean()),
+        **level2,
     }
 
 
@@ -369,8 +395,22 @@ def main(argv=None) -> int:
     ap.add_argument("--truth", nargs="+", required=True, help="seen=JSON [unseen=JSON]")
     ap.add_argument("--out", default=str(REPO / "eval/results/system2.json"))
     ap.add_argument("--batch", type=int, default=BATCH, help="rows per model call")
+    ap.add_argument(
+        "--episode-truth",
+        nargs="+",
+        default=[],
+        help="seen=JSON [unseen=JSON]: level-2 tables of the held-out episodes (made there "
+        "if absent or made for other episodes; minutes of simulation)",
+    )
+    ap.add_argument("--episode-n", type=int, default=8, help="level 2: operators per path")
+    ap.add_argument(
+        "--episode-max", type=int, default=0, help="level 2 of the first N held-out episodes only"
+    )
     args = ap.parse_args(argv)
     data, truth_files = _pairs(args.data, "--data"), _pairs(args.truth, "--truth")
+    own_files = _pairs(args.episode_truth, "--episode-truth")
+    if args.episode_n < 1 or args.episode_max < 0:
+        raise SystemExit(f"--episode-n {args.episode_n} / --episode-max {args.episode_max}")
     if "seen" not in data:
         raise SystemExit("--data needs seen=DIR (the dataset the runs were trained on)")
     out = Path(args.out)
@@ -389,6 +429,11 @@ def main(argv=None) -> int:
             episodes = (
                 training.split_episodes(ds, cfg)[1] if split == "seen" else np.arange(len(ds))
             )
+            own = None
+            if split in own_files:
+                some = episodes[: args.episode_max or None]
+                sim = registry.get(args.task).make_params(engine=ds.manifest["info"]["engine"])
+                own = episode_truth(own_files[split], ds, some, sim, args.episode_n)
             m = evaluate(
                 params,
                 cfg,
@@ -398,6 +443,7 @@ def main(argv=None) -> int:
                 truths.get(split, {}),
                 schedule_weights(ds),
                 args.batch,
+                own,
             )
             shared = ("Tree", "Chain") if variants.successful_only(cfg.variant) else ("Full",)
             for variant in shared:

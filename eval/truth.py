@@ -34,11 +34,12 @@ import sys
 from pathlib import Path
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 
 from vinejax import io
-from vinejax.data import ground_truth
-from vinejax.envs import registry
+from vinejax.data import collect, datasets, ground_truth, pipeline
+from vinejax.envs import base, registry
 
 SCHEMA = 1
 
@@ -166,6 +167,107 @@ def node_truth(paths: dict, weights: dict, prefix) -> tuple[float, float]:
             p = r["successes"] / alive
             best = p if np.isnan(best) else max(best, p)
     return (num / den if den > 0 else float("nan")), best
+
+
+# ----------------------------------------------------------------------------- level 2 of episodes
+
+
+def initial_states(ds, episodes, params) -> base.EnvState:
+    """The states the dataset's episodes (indices) started from, hidden variation included,
+    reproduced from its manifest's seed and batch size (`pipeline.episode_keys`). ValueError
+    naming the first episode whose first observation is not the stored one (a set collected
+    by other code or appended to with another seed)."""
+    task = registry.get(ds.manifest["task"])
+    info = ds.manifest["info"]
+    episodes = np.asarray(episodes)
+    keys = pipeline.episode_keys(jax.random.key(info["seed"]), info["batch_size"], episodes)
+    configs = jnp.asarray(ds.episodes.config_id[episodes])
+    reset = jax.jit(jax.vmap(lambda k, c: collect.reset_of(task, params, k, c)))
+    states = reset(keys, configs)
+    stored = ds.frames.obs[datasets.frame_start(ds.record)[episodes]]
+    off = ~np.isclose(np.asarray(states.obs), stored, atol=1e-4).all(-1)
+    if off.any():
+        raise ValueError(
+            f"{ds.root}: episode {int(episodes[off][0])} does not start where its collection "
+            f"(seed {info['seed']}, batch {info['batch_size']}) resets to"
+        )
+    return states
+
+
+def episode_table(ds, episodes, params, n: int, seed: int = 0, progress=sys.stderr) -> dict:
+    """{episode: {path: {"plan", **Rate}}}: level 2 of each episode (indices into ds), n
+    fresh operators along every path of its configuration from the state it started from
+    (its own hidden variation and placement), noise from fold_in(key(seed), episode), so an
+    episode's entry does not depend on which others are asked for. The entry of an episode
+    reads as a configuration's entry of a truth table (`node_truth`)."""
+    task = registry.get(ds.manifest["task"])
+    episodes = np.asarray(episodes)
+    states = initial_states(ds, episodes, params)
+    key = jax.random.key(seed)
+    paths = []  # per episode: (names, plans [P, K, 3], plan_lens [P]) of its configuration
+    for c in ds.episodes.config_id[episodes]:
+        names, plans = zip(*task.paths(task.config(task.config_names[int(c)])))
+        paths.append((names, *(np.stack([np.asarray(x[i]) for x in plans]) for i in (0, 1))))
+    table = {}
+    # one batched simulation per number of paths (configurations of a family may differ)
+    for n_paths in sorted({len(names) for names, _, _ in paths}):
+        mine = np.array([i for i, p in enumerate(paths) if len(p[0]) == n_paths])
+        rates = ground_truth.from_states(
+            task,
+            params,
+            jax.tree.map(lambda a, mine=mine: a[mine], states),
+            np.stack([paths[i][1] for i in mine]),
+            np.stack([paths[i][2] for i in mine]),
+            n,
+            jax.vmap(lambda i: jax.random.fold_in(key, i))(jnp.asarray(episodes[mine])),
+        )
+        for i, per_path in zip(mine, rates):
+            names, plan, plan_len = paths[i]
+            table[str(int(episodes[i]))] = {
+                name: {"plan": plan[p][: plan_len[p]].tolist(), **dataclasses.asdict(r)}
+                for p, (name, r) in enumerate(zip(names, per_path))
+            }
+        if progress is not None:
+            progress.write(f"episode truth {task.name}: {len(table)}/{len(episodes)} episodes\n")
+            progress.flush()
+    return table
+
+
+def load_or_make_episodes(path, ds, episodes, params, n: int, seed: int = 0, progress=sys.stderr):
+    """`episode_table` of `path` if made for the same dataset (its shards' hashes),
+    episodes, n, seed, engine and simulation source; otherwise made and written there."""
+    key = {
+        "schema": SCHEMA,
+        "family": ds.manifest["task"],
+        "dataset": [shard["sha256"] for shard in ds.manifest["shards"]],
+        "episodes": hashlib.sha256(np.asarray(episodes, np.int64).tobytes()).hexdigest(),
+        "n": n,
+        "seed": seed,
+        "engine": params.engine,
+        "simulation": simulation_digest(),
+    }
+    path = Path(path)
+    if path.exists():
+        old = json.loads(path.read_text())
+        if old.get("key") == key:
+            return old["episodes"]
+        if progress is not None:
+            progress.write(f"{path}: made for another dataset or settings; remaking\n")
+    t = datetime.datetime.now(datetime.UTC)
+    table = episode_table(ds, episodes, params, n, seed, progress)
+    seconds = (datetime.datetime.now(datetime.UTC) - t).total_seconds()
+    io.atomic_write_json(
+        path,
+        {
+            "key": key,
+            "commit": _commit(),
+            "date": t.isoformat(timespec="seconds"),
+            "seconds": seconds,
+            "argv": sys.argv,
+            "episodes": table,
+        },
+    )
+    return table
 
 
 # ----------------------------------------------------------------------------- main

@@ -9,6 +9,7 @@ seconds, what reaches the terminal) run `python -m vinejax.cli`.
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import hashlib
 import io
 import json
@@ -25,6 +26,7 @@ import numpy as np
 import pytest
 from monitoring import jax_events
 
+from eval import truth
 from vinejax import cli
 from vinejax.data import datasets, pipeline
 from vinejax.envs import plug
@@ -360,6 +362,22 @@ def test_a_second_collection_of_the_same_shapes_compiles_nothing(original, tmp_p
     assert "/jax/core/compile/backend_compile_duration" not in events
     shards = lambda hashes: {k: v for k, v in hashes.items() if k != "manifest.json"}
     assert shards(files(tmp_path / "again")) == shards(original[1])  # the same shards
+
+
+def test_every_episode_restarts_from_its_collections_seed(original):
+    """What the level-2 truth of held-out episodes simulates from (eval/truth.py): the
+    states the episodes started from, here of two batches, from the manifest's seed and
+    batch size; another seed is refused, naming the episode."""
+    ds = datasets.load(original[0])
+    params = plug.make_params(engine="c", threads=1)
+    states = truth.initial_states(ds, [1, 0], params)
+    stored = ds.frames.obs[datasets.frame_start(ds.record)[[1, 0]]]
+    np.testing.assert_allclose(np.asarray(states.obs), stored, atol=1e-4)
+    assert not np.allclose(stored[0], stored[1])  # two placements: the batch key matters
+    info = {**ds.manifest["info"], "seed": 1}
+    other = dataclasses.replace(ds, manifest={**ds.manifest, "info": info})
+    with pytest.raises(ValueError, match="episode 1 does not start where"):
+        truth.initial_states(other, [1, 0], params)
 
 
 def test_one_batch_reports_its_rate_without_claiming_a_first_batch(tmp_path):

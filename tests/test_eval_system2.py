@@ -171,6 +171,24 @@ def test_node_truth_of_a_prefix_no_path_begins_with_is_nan():
     assert all(np.isnan(x) for x in T.node_truth(PATHS, WEIGHTS, [[3, 3, 3]]))
 
 
+def test_rows_read_level_2_from_their_own_episode_and_level_1_from_their_configuration():
+    """Episode 0 has a level-2 table (path "a" certain to fail there), episode 1 none."""
+    plan = np.array([[[0, 1, 0], [1, 1, 0]]] * 2)
+    episodes = types.SimpleNamespace(
+        plan=plan, plan_len=np.array([2, 2]), config_id=np.array([0, 0]), edge=plan
+    )
+    ds = types.SimpleNamespace(manifest={"task": "plug"}, episodes=episodes)
+    table = types.SimpleNamespace(episode=np.array([0, 0, 1]), k=np.array([0, 1, 1]))
+    config = plug.CONFIG_NAMES[0]
+    doomed = {**PATHS, "a": {**PATHS["a"], "successes": 0, "reached": [10, 0, 0]}}
+    t = E.row_truth(ds, table, {config: PATHS}, {config: WEIGHTS}, own={"0": doomed})
+    level1 = [T.node_truth(PATHS, WEIGHTS, p)[0] for p in ([], [[0, 1, 0]], [[0, 1, 0]])]
+    np.testing.assert_allclose(t["mix"], level1)
+    assert t["own"][0] == pytest.approx(0.25 * 0.0 + 0.25 * 0.2 + 0.5 * 0.5)
+    assert t["own"][1] == pytest.approx(0.2)  # after the first edge only "b" is alive
+    assert np.isnan(t["own"][2])
+
+
 def test_a_truth_table_of_other_simulation_source_is_remade(tmp_path, monkeypatch):
     assert len(T.simulation_digest()) == 64
     made = []

@@ -174,3 +174,23 @@ def test_ground_truth_continuations_follow_the_prefix_and_agree_with_empirical_r
     )
     assert push.n == leave.n == N // 2
     assert push.p >= 0.75 and leave.p <= 0.2, (push, leave)
+
+
+def test_level_2_of_several_states_is_level_2_of_each(drawer_env):
+    """from_states runs the states' continuations in fixed batches (here two of N): each
+    state's Rates are from_state's with its own key, whatever the batch mates."""
+    _, nominal, _, _ = drawer_env
+    config = drawer.CONFIG_NAMES.index("seen/B/box/salmon")
+    reset = jax.jit(jax.vmap(drawer.reset, in_axes=(None, 0, None)))
+    states = reset(nominal, jax.random.split(jax.random.key(5), 2), config)
+    plans, lens = (np.stack(x) for x in zip(*(drawer.plan(s) for s in ("push", "pick"))))
+    keys = jax.random.split(jax.random.key(7), 2)
+    both = ground_truth.from_states(
+        drawer, nominal, states, np.stack([plans] * 2), np.stack([lens] * 2), N // 2, keys, N
+    )
+    for e in range(2):
+        state = jax.tree.map(lambda a, e=e: a[e], states)
+        alone = ground_truth.from_state(drawer, nominal, state, plans, lens, N // 2, keys[e])
+        assert both[e] == alone, (e, both[e], alone)
+    with pytest.raises(ValueError, match="disagree"):
+        ground_truth.from_states(drawer, nominal, states, plans[None], lens[None], 1, keys)

@@ -52,9 +52,14 @@ def take_over(params, state, key, profile, plan, plan_len):
     ), op
 
 
+def reset_of(task, params, key, config_id) -> base.EnvState:
+    """The state an episode of rollout key `key` starts from (what `rollout` resets to)."""
+    return task.reset(params, jax.random.split(key)[0], config_id)
+
+
 def _start(task, params, key, config_id, profile, plan, plan_len):
-    k_env, k_op = jax.random.split(key)
-    return take_over(params, task.reset(params, k_env, config_id), k_op, profile, plan, plan_len)
+    k_op = jax.random.split(key)[1]
+    return take_over(params, reset_of(task, params, key, config_id), k_op, profile, plan, plan_len)
 
 
 def _tick(task, params, state, op):

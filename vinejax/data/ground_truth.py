@@ -7,7 +7,7 @@ Two levels (what the value-calibration metrics compare a learned V against):
    along each continuation, from fresh episodes whose hidden variation (`EnvParams.hidden`)
    and operator noise are drawn as in collection. `path_rates` is the same over whole
    paths and several configurations: the per-path tables of the benchmarks.
-2. `from_state`: for diagnosis. From one stored state of an episode (its actual hidden
+2. `from_state` / `from_states`: from stored states of episodes (their actual hidden
    variation, carried in `state.info`), the probability that fresh operators succeed
    along each continuation (`collect.take_over` + `collect.simulate`).
 
@@ -171,26 +171,56 @@ def from_state(task, params, state: base.EnvState, plans, plan_lens, n: int, key
     """Level 2: n episodes per continuation plan (plans [P, K, 3], plan_lens [P]) from one
     environment's stored, unfinished state, each with a fresh operator (profiles cycled,
     noise from key); the hidden variation is the state's own. Rates named "0".."P-1"."""
-    task = registry.get(task)
-    if bool(state.done):
-        raise ValueError("from_state needs a state whose episode is not over")
+    one = jax.tree.map(lambda a: jnp.asarray(a)[None], state)
     plans, plan_lens = np.asarray(plans, np.int32), np.asarray(plan_lens, np.int32)
-    p = len(plans)
-    path_ids = np.repeat(np.arange(p, dtype=np.int32), n)
-    profiles = ops.profile_batch(jnp.asarray(np.tile(np.arange(n), p) % len(ops.PROFILE_NAMES)))
-    copies = jax.tree.map(lambda a: jnp.broadcast_to(a, (p * n,) + jnp.shape(a)), state)
-    start = jax.vmap(
-        lambda s, k, prof, plan, plen: collect.take_over(params, s, k, prof, plan, plen)
-    )
-    states, op = start(
-        copies,
-        jax.random.split(key, p * n),
-        profiles,
-        jnp.asarray(plans[path_ids]),
-        jnp.asarray(plan_lens[path_ids]),
-    )
-    out, _ = collect.simulate(task, params, states, op, params.max_steps)
+    return from_states(task, params, one, plans[None], plan_lens[None], n, key[None])[0]
+
+
+def from_states(task, params, states: base.EnvState, plans, plan_lens, n: int, keys, batch=256):
+    """`from_state` of E states at once: states [E], plans [E, P, K, 3] and plan_lens [E, P]
+    (the continuations of each), keys [E] (one per state), run in batches of `batch`
+    episodes. Returns [E][P] Rates named "0".."P-1". State e's episodes draw their noise
+    from keys[e] alone, so its Rates are `from_state`'s whatever the other states."""
+    task = registry.get(task)
+    plans, plan_lens = np.asarray(plans, np.int32), np.asarray(plan_lens, np.int32)
+    e, p = plan_lens.shape
+    if plans.shape[:2] != (e, p) or len(keys) != e or jax.tree.leaves(states)[0].shape[0] != e:
+        raise ValueError(
+            f"states, keys ({len(keys)}), plans {plans.shape} and plan_lens {plan_lens.shape} "
+            "disagree on the number of states or paths"
+        )
+    if np.asarray(states.done).any():
+        raise ValueError("from_states needs states whose episodes are not over")
+    total = e * p * n
+    job = np.arange(total)
+    source, path, rep = job // (p * n), (job // n) % p, job % n
+    job_keys = jax.vmap(lambda k: jax.random.split(k, p * n))(keys).reshape(total)
+    profiles = rep % len(ops.PROFILE_NAMES)
+    size = min(batch, total)
+    start = jax.jit(jax.vmap(collect.take_over, in_axes=(None, 0, 0, 0, 0, 0)))
+    success, cause, edges = [], [], []
+    for lo in range(0, total, size):
+        idx = np.arange(lo, lo + size) % total  # the last batch padded, the repeats dropped
+        take = jnp.asarray(source[idx])
+        copies = jax.tree.map(lambda a, take=take: a[take], states)
+        state, op = start(
+            params,
+            copies,
+            job_keys[idx],
+            ops.profile_batch(jnp.asarray(profiles[idx], jnp.int32)),
+            jnp.asarray(plans[source[idx], path[idx]]),
+            jnp.asarray(plan_lens[source[idx], path[idx]]),
+        )
+        out, _ = collect.simulate(task, params, state, op, params.max_steps)
+        keep = slice(0, min(size, total - lo))
+        success.append(np.asarray(out.success)[keep])
+        cause.append(np.asarray(out.cause)[keep])
+        edges.append(np.asarray(out.edges_done)[keep])
+    success, cause, edges = map(np.concatenate, (success, cause, edges))
     names = tuple(str(i) for i in range(p))
-    success, cause, edges = (np.asarray(a) for a in (out.success, out.cause, out.edges_done))
     causes = base.failure_causes(task)
-    return _rates(names, path_ids, success, cause, causes, edges, plan_lens)
+    return [
+        _rates(names, path[mine], success[mine], cause[mine], causes, edges[mine], plan_lens[i])
+        for i in range(e)
+        for mine in [source == i]
+    ]

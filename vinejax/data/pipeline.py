@@ -221,6 +221,19 @@ def _in_worker(fn, progress: Progress, report: _Reporter):
     return box["out"]
 
 
+def batch_key(key: jax.Array, b: int) -> jax.Array:
+    """The key of a collection's batch b; its episodes take split(batch_key, batch_size)."""
+    return jax.random.fold_in(key, b)
+
+
+def episode_keys(key: jax.Array, batch_size: int, episodes) -> jax.Array:
+    """[len(episodes)] rollout keys that `collect_dataset(key=key, batch_size=batch_size)`
+    gave these episodes (indices into its schedule): what reproduces one of them."""
+    episodes = np.asarray(episodes, np.int64)
+    keys = {b: jax.random.split(batch_key(key, b), batch_size) for b in set(episodes // batch_size)}
+    return jnp.stack([keys[i // batch_size][i % batch_size] for i in episodes])
+
+
 def collect_dataset(
     task,
     schedule: collect.Schedule,
@@ -277,7 +290,7 @@ def collect_dataset(
 
     def batch_args(b, lo):
         idx = np.arange(lo, lo + batch_size) % n  # pad the last batch with repeats
-        return idx, schedule.rollout_inputs(jax.random.fold_in(key, b), idx)
+        return idx, schedule.rollout_inputs(batch_key(key, b), idx)
 
     def run_batch(b, lo, hi):
         nonlocal program
