@@ -1,5 +1,5 @@
-"""Ground truth level 1 for the System 2 evaluation: a cached table of per-path outcomes,
-and the success probability of a node from it.
+"""Ground truth for the System 2 evaluation: cached tables of per-path outcomes, and the
+success probability of a node from them.
 
 Level 1 (`vinejax.data.ground_truth.continuations`) simulates every continuation of a
 (configuration, prefix) from fresh episodes, so the continuations of any prefix are a
@@ -21,6 +21,12 @@ and the best continuation's is P_best(c, z_k) = max_pi s_pi / reached_pi[k].
 The table (`truth_table`) is a JSON file: per configuration, per path, its plan and Rate,
 with provenance; `load_or_make` reuses a file made with the same family, configurations,
 n, seed and engine by the same simulation source (`simulation_digest`).
+
+Level 2 of held-out episodes (`episode_table`): the same per-path Rates, but from the
+state each episode started from (its placement and hidden variation, reproduced from the
+collection's seed), so its P_mix conditions on everything s0 can show. V reads s0, so
+this is the reference that asks no less of V than V is given; level 1 averages over what
+s0 shows (object sizes, poses), and a V sharper than level 1 is not miscalibrated for it.
 """
 
 from __future__ import annotations
@@ -109,19 +115,18 @@ def _key(task, params, configs, n: int, seed: int) -> dict:
     }
 
 
-def load_or_make(path, task, params, configs, n: int, seed: int = 0, progress=sys.stderr) -> dict:
-    """The truth table of `path` if it was made for the same (family, configs, n, seed,
-    engine, simulation source); otherwise made afresh (`truth_table`) and written there atomically."""
-    key = _key(task, params, configs, n, seed)
+def _cached(path, key: dict, field: str, make, progress) -> dict:
+    """The `field` of the JSON file at `path` if it was made for `key`; otherwise make()'s
+    result, written there atomically with its key and provenance."""
     path = Path(path)
     if path.exists():
         old = json.loads(path.read_text())
         if old.get("key") == key:
-            return old["configs"]
+            return old[field]
         if progress is not None:
             progress.write(f"{path}: made for {old.get('key')}; remaking for {key}\n")
     t = datetime.datetime.now(datetime.UTC)
-    table = truth_table(task, params, configs, n, seed, progress)
+    made = make()
     io.atomic_write_json(
         path,
         {
@@ -130,10 +135,18 @@ def load_or_make(path, task, params, configs, n: int, seed: int = 0, progress=sy
             "date": t.isoformat(timespec="seconds"),
             "seconds": (datetime.datetime.now(datetime.UTC) - t).total_seconds(),
             "argv": sys.argv,
-            "configs": table,
+            field: made,
         },
     )
-    return table
+    return made
+
+
+def load_or_make(path, task, params, configs, n: int, seed: int = 0, progress=sys.stderr) -> dict:
+    """The truth table of `path` if it was made for the same (family, configs, n, seed,
+    engine, simulation source); otherwise made afresh (`truth_table`) and written there atomically."""
+    key = _key(task, params, configs, n, seed)
+    make = lambda: truth_table(task, params, configs, n, seed, progress)
+    return _cached(path, key, "configs", make, progress)
 
 
 # ----------------------------------------------------------------------------- node truth
@@ -246,28 +259,8 @@ def load_or_make_episodes(path, ds, episodes, params, n: int, seed: int = 0, pro
         "engine": params.engine,
         "simulation": simulation_digest(),
     }
-    path = Path(path)
-    if path.exists():
-        old = json.loads(path.read_text())
-        if old.get("key") == key:
-            return old["episodes"]
-        if progress is not None:
-            progress.write(f"{path}: made for another dataset or settings; remaking\n")
-    t = datetime.datetime.now(datetime.UTC)
-    table = episode_table(ds, episodes, params, n, seed, progress)
-    seconds = (datetime.datetime.now(datetime.UTC) - t).total_seconds()
-    io.atomic_write_json(
-        path,
-        {
-            "key": key,
-            "commit": _commit(),
-            "date": t.isoformat(timespec="seconds"),
-            "seconds": seconds,
-            "argv": sys.argv,
-            "episodes": table,
-        },
-    )
-    return table
+    make = lambda: episode_table(ds, episodes, params, n, seed, progress)
+    return _cached(path, key, "episodes", make, progress)
 
 
 # ----------------------------------------------------------------------------- main
