@@ -20,12 +20,15 @@ Metrics of one (run, dataset), each over the held-out D_sys2 rows named:
   (`truth.node_truth`, P_mix), over every node whose recorded edges so far are its plan
   (segmentation recovered them); value_ece_best: the same against the best
   continuation's P_best (what an optimistic tau_e > 0.5 leans to); value_ece_outcomes:
-  the same against the held-out episodes' own outcomes. V also reads s0, the episode's
-  first observation, which can show what the level-1 truth averages over (object sizes,
-  poses); where V is calibrated against the outcomes but not against the truth, it knows
-  more than the truth's conditioning, rather than less. value_ece_episode (with
-  --episode-truth): the same against level 2, each held-out episode's own P_mix from the
-  state it started from (`truth.episode_table`), which conditions on what s0 can show.
+  the same against the held-out episodes' own outcomes; value_ece_episode (with
+  --episode-truth): against level 2, each held-out episode's own P_mix from the state it
+  started from (`truth.episode_table`). V reads s0, the episode's first observation, and
+  the nodes so far: level 1 averages over what s0 shows (object sizes, poses), level 2
+  over how the edges so far went, so V can be sharper than either. Only a reference that
+  conditions on all V reads has E[reference | V] = E[outcome | V]; the outcomes do, so
+  value_ece_outcomes is the calibration proper (with the sampling noise of n_nodes
+  Bernoulli outcomes); the truths say what a V that knew only the configuration and the
+  prefix (level 1), or also the initial state (level 2), would read.
 - value_spearman: Spearman correlation, over (configuration, first edge) groups, between
   the mean V of the first-step children n_1 and their P_mix (value_spearman_best: P_best).
 Tree and Chain train no value: their rows carry the world-model metrics only. They train
