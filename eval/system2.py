@@ -26,8 +26,8 @@ Metrics of one (run, dataset), each over the held-out D_sys2 rows named:
   the nodes so far: level 1 averages over what s0 shows (object sizes, poses), level 2
   over how the edges so far went, so V can be sharper than either. Only a reference that
   conditions on all V reads has E[reference | V] = E[outcome | V]; the outcomes do, so
-  value_ece_outcomes is the calibration proper (with the sampling noise of n_nodes
-  Bernoulli outcomes); the truths say what a V that knew only the configuration and the
+  value_ece_outcomes is the calibration proper, beside value_ece_outcomes_floor, what a
+  calibrated V would score against as many outcomes (`ece_floor`); the truths say what a V that knew only the configuration and the
   prefix (level 1), or also the initial state (level 2), would read.
 - value_spearman: Spearman correlation, over (configuration, first edge) groups, between
   the mean V of the first-step children n_1 and their P_mix (value_spearman_best: P_best).
@@ -81,6 +81,17 @@ def expected_calibration_error(v, p, bins: int = ECE_BINS) -> float:
         hit = b == i
         total += hit.sum() * abs(v[hit].mean() - p[hit].mean())
     return float(total / len(v))
+
+
+def ece_floor(v, draws: int = 200, seed: int = 0) -> float:
+    """Mean ECE of V against outcomes drawn Bernoulli(V), independently per node: what a
+    perfectly calibrated V scores against as many outcomes (a lower bound of the noise in
+    value_ece_outcomes, whose nodes of one episode share its outcome)."""
+    v = np.asarray(v, np.float64)
+    rng = np.random.default_rng(seed)
+    return float(
+        np.mean([expected_calibration_error(v, rng.random(len(v)) < v) for _ in range(draws)])
+    )
 
 
 def ranks(x) -> np.ndarray:
@@ -344,6 +355,7 @@ def evaluate(
         "value_ece": expected_calibration_error(v[known], t["mix"][known]),
         "value_ece_best": expected_calibration_error(v[keep_best], t["best"][keep_best]),
         "value_ece_outcomes": expected_calibration_error(v[known], success[known]),
+        "value_ece_outcomes_floor": ece_floor(v[known]),
         "value_spearman": rho,
         "value_spearman_best": rho_best,
         "n_nodes": int(known.sum()),

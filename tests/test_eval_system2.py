@@ -33,6 +33,19 @@ def test_ece_is_zero_when_v_is_the_truth_within_each_bin_and_sees_bias():
     assert E.expected_calibration_error(v, v - 0.05) == pytest.approx(0.05)
 
 
+def test_ece_floor_is_what_a_calibrated_v_scores_and_shrinks_with_more_nodes():
+    v = np.linspace(0.02, 0.98, 50)
+    few, many = E.ece_floor(v), E.ece_floor(np.tile(v, 40))
+    assert 0 < many < few < 0.2
+    # by hand for one node at V = 0.5 in its own bin: |0.5 - outcome| = 0.5 whatever it is
+    assert E.ece_floor([0.5], draws=20) == pytest.approx(0.5)
+    # a calibrated V's ECE against its own Bernoulli outcomes sits at the floor
+    rng = np.random.default_rng(3)
+    big = np.tile(v, 40)
+    seen = [E.expected_calibration_error(big, rng.random(len(big)) < big) for _ in range(50)]
+    assert np.mean(seen) == pytest.approx(many, rel=0.25)
+
+
 def test_ece_refuses_mismatched_inputs():
     with pytest.raises(ValueError, match="equal"):
         E.expected_calibration_error([0.1, 0.2], [0.1])
