@@ -211,8 +211,8 @@ class CEngine:
             warnings[:] = 0
             if substeps == 0:
                 mujoco.mj_forward(m, d)
-            else:
-                mujoco.mj_step(m, d, substeps)
+            for _ in range(substeps):
+                mujoco.mj_step(m, d)
             # an unstable state is reset by MuJoCo and stepped on; its result is discarded
             unstable[i] = gave_up.any()
             out["time"][i] = d.time
