@@ -27,8 +27,9 @@ Metrics of one (run, dataset), each over the held-out D_sys2 rows named:
   over how the edges so far went, so V can be sharper than either. Only a reference that
   conditions on all V reads has E[reference | V] = E[outcome | V]; the outcomes do, so
   value_ece_outcomes is the calibration proper, beside value_ece_outcomes_floor, what a
-  calibrated V would score against as many outcomes (`ece_floor`); the truths say what a V that knew only the configuration and the
-  prefix (level 1), or also the initial state (level 2), would read.
+  calibrated V would score against as many outcomes (`ece_floor`); the truths say what a
+  V that knew only the configuration and the prefix (level 1), or also the initial state
+  (level 2), would read.
 - value_spearman: Spearman correlation, over (configuration, first edge) groups, between
   the mean V of the first-step children n_1 and their P_mix (value_spearman_best: P_best).
 Tree and Chain train no value: their rows carry the world-model metrics only. They train
@@ -426,14 +427,22 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     data, truth_files = _pairs(args.data, "--data"), _pairs(args.truth, "--truth")
     own_files = _pairs(args.episode_truth, "--episode-truth")
-    if args.episode_n < 1 or args.episode_max < 0:
-        raise SystemExit(f"--episode-n {args.episode_n} / --episode-max {args.episode_max}")
+    if args.episode_n < 1:
+        raise SystemExit(f"--episode-n {args.episode_n}: expected 1 or more operators per path")
+    if args.episode_max < 0:
+        raise SystemExit(f"--episode-max {args.episode_max}: expected 0 (all) or more episodes")
     if "seen" not in data:
         raise SystemExit("--data needs seen=DIR (the dataset the runs were trained on)")
     out = Path(args.out)
     old = json.loads(out.read_text()) if out.exists() else {"rows": [], "runs": []}
     result = {**run_info(), "rows": old["rows"], "runs": old.get("runs", [])}
     sets = {s: datasets.load(d) for s, d in data.items()}
+    # level 2 simulates with the engine that collected each set (one engine per split)
+    sims = {
+        s: registry.get(args.task).make_params(engine=ds.manifest["info"]["engine"])
+        for s, ds in sets.items()
+        if s in own_files
+    }
     truths = {s: json.loads(Path(f).read_text())["configs"] for s, f in truth_files.items()}
     for run_dir in args.runs:
         cfg, params, stats, metrics = load_run(run_dir)
@@ -449,8 +458,7 @@ def main(argv=None) -> int:
             own = None
             if split in own_files:
                 some = episodes[: args.episode_max or None]
-                sim = registry.get(args.task).make_params(engine=ds.manifest["info"]["engine"])
-                own = episode_truth(own_files[split], ds, some, sim, args.episode_n)
+                own = episode_truth(own_files[split], ds, some, sims[split], args.episode_n)
             m = evaluate(
                 params,
                 cfg,

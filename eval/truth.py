@@ -24,9 +24,10 @@ n, seed and engine by the same simulation source (`simulation_digest`).
 
 Level 2 of held-out episodes (`episode_table`): the same per-path Rates, but from the
 state each episode started from (its placement and hidden variation, reproduced from the
-collection's seed), so its P_mix conditions on everything s0 can show. V reads s0, so
-this is the reference that asks no less of V than V is given; level 1 averages over what
-s0 shows (object sizes, poses), and a V sharper than level 1 is not miscalibrated for it.
+collection's seed), so its P_mix conditions on everything s0 can show, which level 1
+averages over (object sizes, poses). It still averages over how the edges so far went,
+which V reads in the nodes: a V sharper than either truth is not miscalibrated for it
+(`eval.system2`, value_ece_outcomes).
 """
 
 from __future__ import annotations
