@@ -14,18 +14,21 @@ so everything stays inside one XLA program. With `c` the data record is
 the kinematic arrays the task code reads (body, geom and site poses), shaped as MJX
 shapes them. A host call (`vinejax.hostcall`: an XLA FFI custom call into Python,
 which, unlike `jax.pure_callback`, leaves the program cacheable) hands a batch of
-them to `CEngine`, which steps each environment in MuJoCo C (`mj_step` per substep)
-on a pool of host threads, one MjModel copy and MjData per thread. Per-environment
+them to `CEngine`, which steps each environment in MuJoCo C (one `mj_step` call of
+all the control period's substeps) on a pool of host threads, one MjModel copy and MjData per thread. Per-environment
 model fields (the geometry a configuration or the hidden variation sets,
 `base.MODEL_FIELDS`) are written into the thread's model before each environment's
 substeps, so one compiled scene serves every configuration, exactly as the
 substituted `mjx.Model` does.
 
 Why mj_step per environment rather than `mujoco.rollout`: the task code needs the
-poses after each control period, which rollout does not return; `mj_step` releases
-the GIL, so threads scale, and reading MjData's poses costs microseconds against the
-~20 us of a physics step. MuJoCo C's poses after `mj_step` are those its last
-substep's forward pass computed, the same convention as `mjx.step`.
+poses and the solver's warm start after each control period, which rollout does not
+return. `mj_step` releases the GIL, so threads scale; what holds it is the Python
+around each environment's step, kept to a few calls (the state in and out as one
+vector with mj_setState / mj_getState, the poses as one block of MjData), ~20 us
+against the ~250 us of a control period's physics. MuJoCo C's poses after `mj_step`
+are those its last substep's forward pass computed, the same convention as
+`mjx.step`.
 
 Divergence: MuJoCo C resets a state whose accelerations blow up (warning
 mjWARN_BADQACC) instead of returning NaN; the engine reports such an environment as
@@ -41,6 +44,7 @@ from __future__ import annotations
 
 import concurrent.futures
 import copy
+import ctypes
 import dataclasses
 import hashlib
 import math
@@ -70,8 +74,18 @@ POSE_FIELDS = (
     "site_xpos",
     "site_xmat",
 )
-_ARRAY_STATE = ("qpos", "qvel", "act", "qacc_warmstart", "ctrl")  # STATE_FIELDS less time
-_READ = _ARRAY_STATE + POSE_FIELDS  # what a call returns besides time
+# the physics state as one vector (mj_getState / mj_setState): its elements in mjtState
+# order, which is STATE_FIELDS' order with time first
+_STATE_SPEC = (
+    mujoco.mjtState.mjSTATE_TIME
+    | mujoco.mjtState.mjSTATE_QPOS
+    | mujoco.mjtState.mjSTATE_QVEL
+    | mujoco.mjtState.mjSTATE_ACT
+    | mujoco.mjtState.mjSTATE_WARMSTART
+    | mujoco.mjtState.mjSTATE_CTRL
+)
+_STATE_ORDER = ("time", "qpos", "qvel", "act", "qacc_warmstart", "ctrl")
+assert sorted(_STATE_ORDER) == sorted(STATE_FIELDS)
 # MuJoCo's warnings for a state it gave up on (and reset): bad qpos, qvel, qacc, adjacent
 _UNSTABLE = slice(int(mujoco.mjtWarning.mjWARN_BADQPOS), int(mujoco.mjtWarning.mjWARN_BADQACC) + 1)
 assert _UNSTABLE.stop - _UNSTABLE.start == 3
@@ -177,47 +191,52 @@ class CEngine:
         outputs are zeros. Returns (state and poses {name: [n, ...] float32}, unstable bool[n]).
         """
         n = state["qpos"].shape[0]
-        # float64 on both sides of the per-environment copies: a plain memcpy each, and one
-        # vectorised conversion per batch
-        state = {k: np.asarray(v, np.float64) for k, v in state.items()}
+        layout = self._scratch[0]
+        # float64 on both sides of the per-environment copies: one vectorised conversion
+        # per batch, and per environment one state vector in, one out and one pose block
+        x = np.concatenate(
+            [
+                np.asarray(state[k], np.float64).reshape(n, c.stop - c.start)
+                for k, c in layout.state_columns.items()
+            ],
+            axis=1,
+        )
         fields = {k: np.asarray(v, np.float64) for k, v in fields.items()}
-        out = {k: np.zeros((n,) + _flat_shape(s)) for k, s in self.shapes.items()}
+        x_out = np.zeros_like(x)
+        poses = np.zeros((n, layout.poses.size))
         unstable = np.zeros(n, bool)
         live = np.arange(n) if frozen is None else np.flatnonzero(~frozen)
         chunks = np.array_split(live, self.threads)
-        work = lambda k: self._run_chunk(k, chunks[k], state, fields, substeps, out, unstable)
+        work = lambda k: self._run_chunk(k, chunks[k], x, fields, substeps, x_out, poses, unstable)
         with self._lock:  # the scratch models and datas are per thread, not per call
             if self._pool is None or len(live) <= 1:
                 for k in range(len(chunks)):
                     work(k)
             else:
                 list(self._pool.map(work, range(len(chunks))))
-        out = {k: v.reshape((n,) + self.shapes[k]).astype(np.float32) for k, v in out.items()}
+        out = {k: x_out[:, c] for k, c in layout.state_columns.items()}
+        out |= {k: poses[:, c] for k, c in layout.pose_columns.items()}
+        out = {k: out[k].reshape((n,) + s).astype(np.float32) for k, s in self.shapes.items()}
         return out, unstable
 
-    def _run_chunk(self, k, envs, state, fields, substeps, out, unstable) -> None:
-        m, d, views = self._scratch[k]
+    def _run_chunk(self, k, envs, x, fields, substeps, x_out, poses, unstable) -> None:
+        scratch = self._scratch[k]
+        m, d, warnings = scratch.model, scratch.data, scratch.warnings
         model_views = [(getattr(m, name), value) for name, value in fields.items()]
-        state_views = [(views[name], state[name]) for name in _ARRAY_STATE]
-        out_views = [(views[name], out[name]) for name in _READ]
-        warnings, times = views["warning"], state["time"]
         gave_up = warnings[_UNSTABLE]
         for i in envs:
             for view, value in model_views:
                 view[:] = value[i]
-            for view, value in state_views:
-                view[:] = value[i]
-            d.time = float(times[i])
+            mujoco.mj_setState(m, d, x[i], _STATE_SPEC)
             warnings[:] = 0
             if substeps == 0:
                 mujoco.mj_forward(m, d)
-            for _ in range(substeps):
-                mujoco.mj_step(m, d)
+            else:
+                mujoco.mj_step(m, d, substeps)
             # an unstable state is reset by MuJoCo and stepped on; its result is discarded
             unstable[i] = gave_up.any()
-            out["time"][i] = d.time
-            for view, buf in out_views:
-                buf[i] = view
+            mujoco.mj_getState(m, d, x_out[i], _STATE_SPEC)
+            poses[i] = scratch.poses
 
     # -- JAX side -------------------------------------------------------------------
 
@@ -263,11 +282,6 @@ class CEngine:
         return KinematicData(**out), unstable
 
 
-def _flat_shape(shape: tuple[int, ...]) -> tuple[int, ...]:
-    """MuJoCo C's layout of a field: frames as rows of 9."""
-    return shape[:-2] + (9,) if shape[-2:] == (3, 3) else shape
-
-
 def _fingerprint(m: mujoco.MjModel) -> str:
     """sha256 of the model's binary (MJB) form: equal for models compiled from one MJCF."""
     buf = np.empty(mujoco.mj_sizeModel(m), np.uint8)
@@ -275,12 +289,47 @@ def _fingerprint(m: mujoco.MjModel) -> str:
     return hashlib.sha256(buf).hexdigest()
 
 
-def _scratch(m: mujoco.MjModel):
-    """(model, data, views): numpy views of the data's arrays, taken once (they stay valid)."""
+@dataclasses.dataclass(frozen=True)
+class _Scratch:
+    """One thread's MjModel and MjData, and how to read the data in two copies.
+
+    poses: a view of the stretch of MjData's buffer that holds every POSE_FIELDS array
+    (MuJoCo lays them out in one block, a few kinematic arrays between them), so an
+    environment's poses leave in one copy; pose_columns and state_columns: where each
+    field lies in that block and in the _STATE_SPEC vector."""
+
+    model: mujoco.MjModel
+    data: mujoco.MjData
+    warnings: np.ndarray
+    poses: np.ndarray
+    pose_columns: dict
+    state_columns: dict
+
+
+def _scratch(m: mujoco.MjModel) -> _Scratch:
     d = mujoco.MjData(m)
-    views = {name: getattr(d, name) for name in _READ}
-    views["warning"] = d.warning.number
-    return m, d, views
+    arrays = {name: getattr(d, name) for name in POSE_FIELDS}
+    for name, a in arrays.items():
+        assert a.dtype == np.float64 and a.flags.c_contiguous, name
+    start = min(a.ctypes.data for a in arrays.values())
+    stop = max(a.ctypes.data + a.nbytes for a in arrays.values())
+    size = (stop - start) // 8
+    needed = sum(a.size for a in arrays.values())
+    if size > 4 * needed:  # the poses are not one block of MjData: a MuJoCo we do not know
+        raise RuntimeError(f"MjData pose arrays span {size} doubles for {needed} values")
+    # a view that does not own its memory: the record keeps d beside it
+    poses = np.ctypeslib.as_array((ctypes.c_double * size).from_address(start))
+    pose_columns = {}
+    for name, a in arrays.items():
+        first = (a.ctypes.data - start) // 8
+        pose_columns[name] = slice(first, first + a.size)
+    state_columns, first = {}, 0
+    for name in _STATE_ORDER:
+        width = math.prod(_shapes(m)[name])
+        state_columns[name] = slice(first, first + width)
+        first += width
+    assert first == mujoco.mj_stateSize(m, _STATE_SPEC)
+    return _Scratch(m, d, d.warning.number, poses, pose_columns, state_columns)
 
 
 def _cores() -> list[int]:
