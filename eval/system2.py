@@ -29,7 +29,9 @@ Metrics of one (run, dataset), each over the held-out D_sys2 rows named:
   value_ece_outcomes is the calibration proper, beside value_ece_outcomes_floor, what a
   calibrated V would score against as many outcomes (`ece_floor`); the truths say what a
   V that knew only the configuration and the prefix (level 1), or also the initial state
-  (level 2), would read.
+  (level 2), would read. value_ece_node_means: level 1 at its own resolution, the ECE of
+  the mean V of each (configuration, prefix) against its P_mix (`grouped_calibration_error`):
+  a calibrated V, however sharp, has E[V | configuration, prefix] = P_mix.
 - value_spearman: Spearman correlation, over (configuration, first edge) groups, between
   the mean V of the first-step children n_1 and their P_mix (value_spearman_best: P_best).
 Tree and Chain train no value: their rows carry the world-model metrics only. They train
@@ -82,6 +84,22 @@ def expected_calibration_error(v, p, bins: int = ECE_BINS) -> float:
         hit = b == i
         total += hit.sum() * abs(v[hit].mean() - p[hit].mean())
     return float(total / len(v))
+
+
+def grouped_calibration_error(v, p, groups, bins: int = ECE_BINS) -> float:
+    """expected_calibration_error of each node's group mean of V against p, where a group
+    is the nodes that share one truth (p equal within it: one configuration and prefix).
+
+    A V that reads more than the truth conditions on (the scene graph of each node) need not
+    match it node by node, but its mean over a group must: E[V | group] = E[outcome | group]
+    = p (the tower rule), so this is V's calibration at the truth's own resolution."""
+    v = np.asarray(v, np.float64)
+    keys = {}
+    index = np.array([keys.setdefault(g, len(keys)) for g in groups], np.int64)
+    if index.shape != v.shape:
+        raise ValueError(f"expected one group per value; got {index.shape} for {v.shape}")
+    means = np.bincount(index, weights=v) / np.bincount(index)
+    return expected_calibration_error(means[index], p, bins)
 
 
 def ece_floor(v, draws: int = 200, seed: int = 0) -> float:
@@ -256,11 +274,12 @@ def row_truth(ds: datasets.Dataset, table, truth: dict, weights: dict, own=None)
     mix, best = np.full(len(e), np.nan), np.full(len(e), np.nan)
     mine = np.full(len(e), np.nan)
     aligned = np.zeros(len(e), bool)
-    group = []
+    group, node = [], []
     for i, (ei, ki) in enumerate(zip(e, k)):
         plan, plan_len = ep.plan[ei], int(ep.plan_len[ei])
         config = task.config_names[int(ep.config_id[ei])]
         group.append((config, tuple(int(x) for x in plan[0])))
+        node.append((config, plan[:ki].tobytes()))
         if ki > plan_len or not np.array_equal(ep.edge[ei, :ki], plan[:ki]):
             continue
         aligned[i] = True
@@ -269,7 +288,15 @@ def row_truth(ds: datasets.Dataset, table, truth: dict, weights: dict, own=None)
             mix[i], best[i] = node_truth(truth[config], w, prefix)
         if own is not None and str(int(ei)) in own:
             mine[i] = node_truth(own[str(int(ei))], w, prefix)[0]
-    return {"mix": mix, "best": best, "own": mine, "aligned": aligned, "k": k, "group": group}
+    return {
+        "mix": mix,
+        "best": best,
+        "own": mine,
+        "aligned": aligned,
+        "k": k,
+        "group": group,  # (configuration, first edge): the Spearman groups
+        "node": node,  # (configuration, prefix): the nodes one level-1 truth covers
+    }
 
 
 # ----------------------------------------------------------------------------- one evaluation
@@ -354,6 +381,9 @@ def evaluate(
     return {
         **out,
         "value_ece": expected_calibration_error(v[known], t["mix"][known]),
+        "value_ece_node_means": grouped_calibration_error(
+            v[known], t["mix"][known], [g for g, ok in zip(t["node"], known) if ok]
+        ),
         "value_ece_best": expected_calibration_error(v[keep_best], t["best"][keep_best]),
         "value_ece_outcomes": expected_calibration_error(v[known], success[known]),
         "value_ece_outcomes_floor": ece_floor(v[known]),

@@ -267,21 +267,61 @@ def load_or_make_episodes(path, ds, episodes, params, n: int, seed: int = 0, pro
 # ----------------------------------------------------------------------------- main
 
 
+def remake(path, data=None, progress=sys.stderr) -> bool:
+    """Makes the table at `path` again from its own key with the simulation as it is now,
+    written there (the key then names the current source), and returns whether its
+    contents came out the same: after an edit of the simulation's source, whether the
+    edit changed what it computes. A level-2 table needs its dataset (`data`, the
+    directory whose shards the key names)."""
+    path = Path(path)
+    old = json.loads(path.read_text())
+    key = old["key"]
+    task = registry.get(key["family"])
+    params = task.make_params(engine=key["engine"])
+    if "episodes" in old:
+        if data is None:
+            raise ValueError(f"{path}: a level-2 table; pass the dataset it was made from")
+        ds = datasets.load(data)
+        if [shard["sha256"] for shard in ds.manifest["shards"]] != key["dataset"]:
+            raise ValueError(f"{path} was made from other data than {data}")
+        episodes = np.array(sorted(int(e) for e in old["episodes"]), np.int64)
+        load_or_make_episodes(path, ds, episodes, params, key["n"], key["seed"], progress)
+        field = "episodes"
+    else:
+        load_or_make(path, task, params, key["configs"], key["n"], key["seed"], progress)
+        field = "configs"
+    return json.loads(path.read_text())[field] == old[field]  # as written: tuples are lists
+
+
 def main(argv=None) -> int:
-    """python -m eval.truth --task plug --configs seen --n 48 --out eval/results/truth_plug_seen.json"""
+    """python -m eval.truth --task plug --configs seen --n 48 --out eval/results/truth_plug_seen.json
+    python -m eval.truth --remake eval/results/truth_plug_seen_episodes.json --data runs/eval/plug_seen"""
     import argparse
 
     from vinejax import runtime
 
     runtime.configure()
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
-    ap.add_argument("--task", choices=registry.names(), required=True)
+    ap.add_argument("--task", choices=registry.names())
     ap.add_argument("--configs", default="seen", help="seen | unseen | comma-separated names")
     ap.add_argument("--n", type=int, default=48, help="episodes per (configuration, path)")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--engine", choices=("mjx", "c"), default="c")
-    ap.add_argument("--out", required=True)
+    ap.add_argument("--out")
+    ap.add_argument(
+        "--remake",
+        metavar="TABLE",
+        help="make this table again from its own key (after an edit of the simulation) "
+        "and say whether its contents changed",
+    )
+    ap.add_argument("--data", help="with --remake of a level-2 table: its dataset")
     args = ap.parse_args(argv)
+    if args.remake:
+        same = remake(args.remake, args.data)
+        print(f"{args.remake}: {'contents unchanged' if same else 'contents CHANGED'}")
+        return 0 if same else 1
+    if not (args.task and args.out):
+        ap.error("--task and --out are required (or --remake TABLE)")
     task = registry.get(args.task)
     configs = resolve_configs(task, args.configs)
     params = task.make_params(engine=args.engine)

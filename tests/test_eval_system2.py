@@ -1,6 +1,7 @@
 """The System 2 evaluation's metrics and ground truth (eval/), on tables small enough to
 compute by hand."""
 
+import json
 import types
 
 import jax
@@ -44,6 +45,20 @@ def test_ece_floor_is_what_a_calibrated_v_scores_and_shrinks_with_more_nodes():
     big = np.tile(v, 40)
     seen = [E.expected_calibration_error(big, rng.random(len(big)) < big) for _ in range(50)]
     assert np.mean(seen) == pytest.approx(many, rel=0.25)
+
+
+def test_node_means_forgive_a_sharp_v_but_not_a_biased_one():
+    # one truth p = 0.5 for a group whose nodes V tells apart (0.1 or 0.9, as many of each):
+    # calibrated (its mean is 0.5), yet 0.4 off node by node
+    groups = ["a"] * 4 + ["b"] * 2
+    v = np.array([0.1, 0.9, 0.1, 0.9, 0.7, 0.7])
+    p = np.array([0.5, 0.5, 0.5, 0.5, 0.8, 0.8])
+    assert E.expected_calibration_error(v, p) == pytest.approx((4 * 0.4 + 2 * 0.1) / 6)
+    # group means 0.5 and 0.7 in their own bins: only b's 0.1 bias is left, 2 nodes of 6
+    assert E.grouped_calibration_error(v, p, groups) == pytest.approx(2 * 0.1 / 6)
+    assert E.grouped_calibration_error(p, p, groups) == pytest.approx(0.0)
+    with pytest.raises(ValueError, match="one group per value"):
+        E.grouped_calibration_error(v, p, groups[:-1])
 
 
 def test_ece_refuses_mismatched_inputs():
@@ -214,6 +229,23 @@ def test_a_truth_table_of_other_simulation_source_is_remade(tmp_path, monkeypatc
     monkeypatch.setattr(T, "simulation_digest", lambda: "other physics")
     T.load_or_make(path, "plug", params, ["c"], n=4, progress=None)
     assert len(made) == 2
+
+
+def test_a_remade_table_says_whether_the_simulation_changed_what_it_computes(
+    tmp_path, monkeypatch
+):
+    path = tmp_path / "truth.json"
+    rates = {"c": {"p": {"n": 4, "successes": 1, "reached": (4, 2)}}}  # a tuple, as Rates hold
+    monkeypatch.setattr(T, "truth_table", lambda *a, **k: rates)
+    T.load_or_make(path, "plug", plug.make_params(engine="c"), ["c"], n=4, progress=None)
+    monkeypatch.setattr(T, "simulation_digest", lambda: "edited source")
+    assert T.remake(path, progress=None)  # same rates: contents unchanged
+    assert json.loads(path.read_text())["key"]["simulation"] == "edited source"
+    monkeypatch.setattr(T, "simulation_digest", lambda: "other physics")
+    other = {"c": {"p": {"n": 4, "successes": 2, "reached": (4, 2)}}}
+    monkeypatch.setattr(T, "truth_table", lambda *a, **k: other)
+    assert not T.remake(path, progress=None)
+    assert json.loads(path.read_text())["configs"]["c"]["p"]["successes"] == 2
 
 
 def test_bucketed_model_calls_return_rows_in_their_input_order():
