@@ -41,7 +41,8 @@ the search), so a run of either gives both rows.
 The result JSON (`eval/results/system2.json`) keeps one row per (family, split, variant,
 tau_e); a run replaces its own rows and keeps the others, written atomically with the
 provenance of every run that contributed (commit, date, hardware, versions, command,
-training time and hardware of each checkpoint).
+training time and hardware of each checkpoint) and, in each row, of the evaluation that
+made it. Each write re-reads the file, so evaluations of other rows may share it.
 """
 
 from __future__ import annotations
@@ -464,8 +465,9 @@ def main(argv=None) -> int:
     if "seen" not in data:
         raise SystemExit("--data needs seen=DIR (the dataset the runs were trained on)")
     out = Path(args.out)
-    old = json.loads(out.read_text()) if out.exists() else {"rows": [], "runs": []}
-    result = {**run_info(), "rows": old["rows"], "runs": old.get("runs", [])}
+    info = run_info()
+    evaluated = {"date": info["date"], "commit": info["git"]["commit"], "argv": info["argv"]}
+    rows, runs = [], []  # this call's, merged into the file at each write
     sets = {s: datasets.load(d) for s, d in data.items()}
     # level 2 simulates with the engine that collected each set (one engine per split)
     sims = {
@@ -514,16 +516,37 @@ def main(argv=None) -> int:
                     "run": str(run_dir),
                     "dataset": str(ds.root),
                     "truth": truth_files.get(split),
+                    "evaluated": evaluated,
                 }
-                print(json.dumps({k: row[k] for k in row if k not in ("run", "dataset", "truth")}))
-                ident = ("family", "split", "variant", "tau_e")
-                kept = [r for r in result["rows"] if any(r[f] != row[f] for f in ident)]
-                result["rows"] = kept + [row]
-        result["runs"] = [r for r in result["runs"] if r["run"] != str(run_dir)] + [facts]
-        write_result(out, result)
-    write_result(out, result, complete=True)
+                shown = {
+                    k: row[k] for k in row if k not in ("run", "dataset", "truth", "evaluated")
+                }
+                print(json.dumps(shown))
+                rows = [r for r in rows if _row_id(r) != _row_id(row)] + [row]
+        runs = [r for r in runs if r["run"] != str(run_dir)] + [facts]
+        write_result(out, _merged(out, info, rows, runs))
+    write_result(out, _merged(out, info, rows, runs), complete=True)
     print(f"wrote {out}")
     return 0
+
+
+def _row_id(row: dict) -> tuple:
+    return tuple(row[f] for f in ("family", "split", "variant", "tau_e"))
+
+
+def _merged(out: Path, info: dict, rows: list, runs: list) -> dict:
+    """The result file as it is now (another evaluation may have written it since this one
+    started) with this call's rows and runs in place of theirs, and this call's provenance;
+    fields of earlier calls are kept (each row says which evaluation made it)."""
+    old = json.loads(out.read_text()) if out.exists() else {}
+    mine = {_row_id(r) for r in rows}
+    names = {r["run"] for r in runs}
+    return {
+        **old,
+        **info,
+        "rows": [r for r in old.get("rows", []) if _row_id(r) not in mine] + rows,
+        "runs": [r for r in old.get("runs", []) if r["run"] not in names] + runs,
+    }
 
 
 if __name__ == "__main__":

@@ -32,6 +32,7 @@ which V reads in the nodes: a V sharper than either truth is not miscalibrated f
 
 from __future__ import annotations
 
+import ast
 import dataclasses
 import datetime
 import hashlib
@@ -91,8 +92,9 @@ SIMULATION_SOURCES = ("envs", "data/operators.py", "data/collect.py", "data/grou
 
 
 def simulation_digest() -> str:
-    """sha256 of the simulation's source files (`SIMULATION_SOURCES`), so a table made by
-    other physics or operators is remade rather than reused."""
+    """sha256 of the simulation's code (`SIMULATION_SOURCES`), so a table made by other
+    physics or operators is remade rather than reused. What is hashed is each file's syntax
+    tree without docstrings (`_code`): comments, docstrings and layout do not count."""
     root = Path(registry.__file__).resolve().parent.parent
     files = []
     for name in SIMULATION_SOURCES:
@@ -100,8 +102,24 @@ def simulation_digest() -> str:
         files += sorted(path.rglob("*.py")) if path.is_dir() else [path]
     h = hashlib.sha256()
     for f in files:
-        h.update(f.relative_to(root).as_posix().encode() + b"\0" + f.read_bytes() + b"\0")
+        h.update(f.relative_to(root).as_posix().encode() + b"\0" + _code(f.read_text()) + b"\0")
     return h.hexdigest()
+
+
+def _code(source: str) -> bytes:
+    """The syntax tree of Python source, docstrings left out, as bytes."""
+    tree = ast.parse(source)
+    for node in ast.walk(tree):
+        body = getattr(node, "body", None)
+        if (
+            isinstance(node, ast.Module | ast.ClassDef | ast.FunctionDef | ast.AsyncFunctionDef)
+            and body
+            and isinstance(body[0], ast.Expr)
+            and isinstance(body[0].value, ast.Constant)
+            and isinstance(body[0].value.value, str)
+        ):
+            node.body = body[1:] or [ast.Pass()]
+    return ast.dump(tree, annotate_fields=False).encode()
 
 
 def _key(task, params, configs, n: int, seed: int) -> dict:

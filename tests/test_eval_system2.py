@@ -231,9 +231,15 @@ def test_a_truth_table_of_other_simulation_source_is_remade(tmp_path, monkeypatc
     assert len(made) == 2
 
 
-def test_a_remade_table_says_whether_the_simulation_changed_what_it_computes(
-    tmp_path, monkeypatch
-):
+def test_the_simulation_digest_reads_code_not_comments_docstrings_or_layout():
+    code = 'def f(x):\n    """Doubles."""\n    return 2 * x  # why\n'
+    same = "def f(x):\n    return 2*x\n"
+    assert T._code(code) == T._code(same)
+    assert T._code(code) != T._code("def f(x):\n    return 3 * x\n")
+    assert T._code('x = 1\n"""not a docstring: a statement after code"""\n') != T._code("x = 1\n")
+
+
+def test_a_remade_table_says_whether_the_simulation_changed_what_it_computes(tmp_path, monkeypatch):
     path = tmp_path / "truth.json"
     rates = {"c": {"p": {"n": 4, "successes": 1, "reached": (4, 2)}}}  # a tuple, as Rates hold
     monkeypatch.setattr(T, "truth_table", lambda *a, **k: rates)
@@ -288,3 +294,25 @@ def test_plan_rates_of_a_listed_plan_are_its_path_rates():
     assert (same.n, same.successes, same.reached) == (path.n, path.successes, path.reached)
     with pytest.raises(ValueError, match="plan 0 has 9 edges"):
         GT.plan_rates(plug, params, config, [[[0, 0, 0]] * 9], n=1)
+
+
+def test_an_evaluation_keeps_the_rows_another_wrote_since_it_started(tmp_path):
+    out = tmp_path / "system2.json"
+    row = lambda family, ece: {
+        "family": family,
+        "split": "seen",
+        "variant": "Full",
+        "tau_e": 0.5,
+        "value_ece": ece,
+    }
+    out.write_text(json.dumps({"rows": [row("plug", 0.1)], "runs": [], "evaluated_on": "x"}))
+    mine = E._merged(out, {"date": "now"}, [row("drawer", 0.2)], [{"run": "d"}])
+    # plug was re-evaluated by another call meanwhile
+    out.write_text(json.dumps({**mine, "rows": [row("plug", 0.3), row("drawer", 0.2)]}))
+    again = E._merged(out, {"date": "later"}, [row("drawer", 0.4)], [{"run": "d"}])
+    assert sorted((r["family"], r["value_ece"]) for r in again["rows"]) == [
+        ("drawer", 0.4),
+        ("plug", 0.3),
+    ]
+    assert again["evaluated_on"] == "x" and again["date"] == "later"
+    assert again["runs"] == [{"run": "d"}]

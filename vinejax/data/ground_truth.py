@@ -176,6 +176,10 @@ def from_state(task, params, state: base.EnvState, plans, plan_lens, n: int, key
     return from_states(task, params, one, plans[None], plan_lens[None], n, key[None])[0]
 
 
+# fresh operators taking over stored states (one program per shape, shared by every call)
+_take_over = jax.jit(jax.vmap(collect.take_over, in_axes=(None, 0, 0, 0, 0, 0)))
+
+
 def from_states(task, params, states: base.EnvState, plans, plan_lens, n: int, keys, batch=256):
     """`from_state` of E states at once: states [E], plans [E, P, K, 3] and plan_lens [E, P]
     (the continuations of each), keys [E] (one per state), run in batches of `batch`
@@ -197,13 +201,12 @@ def from_states(task, params, states: base.EnvState, plans, plan_lens, n: int, k
     job_keys = jax.vmap(lambda k: jax.random.split(k, p * n))(keys).reshape(total)
     profiles = rep % len(ops.PROFILE_NAMES)
     size = min(batch, total)
-    start = jax.jit(jax.vmap(collect.take_over, in_axes=(None, 0, 0, 0, 0, 0)))
     success, cause, edges = [], [], []
     for lo in range(0, total, size):
         idx = np.arange(lo, lo + size) % total  # the last batch padded, the repeats dropped
         take = jnp.asarray(source[idx])
         copies = jax.tree.map(lambda a, take=take: a[take], states)
-        state, op = start(
+        state, op = _take_over(
             params,
             copies,
             job_keys[idx],
@@ -219,8 +222,10 @@ def from_states(task, params, states: base.EnvState, plans, plan_lens, n: int, k
     success, cause, edges = map(np.concatenate, (success, cause, edges))
     names = tuple(str(i) for i in range(p))
     causes = base.failure_causes(task)
-    return [
-        _rates(names, path[mine], success[mine], cause[mine], causes, edges[mine], plan_lens[i])
-        for i in range(e)
-        for mine in [source == i]
-    ]
+    rates = []
+    for i in range(e):
+        mine = source == i
+        rates.append(
+            _rates(names, path[mine], success[mine], cause[mine], causes, edges[mine], plan_lens[i])
+        )
+    return rates

@@ -15,11 +15,11 @@ the kinematic arrays the task code reads (body, geom and site poses), shaped as 
 shapes them. A host call (`vinejax.hostcall`: an XLA FFI custom call into Python,
 which, unlike `jax.pure_callback`, leaves the program cacheable) hands a batch of
 them to `CEngine`, which steps each environment in MuJoCo C (one `mj_step` call of
-all the control period's substeps) on a pool of host threads, one MjModel copy and MjData per thread. Per-environment
-model fields (the geometry a configuration or the hidden variation sets,
-`base.MODEL_FIELDS`) are written into the thread's model before each environment's
-substeps, so one compiled scene serves every configuration, exactly as the
-substituted `mjx.Model` does.
+all the control period's substeps) on a pool of host threads, one MjModel copy and
+MjData per thread. Per-environment model fields (the geometry a configuration or the
+hidden variation sets, `base.MODEL_FIELDS`) are written into the thread's model before
+each environment's substeps, so one compiled scene serves every configuration, exactly
+as the substituted `mjx.Model` does.
 
 Why mj_step per environment rather than `mujoco.rollout`: the task code needs the
 poses and the solver's warm start after each control period, which rollout does not
