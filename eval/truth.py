@@ -287,10 +287,10 @@ def load_or_make_episodes(path, ds, episodes, params, n: int, seed: int = 0, pro
 
 def remake(path, data=None, progress=sys.stderr) -> bool:
     """Makes the table at `path` again from its own key with the simulation as it is now,
-    written there (the key then names the current source), and returns whether its
-    contents came out the same: after an edit of the simulation's source, whether the
-    edit changed what it computes. A level-2 table needs its dataset (`data`, the
-    directory whose shards the key names)."""
+    written there (its key then names the current code), and returns whether its contents
+    came out the same: after an edit of the simulation's code, whether the edit changed
+    what it computes. A table the current code made is left as it is (True). A level-2
+    table needs its dataset (`data`, the directory whose shards the key names)."""
     path = Path(path)
     old = json.loads(path.read_text())
     key = old["key"]
