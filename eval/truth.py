@@ -20,7 +20,7 @@ and the best continuation's is P_best(c, z_k) = max_pi s_pi / reached_pi[k].
 
 The table (`truth_table`) is a JSON file: per configuration, per path, its plan and Rate,
 with provenance; `load_or_make` reuses a file made with the same family, configurations,
-n, seed and engine by the same simulation source (`simulation_digest`).
+n, seed and engine by the same simulation code (`simulation_digest`).
 
 Level 2 of held-out episodes (`episode_table`): the same per-path Rates, but from the
 state each episode started from (its placement and hidden variation, reproduced from the
@@ -162,7 +162,7 @@ def _cached(path, key: dict, field: str, make, progress) -> dict:
 
 def load_or_make(path, task, params, configs, n: int, seed: int = 0, progress=sys.stderr) -> dict:
     """The truth table of `path` if it was made for the same (family, configs, n, seed,
-    engine, simulation source); otherwise made afresh (`truth_table`) and written there atomically."""
+    engine, simulation code); otherwise made afresh (`truth_table`) and written there atomically."""
     key = _key(task, params, configs, n, seed)
     make = lambda: truth_table(task, params, configs, n, seed, progress)
     return _cached(path, key, "configs", make, progress)
@@ -267,7 +267,7 @@ def episode_table(ds, episodes, params, n: int, seed: int = 0, progress=sys.stde
 
 def load_or_make_episodes(path, ds, episodes, params, n: int, seed: int = 0, progress=sys.stderr):
     """`episode_table` of `path` if made for the same dataset (its shards' hashes),
-    episodes, n, seed, engine and simulation source; otherwise made and written there."""
+    episodes, n, seed, engine and simulation code; otherwise made and written there."""
     key = {
         "schema": SCHEMA,
         "family": ds.manifest["task"],
