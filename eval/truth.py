@@ -265,13 +265,18 @@ def episode_table(ds, episodes, params, n: int, seed: int = 0, progress=sys.stde
     return table
 
 
+def _shard_hashes(ds) -> list[str]:
+    """What names a dataset in a level-2 table's key: its shards' sha256."""
+    return [shard["sha256"] for shard in ds.manifest["shards"]]
+
+
 def load_or_make_episodes(path, ds, episodes, params, n: int, seed: int = 0, progress=sys.stderr):
     """`episode_table` of `path` if made for the same dataset (its shards' hashes),
     episodes, n, seed, engine and simulation code; otherwise made and written there."""
     key = {
         "schema": SCHEMA,
         "family": ds.manifest["task"],
-        "dataset": [shard["sha256"] for shard in ds.manifest["shards"]],
+        "dataset": _shard_hashes(ds),
         "episodes": hashlib.sha256(np.asarray(episodes, np.int64).tobytes()).hexdigest(),
         "n": n,
         "seed": seed,
@@ -300,7 +305,7 @@ def remake(path, data=None, progress=sys.stderr) -> bool:
         if data is None:
             raise ValueError(f"{path}: a level-2 table; pass the dataset it was made from")
         ds = datasets.load(data)
-        if [shard["sha256"] for shard in ds.manifest["shards"]] != key["dataset"]:
+        if _shard_hashes(ds) != key["dataset"]:
             raise ValueError(f"{path} was made from other data than {data}")
         episodes = np.array(sorted(int(e) for e in old["episodes"]), np.int64)
         load_or_make_episodes(path, ds, episodes, params, key["n"], key["seed"], progress)
