@@ -11,9 +11,10 @@
 # checkpoints come back; default the first), EVAL (1: run eval.system2 on every run, seen
 # and unseen, against eval/results/truth_*.json), TRAIN (0 skips training: to evaluate the
 # runs of an earlier call on a machine still warm), TAG (appended to every run's name, so
-# calls with other knobs can train side by side on collections made once). A run whose
-# checkpoint exists (from such a call) is resumed: a second call with the same STEPS finishes
-# its schedule. The wheels are installed once per machine (calls may run at once). Small
+# calls with other knobs can train side by side on collections made once; give such calls
+# XLA_PYTHON_CLIENT_PREALLOCATE=false, or each takes its whole share of the GPU's memory at
+# start). A run whose checkpoint exists (from such a call) is resumed: a second call with the
+# same STEPS finishes its schedule. The wheels are installed once per machine. Small
 # models leave a GPU mostly idle, so the runs train in parallel processes, each given a
 # share of its memory. The collections are the README's commands with the same seeds: the
 # held-out episodes of a run are the same indices in a collection made elsewhere. Back in
