@@ -31,7 +31,9 @@ Metrics of one (run, dataset), each over the held-out D_sys2 rows named:
   V that knew only the configuration and the prefix (level 1), or also the initial state
   (level 2), would read. value_ece_node_means: level 1 at its own resolution, the ECE of
   the mean V of each (configuration, prefix) against its P_mix (`grouped_calibration_error`):
-  a calibrated V, however sharp, has E[V | configuration, prefix] = P_mix.
+  a calibrated V, however sharp, has E[V | configuration, prefix] = P_mix;
+  value_ece_node_means_data (seen): the same for the training episodes' own success rate
+  at each node, what learning the data's node means exactly would score.
 - value_spearman: Spearman correlation, over (configuration, first edge) groups, between
   the mean V of the first-step children n_1 and their P_mix (value_spearman_best: P_best).
 Tree and Chain train no value: their rows carry the world-model metrics only. They train
@@ -101,6 +103,22 @@ def grouped_calibration_error(v, p, groups, bins: int = ECE_BINS) -> float:
         raise ValueError(f"expected one group per value; got {index.shape} for {v.shape}")
     means = np.bincount(index, weights=v) / np.bincount(index)
     return expected_calibration_error(means[index], p, bins)
+
+
+def data_node_means_error(groups, p, ref_groups, ref_success, bins: int = ECE_BINS):
+    """(ECE against p of each node's success rate among the reference rows of its group,
+    nodes scored): what a V that learned nothing but the training episodes' own node means
+    would score at level 1's resolution, the part of value_ece_node_means the data leave.
+    Nodes whose group no reference row has are left out."""
+    sums: dict = {}
+    for g, s in zip(ref_groups, ref_success):
+        n, k = sums.get(g, (0, 0.0))
+        sums[g] = (n + 1, k + float(s))
+    rate = np.array([sums[g][1] / sums[g][0] if g in sums else np.nan for g in groups])
+    have = np.isfinite(rate)
+    if not have.any():
+        return float("nan"), 0
+    return expected_calibration_error(rate[have], np.asarray(p)[have], bins), int(have.sum())
 
 
 def ece_floor(v, draws: int = 200, seed: int = 0) -> float:
@@ -333,9 +351,12 @@ def evaluate(
     weights,
     batch: int = BATCH,
     own_truth: dict | None = None,
+    train_episodes=None,
 ) -> dict:
     """The metrics (module docstring) of one model on the given episodes of a dataset
-    (batch: rows per model call; own_truth: level-2 tables of some of the episodes)."""
+    (batch: rows per model call; own_truth: level-2 tables of some of the episodes;
+    train_episodes: the run's training episodes of this dataset, for
+    value_ece_node_means_data)."""
     table = datasets.sys2_table(ds, episodes)
     n_rows = int(table.episode.shape[0])
     rows = np.arange(n_rows)
@@ -379,6 +400,18 @@ def evaluate(
             "n_nodes_episode": int(own.sum()),
             "truth_episode_mean": float(t["own"][own].mean()),
         }
+    data = {}
+    if train_episodes is not None:
+        ref_table = datasets.sys2_table(ds, np.asarray(train_episodes))
+        ref = row_truth(ds, ref_table, {}, weights)
+        ref_success = np.asarray(ep.success, np.float64)[np.asarray(ref_table.episode)]
+        err, scored = data_node_means_error(
+            [g for g, ok in zip(t["node"], known) if ok],
+            t["mix"][known],
+            [g for g, ok in zip(ref["node"], ref["aligned"]) if ok],
+            ref_success[ref["aligned"]],
+        )
+        data = {"value_ece_node_means_data": err, "n_nodes_data": scored}
     return {
         **out,
         "value_ece": expected_calibration_error(v[known], t["mix"][known]),
@@ -396,6 +429,7 @@ def evaluate(
         "v_mean": float(v[known].mean()),
         "truth_mean": float(t["mix"][known].mean()),
         **level2,
+        **data,
     }
 
 
@@ -484,9 +518,9 @@ def main(argv=None) -> int:
                 raise SystemExit(
                     f"--data {split}: a {ds.manifest['task']} dataset, not {args.task}"
                 )
-            episodes = (
-                training.split_episodes(ds, cfg)[1] if split == "seen" else np.arange(len(ds))
-            )
+            trained, episodes = training.split_episodes(ds, cfg)
+            if split != "seen":  # another dataset: every episode held out, none trained on
+                trained, episodes = None, np.arange(len(ds))
             own = None
             if split in own_files:
                 some = episodes[: args.episode_max or None]
@@ -501,6 +535,7 @@ def main(argv=None) -> int:
                 schedule_weights(ds),
                 args.batch,
                 own,
+                trained,
             )
             shared = ("Tree", "Chain") if variants.successful_only(cfg.variant) else ("Full",)
             for variant in shared:

@@ -61,6 +61,18 @@ def test_node_means_forgive_a_sharp_v_but_not_a_biased_one():
         E.grouped_calibration_error(v, p, groups[:-1])
 
 
+def test_data_node_means_score_the_reference_rows_success_rate_of_each_group():
+    # group a: 3 of 4 reference rows succeeded (0.75) against p 0.5; b: 1 of 2 against 0.5;
+    # c has no reference row and is left out
+    groups, p = ["a", "a", "b", "c"], np.array([0.5, 0.5, 0.5, 0.9])
+    ref_groups = ["a"] * 4 + ["b"] * 2
+    ref_success = [1, 1, 1, 0, 1, 0]
+    err, scored = E.data_node_means_error(groups, p, ref_groups, ref_success)
+    assert scored == 3
+    assert err == pytest.approx(2 * 0.25 / 3)
+    assert E.data_node_means_error(["c"], [0.9], ref_groups, ref_success)[1] == 0
+
+
 def test_ece_refuses_mismatched_inputs():
     with pytest.raises(ValueError, match="equal"):
         E.expected_calibration_error([0.1, 0.2], [0.1])
