@@ -106,10 +106,9 @@ def grouped_calibration_error(v, p, groups, bins: int = ECE_BINS) -> float:
 
 
 def data_node_means_error(groups, p, ref_groups, ref_success, bins: int = ECE_BINS):
-    """(ECE against p of each node's success rate among the reference rows of its group,
-    nodes scored): what a V that learned nothing but the training episodes' own node means
-    would score at level 1's resolution, the part of value_ece_node_means the data leave.
-    Nodes whose group no reference row has are left out."""
+    """(ECE against p of the success rate of the reference rows in each node's group, nodes
+    scored): what a V that had learned exactly the training episodes' node means would score
+    at level 1's resolution. Nodes whose group has no reference row are left out."""
     sums: dict = {}
     for g, s in zip(ref_groups, ref_success):
         n, k = sums.get(g, (0, 0.0))
