@@ -109,11 +109,11 @@ def data_node_means_error(groups, p, ref_groups, ref_success, bins: int = ECE_BI
     """(ECE against p of the success rate of the reference rows in each node's group, nodes
     scored): what a V that had learned exactly the training episodes' node means would score
     at level 1's resolution. Nodes whose group has no reference row are left out."""
-    sums: dict = {}
+    counts: dict = {}  # group -> (rows, successes)
     for g, s in zip(ref_groups, ref_success):
-        n, k = sums.get(g, (0, 0.0))
-        sums[g] = (n + 1, k + float(s))
-    rate = np.array([sums[g][1] / sums[g][0] if g in sums else np.nan for g in groups])
+        n, wins = counts.get(g, (0, 0.0))
+        counts[g] = (n + 1, wins + float(s))
+    rate = np.array([counts[g][1] / counts[g][0] if g in counts else np.nan for g in groups])
     have = np.isfinite(rate)
     if not have.any():
         return float("nan"), 0
@@ -517,8 +517,9 @@ def main(argv=None) -> int:
                 raise SystemExit(
                     f"--data {split}: a {ds.manifest['task']} dataset, not {args.task}"
                 )
-            trained, episodes = training.split_episodes(ds, cfg)
-            if split != "seen":  # another dataset: every episode held out, none trained on
+            if split == "seen":
+                trained, episodes = training.split_episodes(ds, cfg)
+            else:  # another dataset: every episode held out, none trained on
                 trained, episodes = None, np.arange(len(ds))
             own = None
             if split in own_files:
