@@ -795,28 +795,65 @@ def test_row_lengths_count_the_visible_tokens_of_each_training_row():
     np.testing.assert_array_equal(lengths, (body != text.PAD).sum(1))
 
 
-def test_bucketed_batches_hold_one_bucket_and_take_each_row_at_most_once_an_epoch():
-    lengths = np.array([2, 3, 5, 5, 6, 8, 9, 9, 1, 4, 7])
-    buckets, batch = (3, 6, 9), 2
-    members = T.bucket_batches(lengths, buckets, batch)
-    per_epoch = sum(len(m) // batch for m in members)  # 1 + 1 + 2
+def test_bucketed_steps_draw_from_every_bucket_and_take_each_row_at_most_once_an_epoch():
+    lengths = np.array([2, 3, 5, 5, 6, 8, 9, 9, 1, 4, 7, 6, 5, 2])
+    buckets = (3, 6, 9)
+    members = T.bucket_members(lengths, buckets)  # 4, 6 and 4 rows
+    counts, _ = T.bucket_counts([len(m) for m in members], 5)
+    assert counts.tolist() == [2, 2, 1]  # quotas 1.43, 2.14, 1.43: the first remainder wins
     key = jax.random.key(4)
-    for epoch in range(2):
-        seen = []
-        for step in range(epoch * per_epoch, (epoch + 1) * per_epoch):
-            rows, b = T.bucketed_rows_at(step, members, batch, key)
+    per_epoch = [len(m) // n for m, n in zip(members, counts)]
+    seen = [dict() for _ in members]  # bucket -> {epoch: rows}
+    for step in range(2 * max(per_epoch)):
+        parts = T.bucketed_rows_at(step, members, counts, key)
+        for b, rows in enumerate(parts):
             rows = np.asarray(rows)
-            assert len(rows) == batch and set(rows) <= set(members[b])
-            assert np.all(lengths[rows] <= buckets[b]) and (
-                b == 0 or lengths[rows].min() > buckets[b - 1]
-            )
-            seen.extend(rows.tolist())
-        assert len(seen) == len(set(seen)) == 2 * per_epoch
+            assert len(rows) == counts[b] and set(rows) <= set(members[b])
+            assert np.all(lengths[rows] <= buckets[b])
+            assert b == 0 or lengths[rows].min() > buckets[b - 1]
+            seen[b].setdefault(step // per_epoch[b], []).extend(rows.tolist())
+    for b in range(len(members)):
+        for rows in seen[b].values():
+            assert len(rows) == len(set(rows))
+
+
+@settings(max_examples=200, deadline=None)
+@given(st.lists(st.integers(1, 500), min_size=1, max_size=6), st.integers(0, 40))
+def test_bucket_weights_make_every_row_weigh_alike_whatever_the_rounding(sizes, extra):
+    batch = len(sizes) + extra
+    counts, weights = T.bucket_counts(sizes, batch)
+    assert counts.sum() == batch and counts.min() >= 1
+    share = counts * weights  # a bucket's weight per step, divided by its rows: equal
+    np.testing.assert_allclose(share / np.asarray(sizes), batch / sum(sizes), rtol=1e-9)
+
+
+def test_bucket_counts_refuse_a_batch_smaller_than_the_buckets():
+    with pytest.raises(ValueError, match="batch size 2 is smaller than the 3 non-empty"):
+        T.bucket_counts([5, 1, 7], 2)
+
+
+def test_a_step_over_several_buckets_has_the_loss_of_its_rows_as_one_batch():
+    # Each part runs at its own length; the sums behind the means add up, so the step's
+    # loss is that of one batch of all its rows with their weights.
+    last = np.asarray(_last_tuples(TABLE))
+    lengths = T.row_lengths(TABLE)[last]
+    order = np.argsort(lengths)
+    short, long = last[order[: len(order) // 2]], last[order[len(order) // 2 :]]
+    w_short, w_long = jnp.full(len(short), 0.7), jnp.full(len(long), 1.6)
+    cfg = dataclasses.replace(TRAIN, model=CFG)
+    target = jax.tree.map(lambda x: 0.9 * x, PARAMS)
+    parts = ((jnp.asarray(short), w_short), (jnp.asarray(long), w_long))
+    bounds = (int(lengths[order[len(order) // 2 - 1]]), CFG.max_len)
+    split = T._loss(PARAMS, target, TABLE, parts, None, cfg, bounds)
+    one = ((jnp.concatenate([parts[0][0], parts[1][0]]), jnp.concatenate([w_short, w_long])),)
+    whole = T._loss(PARAMS, target, TABLE, one, None, cfg, (CFG.max_len,))
+    for name in ("loss", "lm", "value", "failure", "v_mean", "y_mean", "tokens"):
+        assert float(split[1][name]) == pytest.approx(float(whole[1][name]), rel=1e-5), name
 
 
 def test_a_row_longer_than_every_bucket_is_refused():
     with pytest.raises(ValueError, match="9 tokens exceeds the largest length bucket 8"):
-        T.bucket_batches(np.array([3, 9]), (4, 8), 1)
+        T.bucket_members(np.array([3, 9]), (4, 8))
 
 
 def test_bucketed_training_resumes_to_the_parameters_of_an_uninterrupted_run(tmp_path):

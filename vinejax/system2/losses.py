@@ -194,6 +194,86 @@ def history_len(table: Sys2Table) -> int:
 # ----------------------------------------------------------------------------- the loss
 
 
+def loss_sums(
+    params,
+    target_params,
+    batch: Sys2Batch,
+    weight: jax.Array,
+    model_cfg: M.Config,
+    cfg: LossConfig,
+    state_stats: dict | None = None,
+    reward: jax.Array | None = None,
+    terminal: jax.Array | None = None,
+) -> dict:
+    """The weighted sums behind `loss_fn`, each with what it is divided by: lm / lm_n
+    (target tokens), value, failure, v, y / n (tuples), tokens. Sums of several batches
+    (added leaf by leaf) reduce (`reduce_sums`) to the loss of the batches as one."""
+    whole = reward is not None
+    if whole:
+        rows = episode_rows(batch, model_cfg.max_len)
+    elif cfg.td_lambda > 0:
+        raise ValueError("LossConfig.td_lambda > 0 needs episode rows (reward and terminal)")
+    else:
+        rows = training_rows(batch, model_cfg.max_len)
+        reward, terminal = batch.reward[:, None], batch.terminal[:, None]
+    s0 = M.normalise_state(state_stats, batch.s0)
+    heads = M.apply_model(params, model_cfg, batch.instruction, s0, rows.body)
+    r = jnp.arange(rows.body.shape[0])[:, None]
+    w = weight.astype(jnp.float32)
+
+    # Tokens of e_k and n_k+1, each predicted from the visible token before it.
+    logp = jax.nn.log_softmax(heads.logits[:, :-1])
+    nll = -jnp.take_along_axis(logp, rows.body[:, 1:, None], -1)[..., 0]
+    tmask = rows.target[:, 1:] * w[:, None]
+
+    wt = w[:, None] * rows.valid  # [B, J] weight of each tuple
+    v = heads.value[r, rows.node_end]
+    if cfg.value_weight > 0:
+        target_heads = M.apply_model(
+            jax.lax.stop_gradient(target_params), model_cfg, batch.instruction, s0, rows.body
+        )
+        v_next = target_heads.value[r, rows.next_end]
+        y = lambda_targets(reward, terminal, v_next, rows.valid, cfg.gamma, cfg.td_lambda)
+        value = jnp.sum(wt * expectile(y - v, cfg.tau))
+    else:
+        y, value = jnp.zeros_like(v), jnp.zeros(())
+
+    # The failure head reads the edge, not the node it leads to: the world model decodes
+    # the likeliest next node, and the search needs the chance that it is a failure.
+    failed = terminal & (reward == 0) & ~rows.done
+    logit = heads.failure[r, rows.edge_end]
+    failure = jnp.logaddexp(0.0, logit) - failed * logit  # -log sigmoid(+-logit)
+    return {
+        "lm": jnp.sum(nll * tmask),
+        "lm_n": jnp.sum(tmask),
+        "value": value,
+        "failure": jnp.sum(wt * failure),
+        "v": jnp.sum(wt * v),
+        "y": jnp.sum(wt * y),
+        "n": jnp.sum(wt),
+        "tokens": jnp.sum((rows.body != text.PAD) * w[:, None]),  # visible body tokens
+    }
+
+
+def reduce_sums(sums: dict, cfg: LossConfig):
+    """(loss, metrics dict of scalars: loss, lm, value, failure, v_mean, y_mean, tokens)
+    from `loss_sums` (of one batch, or added over several)."""
+    lm = sums["lm"] / jnp.maximum(sums["lm_n"], 1.0)
+    per_tuple = lambda x: x / jnp.maximum(sums["n"], 1.0)
+    value, failure = per_tuple(sums["value"]), per_tuple(sums["failure"])
+    loss = cfg.lm_weight * lm + cfg.value_weight * value + cfg.failure_weight * failure
+    metrics = {
+        "loss": loss,
+        "lm": lm,
+        "value": value,
+        "failure": failure,
+        "v_mean": per_tuple(sums["v"]),
+        "y_mean": per_tuple(sums["y"]),
+        "tokens": sums["tokens"],
+    }
+    return loss, metrics
+
+
 def loss_fn(
     params,
     target_params,
@@ -214,52 +294,7 @@ def loss_fn(
 
     Returns (loss, metrics dict of scalars: loss, lm, value, failure, v_mean, y_mean,
     tokens)."""
-    whole = reward is not None
-    if whole:
-        rows = episode_rows(batch, model_cfg.max_len)
-    elif cfg.td_lambda > 0:
-        raise ValueError("LossConfig.td_lambda > 0 needs episode rows (reward and terminal)")
-    else:
-        rows = training_rows(batch, model_cfg.max_len)
-        reward, terminal = batch.reward[:, None], batch.terminal[:, None]
-    s0 = M.normalise_state(state_stats, batch.s0)
-    heads = M.apply_model(params, model_cfg, batch.instruction, s0, rows.body)
-    r = jnp.arange(rows.body.shape[0])[:, None]
-    w = weight.astype(jnp.float32)
-
-    # Tokens of e_k and n_k+1, each predicted from the visible token before it.
-    logp = jax.nn.log_softmax(heads.logits[:, :-1])
-    nll = -jnp.take_along_axis(logp, rows.body[:, 1:, None], -1)[..., 0]
-    tmask = rows.target[:, 1:] * w[:, None]
-    lm = jnp.sum(nll * tmask) / jnp.maximum(jnp.sum(tmask), 1.0)
-
-    wt = w[:, None] * rows.valid  # [B, J] weight of each tuple
-    wmean = lambda x: jnp.sum(wt * x) / jnp.maximum(jnp.sum(wt), 1.0)
-    v = heads.value[r, rows.node_end]
-    if cfg.value_weight > 0:
-        target_heads = M.apply_model(
-            jax.lax.stop_gradient(target_params), model_cfg, batch.instruction, s0, rows.body
-        )
-        v_next = target_heads.value[r, rows.next_end]
-        y = lambda_targets(reward, terminal, v_next, rows.valid, cfg.gamma, cfg.td_lambda)
-        value = wmean(expectile(y - v, cfg.tau))
-    else:
-        y, value = jnp.zeros_like(v), jnp.zeros(())
-
-    # The failure head reads the edge, not the node it leads to: the world model decodes
-    # the likeliest next node, and the search needs the chance that it is a failure.
-    failed = terminal & (reward == 0) & ~rows.done
-    logit = heads.failure[r, rows.edge_end]
-    failure = wmean(jnp.logaddexp(0.0, logit) - failed * logit)  # -log sigmoid(+-logit)
-
-    loss = cfg.lm_weight * lm + cfg.value_weight * value + cfg.failure_weight * failure
-    metrics = {
-        "loss": loss,
-        "lm": lm,
-        "value": value,
-        "failure": failure,
-        "v_mean": wmean(v),
-        "y_mean": wmean(y),
-        "tokens": jnp.sum((rows.body != text.PAD) * w[:, None]),  # visible body tokens
-    }
-    return loss, metrics
+    sums = loss_sums(
+        params, target_params, batch, weight, model_cfg, cfg, state_stats, reward, terminal
+    )
+    return reduce_sums(sums, cfg)

@@ -7,7 +7,7 @@ A batch row is a whole episode (`whole_episodes`, the default: every tuple of th
 trained in one pass) or a single D_sys2 tuple. Batches are a pure function of (seed,
 step) (`rows_at`: epoch e is a permutation of the training rows drawn from
 fold_in(key, e), cut into full batches; with length buckets, `bucketed_rows_at`: the
-same within each bucket of history lengths, the batches of all buckets then shuffled),
+same within each bucket of history lengths, every step taking a share from each bucket),
 and the whole training state (params, AdamW moments, EMA target, step) goes into the
 checkpoint, so a run resumed from its checkpoint at step s takes exactly the steps an
 uninterrupted run would: the same parameters, bit for bit. Checkpoints are written atomically (`checkpoint.py`)
@@ -20,6 +20,7 @@ s0 statistics), `metrics.json` (training and validation curves, timings, hardwar
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
 import os
 import sys
@@ -56,10 +57,13 @@ class TrainConfig:
     eval_every: int = 100
     save_every: int = 100
     seed: int = 0
-    # Upper bounds (body tokens, ascending) of history-length buckets; a batch holds rows
-    # of one bucket and runs at its bound. Attention costs the square of the row length and
-    # histories range from ~150 to ~800 tokens, so one length for all (the default, ()
-    # meaning model.max_len) spends most of a CPU step on padding. One compile per bucket.
+    # Upper bounds (body tokens, ascending) of history-length buckets: each step draws from
+    # every bucket in proportion to its size (`bucket_counts`) and runs each bucket's rows
+    # at its bound. Attention costs the square of the row length and histories range from
+    # ~150 to ~800 tokens, so one length for all (the default, () meaning model.max_len)
+    # spends most of a CPU step on padding. Batches of one bucket each would be cheaper to
+    # compile but are not a sample of the data: length follows outcome (failures end
+    # early), and batches all of one outcome bias V at the nodes every episode shares.
     length_buckets: tuple[int, ...] = ()
     # A batch row is a whole episode (its last tuple's history holds every tuple: one pass
     # trains them all, `losses.episode_rows`) rather than one D_sys2 tuple: the same loss
@@ -134,7 +138,7 @@ def row_lengths(table: datasets.Sys2Table) -> np.ndarray:
     return node_sum + np.cumsum(edges, 1)[e, k]
 
 
-def bucket_batches(lengths: np.ndarray, buckets, batch_size: int) -> list[np.ndarray]:
+def bucket_members(lengths: np.ndarray, buckets) -> list[np.ndarray]:
     """Row indices of each length bucket (a row goes to the first bound that holds it;
     rows longer than every bound raise ValueError)."""
     lengths = np.asarray(lengths)
@@ -147,29 +151,39 @@ def bucket_batches(lengths: np.ndarray, buckets, batch_size: int) -> list[np.nda
     return [np.nonzero(which == b)[0] for b in range(len(buckets))]
 
 
-def bucketed_rows_at(step: int, members, batch_size: int, key: jax.Array):
-    """(int32[batch_size] training rows, bucket index) of a step: epoch e permutes the
-    rows of each bucket (fold_in(key, e), then the bucket), cuts full batches, and
-    shuffles the batches of all buckets together (a bucket's leftover rows wait for a
-    later epoch's permutation)."""
-    per = [len(m) // batch_size for m in members]
-    per_epoch = sum(per)
-    if per_epoch < 1:
-        raise ValueError(f"batch size {batch_size} exceeds the rows of every length bucket")
-    epoch, i = divmod(step, per_epoch)
-    k = jax.random.fold_in(key, epoch)
-    order = np.asarray(jax.random.permutation(k, per_epoch))[i]
-    bucket = int(np.searchsorted(np.cumsum(per), order, side="right"))
-    j = order - sum(per[:bucket])
-    perm = np.asarray(jax.random.permutation(jax.random.fold_in(k, bucket), len(members[bucket])))
-    rows = np.asarray(members[bucket])[perm[j * batch_size : (j + 1) * batch_size]]
-    return jnp.asarray(rows, jnp.int32), bucket
+def bucket_counts(sizes, batch_size: int) -> tuple[np.ndarray, np.ndarray]:
+    """(int[K] rows a step draws from each of K non-empty buckets, float[K] the weight of
+    each such row). Counts follow the buckets' sizes (largest remainders, at least one
+    each); the weights undo the rounding, so every training row weighs the same in
+    expectation and a step's weights sum to batch_size."""
+    sizes = np.asarray(sizes, np.int64)
+    if (sizes < 1).any():
+        raise ValueError(f"bucket sizes {sizes.tolist()}: every bucket needs a row")
+    if batch_size < len(sizes):
+        raise ValueError(
+            f"batch size {batch_size} is smaller than the {len(sizes)} non-empty length "
+            f"buckets; every step draws from each"
+        )
+    quota = batch_size * sizes / sizes.sum()
+    counts = np.maximum(np.floor(quota).astype(np.int64), 1)
+    while counts.sum() > batch_size:  # the minimum of one took rows: give back the most over
+        counts[np.argmax(np.where(counts > 1, counts - quota, -np.inf))] -= 1
+    while counts.sum() < batch_size:
+        counts[np.argmax(quota - counts)] += 1
+    return counts, quota / counts
 
 
-def _at_length(cfg: TrainConfig, length: int) -> TrainConfig:
-    """The config a step of one bucket runs under: rows compacted to `length` tokens."""
-    model = dataclasses.replace(cfg.model, max_len=length)
-    return dataclasses.replace(cfg, model=model, length_buckets=())
+def bucketed_rows_at(step: int, members, counts, key: jax.Array) -> tuple[jax.Array, ...]:
+    """int32[counts[b]] training rows of each bucket b at a step: bucket b's epoch e (of
+    len(members[b]) // counts[b] steps) permutes its rows (fold_in(fold_in(key, e), b)),
+    cut into slices of counts[b] (leftover rows wait for a later epoch's permutation)."""
+    out = []
+    for b, (m, n) in enumerate(zip(members, counts)):
+        epoch, i = divmod(step, max(len(m) // n, 1))
+        k = jax.random.fold_in(jax.random.fold_in(key, epoch), b)
+        perm = np.asarray(jax.random.permutation(k, len(m)))
+        out.append(jnp.asarray(np.asarray(m)[perm[(i * n + np.arange(n)) % len(m)]], jnp.int32))
+    return tuple(out)
 
 
 def sample_rows(table: datasets.Sys2Table, cfg: TrainConfig) -> np.ndarray:
@@ -183,19 +197,26 @@ def sample_rows(table: datasets.Sys2Table, cfg: TrainConfig) -> np.ndarray:
     return np.nonzero(k == last[e])[0]
 
 
-def _loss(params, target, table, rows, weight, stats, cfg: TrainConfig):
-    batch = datasets.sys2_batch(table, rows)
-    episode = {}
-    if cfg.whole_episodes:
-        e = table.episode[rows]
-        episode = {"reward": table.reward[e], "terminal": table.terminal[e]}
-    return losses.loss_fn(params, target, batch, weight, cfg.model, cfg.loss, stats, **episode)
+def _loss(params, target, table, parts, stats, cfg: TrainConfig, lengths):
+    """Loss and metrics over the rows of every part ((rows int32[n], weight float[n]), ...),
+    part i compacted to lengths[i] tokens: as if they were one batch."""
+    sums = []
+    for (rows, weight), length in zip(parts, lengths):
+        batch = datasets.sys2_batch(table, rows)
+        episode = {}
+        if cfg.whole_episodes:
+            e = table.episode[rows]
+            episode = {"reward": table.reward[e], "terminal": table.terminal[e]}
+        model = dataclasses.replace(cfg.model, max_len=length)
+        sums.append(
+            losses.loss_sums(params, target, batch, weight, model, cfg.loss, stats, **episode)
+        )
+    return losses.reduce_sums(jax.tree.map(lambda *x: sum(x), *sums), cfg.loss)
 
 
-def _step(state: TrainState, table, rows, stats, cfg: TrainConfig):
-    weight = jnp.ones(rows.shape, jnp.float32)
+def _step(state: TrainState, table, parts, stats, cfg: TrainConfig, lengths):
     grad = jax.value_and_grad(_loss, has_aux=True)
-    (_, metrics), grads = grad(state.params, state.target, table, rows, weight, stats, cfg)
+    (_, metrics), grads = grad(state.params, state.target, table, parts, stats, cfg, lengths)
     lr = optim.warmup_cosine(state.step, cfg.lr, cfg.warmup, cfg.steps)
     params, opt, gnorm = optim.adamw_update(state.params, grads, state.opt, lr, cfg.optim)
     target = optim.ema_update(state.target, params, cfg.loss.ema)
@@ -203,8 +224,13 @@ def _step(state: TrainState, table, rows, stats, cfg: TrainConfig):
     return TrainState(params, opt, target, state.step + 1), metrics
 
 
-train_step = jax.jit(_step, static_argnames="cfg")
-eval_step = jax.jit(lambda *a, cfg: _loss(*a, cfg=cfg)[1], static_argnames="cfg")
+train_step = jax.jit(_step, static_argnames=("cfg", "lengths"))
+
+
+@functools.partial(jax.jit, static_argnames="cfg")
+def eval_step(params, target, table, rows, weight, stats, cfg: TrainConfig) -> dict:
+    """Metrics of one batch of rows at the model's max_len."""
+    return _loss(params, target, table, ((rows, weight),), stats, cfg, (cfg.model.max_len,))[1]
 
 
 def validation(state: TrainState, table, stats, cfg: TrainConfig) -> dict:
@@ -384,10 +410,15 @@ def train(
         device=f"{jax.device_count()} x {jax.devices()[0].device_kind}",
         host_cpus=os.cpu_count(),
     )
-    if cfg.length_buckets:
-        lengths = row_lengths(data.train)[pool]
-        members = [pool[m] for m in bucket_batches(lengths, cfg.length_buckets, cfg.batch_size)]
-        step_cfgs = [_at_length(cfg, b) for b in cfg.length_buckets]
+    if cfg.length_buckets:  # every step draws from every bucket (see TrainConfig)
+        members = bucket_members(row_lengths(data.train)[pool], cfg.length_buckets)
+        used = [b for b, m in enumerate(members) if len(m)]
+        members = [pool[members[b]] for b in used]
+        step_lengths = tuple(cfg.length_buckets[b] for b in used)
+        counts, weights = bucket_counts([len(m) for m in members], cfg.batch_size)
+        part_weights = [jnp.full(n, w, jnp.float32) for n, w in zip(counts, weights)]
+    else:
+        step_lengths, part_weights = (cfg.model.max_len,), [jnp.ones(cfg.batch_size)]
     end = cfg.steps if stop_at is None else min(stop_at, cfg.steps)
     clock = {"run": time.perf_counter(), "window": None, "window_step": start, "paused": 0.0}
 
@@ -403,11 +434,11 @@ def train(
     try:
         while step < end:
             if cfg.length_buckets:
-                rows, b = bucketed_rows_at(step, members, cfg.batch_size, data_key)
-                state, m = train_step(state, data.train, rows, stats, cfg=step_cfgs[b])
+                rows = bucketed_rows_at(step, members, counts, data_key)
             else:
-                rows = jnp.asarray(pool)[rows_at(step, len(pool), cfg.batch_size, data_key)]
-                state, m = train_step(state, data.train, rows, stats, cfg=cfg)
+                rows = (jnp.asarray(pool)[rows_at(step, len(pool), cfg.batch_size, data_key)],)
+            parts = tuple(zip(rows, part_weights))
+            state, m = train_step(state, data.train, parts, stats, cfg=cfg, lengths=step_lengths)
             step += 1
             if clock["window"] is None:  # the first step compiles: rates count from after it
                 jax.block_until_ready(state.step)
