@@ -33,7 +33,10 @@ Metrics of one (run, dataset), each over the held-out D_sys2 rows named:
   the mean V of each (configuration, prefix) against its P_mix (`grouped_calibration_error`):
   a calibrated V, however sharp, has E[V | configuration, prefix] = P_mix;
   value_ece_node_means_data (seen): the same for the training episodes' own success rate
-  at each node, what learning the data's node means exactly would score.
+  at each node, what learning the data's node means exactly would score. value_brier:
+  mean (V - outcome)^2 over the same nodes, beside truth_brier, that of P_mix: a V lower
+  than level 1's reads what decides outcomes beyond the configuration and the prefix, and
+  so cannot match P_mix node by node (value_ece) however well calibrated it is.
 - value_spearman: Spearman correlation, over (configuration, first edge) groups, between
   the mean V of the first-step children n_1 and their P_mix (value_spearman_best: P_best).
 Tree and Chain train no value: their rows carry the world-model metrics only. They train
@@ -420,6 +423,8 @@ def evaluate(
         "value_ece_best": expected_calibration_error(v[keep_best], t["best"][keep_best]),
         "value_ece_outcomes": expected_calibration_error(v[known], success[known]),
         "value_ece_outcomes_floor": ece_floor(v[known]),
+        "value_brier": float(np.mean(np.square(v[known] - success[known]))),
+        "truth_brier": float(np.mean(np.square(t["mix"][known] - success[known]))),
         "value_spearman": rho,
         "value_spearman_best": rho_best,
         "n_nodes": int(known.sum()),
