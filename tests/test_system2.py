@@ -321,19 +321,12 @@ def test_the_episode_row_loss_is_the_tuple_row_loss_of_all_its_tuples():
     target = jax.tree.map(lambda x: 0.9 * x, PARAMS)
     last = _last_tuples(TABLE)
     e = TABLE.episode[last]
-    whole = Lo.loss_fn(
-        PARAMS,
-        target,
-        datasets.sys2_batch(TABLE, last),
-        jnp.ones(len(last)),
-        CFG,
-        cfg,
-        reward=TABLE.reward[e],
-        terminal=TABLE.terminal[e],
-    )[1]
-    tuples = Lo.loss_fn(
-        PARAMS, target, datasets.sys2_batch(TABLE, ALL_ROWS), jnp.ones(len(ALL_ROWS)), CFG, cfg
-    )[1]
+    loss = lambda *a, **k: Lo.reduce_sums(Lo.loss_sums(*a, **k), cfg)[1]
+    batch = datasets.sys2_batch(TABLE, last)
+    episode = {"reward": TABLE.reward[e], "terminal": TABLE.terminal[e]}
+    whole = loss(PARAMS, target, batch, jnp.ones(len(last)), CFG, cfg, **episode)
+    batch = datasets.sys2_batch(TABLE, ALL_ROWS)
+    tuples = loss(PARAMS, target, batch, jnp.ones(len(ALL_ROWS)), CFG, cfg)
     for name in ("lm", "value", "failure", "v_mean", "y_mean"):
         assert float(whole[name]) == pytest.approx(float(tuples[name]), rel=1e-5, abs=1e-6), name
 

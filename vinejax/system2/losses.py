@@ -205,9 +205,15 @@ def loss_sums(
     reward: jax.Array | None = None,
     terminal: jax.Array | None = None,
 ) -> dict:
-    """The weighted sums behind `loss_fn`, each with what it is divided by: lm / lm_n
-    (target tokens), value, failure, v, y / n (tuples), tokens. Sums of several batches
-    (added leaf by leaf) reduce (`reduce_sums`) to the loss of the batches as one."""
+    """The loss of a batch as weighted sums (weight float[B], 0 for padding rows), each
+    with what it is divided by: lm / lm_n (target tokens), value, failure, v, y / n
+    (tuples), tokens. `reduce_sums` makes them the mean loss; sums of several batches,
+    added leaf by leaf, reduce to the loss of the batches as one.
+
+    With reward and terminal float/bool[B, MAX_TUPLES] (each row's episode), the rows are
+    episode rows (`episode_rows`: batch holds each episode's last tuple) and every tuple of
+    an episode counts once, as it would as a row of its own; without, tuple rows. Both
+    weigh each LM target token and each tuple's value and failure terms alike."""
     whole = reward is not None
     if whole:
         rows = episode_rows(batch, model_cfg.max_len)
@@ -272,29 +278,3 @@ def reduce_sums(sums: dict, cfg: LossConfig):
         "tokens": sums["tokens"],
     }
     return loss, metrics
-
-
-def loss_fn(
-    params,
-    target_params,
-    batch: Sys2Batch,
-    weight: jax.Array,
-    model_cfg: M.Config,
-    cfg: LossConfig,
-    state_stats: dict | None = None,
-    reward: jax.Array | None = None,
-    terminal: jax.Array | None = None,
-):
-    """Weighted mean loss over the tuples of a batch (weight float[B], 0 for padding rows).
-
-    With reward and terminal float/bool[B, MAX_TUPLES] (each row's episode), the rows are
-    episode rows (`episode_rows`: batch holds each episode's last tuple) and every tuple of
-    an episode counts once, as it would as a row of its own; without, tuple rows. Both
-    weigh each LM target token and each tuple's value and failure terms alike.
-
-    Returns (loss, metrics dict of scalars: loss, lm, value, failure, v_mean, y_mean,
-    tokens)."""
-    sums = loss_sums(
-        params, target_params, batch, weight, model_cfg, cfg, state_stats, reward, terminal
-    )
-    return reduce_sums(sums, cfg)
