@@ -335,8 +335,9 @@ def _add_train_system2_args(p) -> None:
     p.add_argument(
         "--length-buckets",
         default="",
-        help="comma-separated history lengths (tokens): each batch holds rows of one "
-        "bucket and runs at its length (cheaper on a CPU); default one length, --max-len",
+        help="comma-separated history lengths (tokens): each step draws from every bucket "
+        "in proportion to its size and runs each bucket's rows at its length (cheaper on a "
+        "CPU); default one length, --max-len",
     )
 
 
