@@ -15,8 +15,9 @@ diverged by the end of the window are reported. Memory is the compiled program's
 Side by side in one run:
 - `--engine c` (CPUs): the C engine at 1 thread and at every core, raw MuJoCo C physics on
   the same states (`mujoco.rollout`, the same substeps with the control held: what the
-  C engine could at best reach), and MJX on the same CPU at `--mjx-batches` with the
-  same protocol. Writes bench/results/env_c.json.
+  C engine could at best reach; timed in alternation with the C engine, one run of each
+  per repeat, and `fraction_of_raw` is the median of the per-repeat ratios), and MJX on
+  the same CPU at `--mjx-batches` with the same protocol. Writes bench/results/env_c.json.
 - `--engine mjx` (accelerators): MJX at `--batches`, and a C-engine reference row on the
   host's cores in the same run. Writes bench/results/env_{task}.json.
 
@@ -37,7 +38,7 @@ import jax.numpy as jnp
 import mujoco
 import mujoco.rollout
 import numpy as np
-from common import measure, run_info, write_result
+from common import Timing, measure, run_info, write_result
 
 from vinejax import runtime
 from vinejax.data import collect
@@ -66,14 +67,26 @@ def start_batch(task, params, batch: int, warmup_steps: int, seed: int = 0):
     return simulate(task, params, state, op, jnp.int32(warmup_steps))
 
 
-def time_engine(task, params, batch: int, steps: int, warmup_steps: int, repeats: int) -> dict:
-    """One row: the operator-in-the-loop continuation of a mid-episode batch."""
+def time_engine(
+    task, params, batch: int, steps: int, warmup_steps: int, repeats: int, partner=None
+) -> tuple[dict, tuple, object]:
+    """One row: the operator-in-the-loop continuation of a mid-episode batch.
+
+    partner(state, op) -> a zero-argument callable: another workload on the same episodes,
+    timed in alternation with this one (one call of each per repeat), so that a ratio of
+    the two sees the same machine: on a shared CPU the speed drifts by tens of percent
+    over a minute. Returns (row, (state, op), the partner's callable, its timed runs in
+    `.samples_s`, or None)."""
     state, op = start_batch(task, params, batch, warmup_steps)
     t = time.perf_counter()
     compiled = simulate.lower(task, params, state, op, jnp.int32(steps)).compile()
     compile_s = time.perf_counter() - t
     fn = lambda s, o: compiled(params, s, o, jnp.int32(steps))
-    timing = measure(fn, state, op, repeats=repeats, budget_s=120.0)
+    if partner is None:
+        timing, other = measure(fn, state, op, repeats=repeats, budget_s=120.0), None
+    else:
+        other = partner(state, op)
+        timing, other.samples_s = alternate(fn, (state, op), other, repeats)
     final, _ = fn(state, op)
     live = int(np.sum(np.asarray(final.step) - np.asarray(state.step)))
     mem = compiled.memory_analysis()
@@ -94,14 +107,36 @@ def time_engine(task, params, batch: int, steps: int, warmup_steps: int, repeats
         else int(mem.argument_size_in_bytes + mem.output_size_in_bytes + mem.temp_size_in_bytes),
         **timing.to_json(),
         "compile_s": compile_s,  # lower + compile of the timed program (warm-up reused it)
-    }, (state, op)
+    }, (state, op), other
 
 
-def raw_c_physics(task, params, state, op, steps: int, threads: int, repeats: int) -> dict:
+def alternate(fn, args, other, repeats: int) -> tuple[Timing, list[float]]:
+    """`measure` of fn(*args) with other() timed between its calls: (fn's Timing, other's
+    samples), one of each per repeat."""
+    t = time.perf_counter()
+    jax.block_until_ready(fn(*args))
+    first = time.perf_counter() - t
+    other()  # its own warm-up
+    t = time.perf_counter()
+    jax.block_until_ready(fn(*args))
+    warmup = time.perf_counter() - t
+    samples, other_s = [], []
+    for _ in range(repeats):
+        t = time.perf_counter()
+        jax.block_until_ready(fn(*args))
+        samples.append(time.perf_counter() - t)
+        t = time.perf_counter()
+        other()
+        other_s.append(time.perf_counter() - t)
+    return Timing(first, warmup, tuple(samples)), other_s
+
+
+def raw_c_physics(task, params, state, op, steps: int, threads: int):
     """MuJoCo C alone on the same episodes: `mujoco.rollout` from the same states with the
     controls the operator gave in the timed window (recorded once), one MjModel per
     environment (its geometry), `threads` threads. The ceiling of what the C engine, with
-    the operator and task code around it, could reach."""
+    the operator and task code around it, could reach. Returns a zero-argument callable
+    that runs it once (`.envs` environments for `.steps` control steps)."""
     mj = task.make_model(params.sim)[0]
     info = jax.tree.map(np.asarray, state.info)
     data = jax.tree.map(np.asarray, state.data)
@@ -126,28 +161,28 @@ def raw_c_physics(task, params, state, op, steps: int, threads: int, repeats: in
     warm = data.qacc_warmstart[live].astype(np.float64)
 
     def go():
-        mujoco.rollout.rollout(models, datas, x0, ctrl, initial_warmstart=warm)
+        # rollout's threads inherit this thread's affinity, which vinejax.runtime pinned
+        # to one core for XLA: let them use every core the C engine's threads may use
+        pinned = os.sched_getaffinity(0)
+        os.sched_setaffinity(0, set(engine._cores()))
+        try:
+            mujoco.rollout.rollout(models, datas, x0, ctrl, initial_warmstart=warm)
+        finally:
+            os.sched_setaffinity(0, pinned)
 
-    # rollout's threads inherit this thread's affinity, which vinejax.runtime pinned to
-    # one core for XLA: let them use every core the C engine's threads may use
-    pinned = os.sched_getaffinity(0)
-    os.sched_setaffinity(0, set(engine._cores()))
-    try:
-        go()
-        samples = []
-        for _ in range(repeats):
-            t = time.perf_counter()
-            go()
-            samples.append(time.perf_counter() - t)
-    finally:
-        os.sched_setaffinity(0, pinned)
+    go.envs, go.steps = len(live), steps
+    return go
+
+
+def raw_c_row(go, threads: int, substeps: int, samples: list[float]) -> dict:
+    """The row of `raw_c_physics`'s callable `go` from its timed runs."""
     median = float(np.median(samples))
-    n = len(live)
+    ctrl_steps = go.envs * go.steps
     return {
-        "batch": n,
+        "batch": go.envs,
         "threads": threads,
-        "physics_steps_per_s": n * steps * params.sim.substeps / median,
-        "ctrl_steps_per_s": n * steps / median,
+        "physics_steps_per_s": ctrl_steps * substeps / median,
+        "ctrl_steps_per_s": ctrl_steps / median,
         "median_s": median,
         "samples_s": samples,
     }
@@ -184,7 +219,7 @@ def bench_c(args, tasks) -> None:
         mjx_rows = []
         for b in args.mjx_batches:
             params = task.make_params(engine="mjx")
-            row, _ = time_engine(task, params, b, args.mjx_steps, args.warmup_steps, 3)
+            row, _, _ = time_engine(task, params, b, args.mjx_steps, args.warmup_steps, 3)
             mjx_rows.append({"task": name, "engine": "mjx", "threads": 1, **row})
             print_row(f"{name} mjx-on-cpu", mjx_rows[-1])
             result["rows"].append(mjx_rows[-1])
@@ -192,10 +227,16 @@ def bench_c(args, tasks) -> None:
         best_mjx = max(mjx_rows, key=lambda r: r["ctrl_steps_per_s"]) if mjx_rows else None
         for batch, threads in [(b, t) for b in args.c_batches for t in threads_list]:
             params = task.make_params(engine="c", threads=threads)
-            row, (state, op) = time_engine(
-                task, params, batch, args.steps, args.warmup_steps, args.repeats
+            raw_c = lambda state, op: raw_c_physics(task, params, state, op, args.steps, threads)
+            row, (state, op), go = time_engine(
+                task, params, batch, args.steps, args.warmup_steps, args.repeats, partner=raw_c
             )
-            raw = raw_c_physics(task, params, state, op, args.steps, threads, args.repeats)
+            raw = raw_c_row(go, threads, params.sim.substeps, go.samples_s)
+            # per repeat, the ratio of two runs back to back: the machine's drift cancels
+            fractions = [
+                row["live_ctrl_steps"] * r / (e * go.envs * go.steps)
+                for e, r in zip(row["samples_s"], go.samples_s)
+            ]
             row = {
                 "task": name,
                 "engine": "c",
@@ -203,7 +244,8 @@ def bench_c(args, tasks) -> None:
                 **row,
                 "per_core_ctrl_steps_per_s": row["ctrl_steps_per_s"] / threads,
                 "raw_c": raw,
-                "fraction_of_raw": row["ctrl_steps_per_s"] / raw["ctrl_steps_per_s"],
+                "fraction_of_raw": float(np.median(fractions)),
+                "fraction_of_raw_per_repeat": fractions,
             }
             same = [r for r in mjx_rows if r["batch"] == batch]
             if same:  # MJX on this CPU at the same batch, same protocol
@@ -241,7 +283,7 @@ def bench_mjx(args, tasks) -> None:
         params = task.make_params(engine="mjx")
         for b in args.batches:
             t = time.perf_counter()
-            row, _ = time_engine(task, params, b, args.steps, args.warmup_steps, args.repeats)
+            row, _, _ = time_engine(task, params, b, args.steps, args.warmup_steps, args.repeats)
             row = {"task": name, "engine": "mjx", **row, "wall_s": time.perf_counter() - t}
             print_row(f"{name} mjx", row)
             result["rows"].append(row)
@@ -250,7 +292,7 @@ def bench_mjx(args, tasks) -> None:
         threads = len(engine._cores())
         with jax.default_device(jax.devices("cpu")[0]):
             cparams = task.make_params(engine="c", threads=threads)
-            row, _ = time_engine(
+            row, _, _ = time_engine(
                 task, cparams, args.c_batch, args.steps, args.warmup_steps, min(args.repeats, 3)
             )
         result["c_reference"] = {"task": name, "engine": "c", "threads": threads, **row}

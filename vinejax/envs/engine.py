@@ -47,6 +47,7 @@ import copy
 import ctypes
 import dataclasses
 import hashlib
+import itertools
 import math
 import os
 import threading
@@ -89,6 +90,8 @@ assert sorted(_STATE_ORDER) == sorted(STATE_FIELDS)
 # MuJoCo's warnings for a state it gave up on (and reset): bad qpos, qvel, qacc, adjacent
 _UNSTABLE = slice(int(mujoco.mjtWarning.mjWARN_BADQPOS), int(mujoco.mjtWarning.mjWARN_BADQACC) + 1)
 assert _UNSTABLE.stop - _UNSTABLE.start == 3
+# work blocks per thread and call: enough to even out environments of unequal cost
+_BLOCKS_PER_THREAD = 8
 
 
 def default_engine() -> str:
@@ -206,20 +209,27 @@ class CEngine:
         poses = np.zeros((n, layout.poses.size))
         unstable = np.zeros(n, bool)
         live = np.arange(n) if frozen is None else np.flatnonzero(~frozen)
-        chunks = np.array_split(live, self.threads)
-        work = lambda k: self._run_chunk(k, chunks[k], x, fields, substeps, x_out, poses, unstable)
+        # environments differ several-fold in cost (contacts), so the threads pull small
+        # blocks as they go rather than each taking a fixed share; which thread steps an
+        # environment does not change its result
+        blocks = np.array_split(live, min(len(live), self.threads * _BLOCKS_PER_THREAD) or 1)
+        claim = itertools.count()  # next() on it is atomic under the GIL
+
+        def work(k: int) -> None:
+            while (j := next(claim)) < len(blocks):
+                self._run_block(k, blocks[j], x, fields, substeps, x_out, poses, unstable)
+
         with self._lock:  # the scratch models and datas are per thread, not per call
             if self._pool is None or len(live) <= 1:
-                for k in range(len(chunks)):
-                    work(k)
+                work(0)
             else:
-                list(self._pool.map(work, range(len(chunks))))
+                list(self._pool.map(work, range(self.threads)))
         out = {k: x_out[:, c] for k, c in layout.state_columns.items()}
         out |= {k: poses[:, c] for k, c in layout.pose_columns.items()}
         out = {k: out[k].reshape((n,) + s).astype(np.float32) for k, s in self.shapes.items()}
         return out, unstable
 
-    def _run_chunk(self, k, envs, x, fields, substeps, x_out, poses, unstable) -> None:
+    def _run_block(self, k, envs, x, fields, substeps, x_out, poses, unstable) -> None:
         scratch = self._scratch[k]
         m, d, warnings = scratch.model, scratch.data, scratch.warnings
         model_views = [(getattr(m, name), value) for name, value in fields.items()]
