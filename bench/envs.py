@@ -30,6 +30,7 @@ from __future__ import annotations
 
 import argparse
 import copy
+import functools
 import os
 import time
 
@@ -91,23 +92,29 @@ def time_engine(
     live = int(np.sum(np.asarray(final.step) - np.asarray(state.step)))
     mem = compiled.memory_analysis()
     done = np.asarray(final.done)
-    return {
-        "batch": batch,
-        "steps": steps,
-        "warmup_steps": warmup_steps,
-        "live_ctrl_steps": live,
-        "ctrl_steps_per_s": live / timing.median_s,
-        "physics_steps_per_s": live * params.sim.substeps / timing.median_s,
-        "done_at_start": float(np.mean(np.asarray(state.done))),
-        "done": float(np.mean(done)),
-        "failed": float(np.mean(np.asarray(final.failure))),
-        "diverged": float(np.mean(np.asarray(final.info["diverged"]))),
-        "program_bytes": None
-        if mem is None
-        else int(mem.argument_size_in_bytes + mem.output_size_in_bytes + mem.temp_size_in_bytes),
-        **timing.to_json(),
-        "compile_s": compile_s,  # lower + compile of the timed program (warm-up reused it)
-    }, (state, op), other
+    return (
+        {
+            "batch": batch,
+            "steps": steps,
+            "warmup_steps": warmup_steps,
+            "live_ctrl_steps": live,
+            "ctrl_steps_per_s": live / timing.median_s,
+            "physics_steps_per_s": live * params.sim.substeps / timing.median_s,
+            "done_at_start": float(np.mean(np.asarray(state.done))),
+            "done": float(np.mean(done)),
+            "failed": float(np.mean(np.asarray(final.failure))),
+            "diverged": float(np.mean(np.asarray(final.info["diverged"]))),
+            "program_bytes": None
+            if mem is None
+            else int(
+                mem.argument_size_in_bytes + mem.output_size_in_bytes + mem.temp_size_in_bytes
+            ),
+            **timing.to_json(),
+            "compile_s": compile_s,  # lower + compile of the timed program (warm-up reused it)
+        },
+        (state, op),
+        other,
+    )
 
 
 def alternate(fn, args, other, repeats: int) -> tuple[Timing, list[float]]:
@@ -227,7 +234,9 @@ def bench_c(args, tasks) -> None:
         best_mjx = max(mjx_rows, key=lambda r: r["ctrl_steps_per_s"]) if mjx_rows else None
         for batch, threads in [(b, t) for b in args.c_batches for t in threads_list]:
             params = task.make_params(engine="c", threads=threads)
-            raw_c = lambda state, op: raw_c_physics(task, params, state, op, args.steps, threads)
+            raw_c = functools.partial(
+                raw_c_physics, task, params, steps=args.steps, threads=threads
+            )
             row, (state, op), go = time_engine(
                 task, params, batch, args.steps, args.warmup_steps, args.repeats, partner=raw_c
             )
