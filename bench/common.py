@@ -148,11 +148,13 @@ def _nvidia_smi() -> dict | None:
 
 @dataclasses.dataclass(frozen=True)
 class Timing:
-    """Seconds of one `measure`: the first call, the warm-up call and every timed call."""
+    """Seconds of one `measure`: the first call, the warm-up call and every timed call
+    (and, with `between`, every timed call of it)."""
 
     first_call_s: float
     warmup_s: float
     samples_s: tuple[float, ...]
+    between_s: tuple[float, ...] = ()
 
     @property
     def median_s(self) -> float:
@@ -174,26 +176,37 @@ class Timing:
         }
 
 
-def measure(fn, *args, repeats: int = DEFAULT_REPEATS, budget_s: float = 60.0) -> Timing:
+def measure(
+    fn, *args, repeats: int = DEFAULT_REPEATS, budget_s: float = 60.0, between=None
+) -> Timing:
     """Times `fn(*args)` (blocking on its outputs) after a compiling and a warm-up call.
 
     Runs `repeats` timed calls, fewer where they would take longer than `budget_s`, but
-    never fewer than min(repeats, DEFAULT_REPEATS).
+    never fewer than min(repeats, DEFAULT_REPEATS). between: a zero-argument callable
+    timed after each of fn's calls (`Timing.between_s`; its first call is its warm-up), so
+    that a ratio of the two sees the same machine: on a shared CPU the speed drifts by
+    tens of percent over a minute.
     """
     t = time.perf_counter()
     jax.block_until_ready(fn(*args))
     first = time.perf_counter() - t
+    if between is not None:
+        between()
     t = time.perf_counter()
     jax.block_until_ready(fn(*args))
     warmup = time.perf_counter() - t
     floor = min(repeats, DEFAULT_REPEATS)
     repeats = min(repeats, max(floor, int(budget_s / max(warmup, 1e-9))))
-    samples = []
+    samples, between_s = [], []
     for _ in range(repeats):
         t = time.perf_counter()
         jax.block_until_ready(fn(*args))
         samples.append(time.perf_counter() - t)
-    return Timing(first, warmup, tuple(samples))
+        if between is not None:
+            t = time.perf_counter()
+            between()
+            between_s.append(time.perf_counter() - t)
+    return Timing(first, warmup, tuple(samples), tuple(between_s))
 
 
 def median_latency(fn, *args, repeats: int, budget_s: float) -> tuple[float, float, int]:

@@ -39,7 +39,7 @@ import jax.numpy as jnp
 import mujoco
 import mujoco.rollout
 import numpy as np
-from common import Timing, measure, run_info, write_result
+from common import measure, run_info, write_result
 
 from vinejax import runtime
 from vinejax.data import collect
@@ -70,24 +70,19 @@ def start_batch(task, params, batch: int, warmup_steps: int, seed: int = 0):
 
 def time_engine(
     task, params, batch: int, steps: int, warmup_steps: int, repeats: int, partner=None
-) -> tuple[dict, tuple, object]:
+) -> tuple[dict, tuple, tuple | None]:
     """One row: the operator-in-the-loop continuation of a mid-episode batch.
 
     partner(state, op) -> a zero-argument callable: another workload on the same episodes,
-    timed in alternation with this one (one call of each per repeat), so that a ratio of
-    the two sees the same machine: on a shared CPU the speed drifts by tens of percent
-    over a minute. Returns (row, (state, op), the partner's callable, its timed runs in
-    `.samples_s`, or None)."""
+    timed in alternation with this one (`measure`'s between). Returns (row, (state, op),
+    (the partner's callable, its timed runs) or None)."""
     state, op = start_batch(task, params, batch, warmup_steps)
     t = time.perf_counter()
     compiled = simulate.lower(task, params, state, op, jnp.int32(steps)).compile()
     compile_s = time.perf_counter() - t
     fn = lambda s, o: compiled(params, s, o, jnp.int32(steps))
-    if partner is None:
-        timing, other = measure(fn, state, op, repeats=repeats, budget_s=120.0), None
-    else:
-        other = partner(state, op)
-        timing, other.samples_s = alternate(fn, (state, op), other, repeats)
+    other = None if partner is None else partner(state, op)
+    timing = measure(fn, state, op, repeats=repeats, budget_s=120.0, between=other)
     final, _ = fn(state, op)
     live = int(np.sum(np.asarray(final.step) - np.asarray(state.step)))
     mem = compiled.memory_analysis()
@@ -113,29 +108,8 @@ def time_engine(
             "compile_s": compile_s,  # lower + compile of the timed program (warm-up reused it)
         },
         (state, op),
-        other,
+        None if other is None else (other, list(timing.between_s)),
     )
-
-
-def alternate(fn, args, other, repeats: int) -> tuple[Timing, list[float]]:
-    """`measure` of fn(*args) with other() timed between its calls: (fn's Timing, other's
-    samples), one of each per repeat."""
-    t = time.perf_counter()
-    jax.block_until_ready(fn(*args))
-    first = time.perf_counter() - t
-    other()  # its own warm-up
-    t = time.perf_counter()
-    jax.block_until_ready(fn(*args))
-    warmup = time.perf_counter() - t
-    samples, other_s = [], []
-    for _ in range(repeats):
-        t = time.perf_counter()
-        jax.block_until_ready(fn(*args))
-        samples.append(time.perf_counter() - t)
-        t = time.perf_counter()
-        other()
-        other_s.append(time.perf_counter() - t)
-    return Timing(first, warmup, tuple(samples)), other_s
 
 
 def raw_c_physics(task, params, state, op, steps: int, threads: int):
@@ -237,14 +211,14 @@ def bench_c(args, tasks) -> None:
             raw_c = functools.partial(
                 raw_c_physics, task, params, steps=args.steps, threads=threads
             )
-            row, (state, op), go = time_engine(
+            row, (state, op), (go, raw_s) = time_engine(
                 task, params, batch, args.steps, args.warmup_steps, args.repeats, partner=raw_c
             )
-            raw = raw_c_row(go, threads, params.sim.substeps, go.samples_s)
+            raw = raw_c_row(go, threads, params.sim.substeps, raw_s)
             # per repeat, the ratio of two runs back to back: the machine's drift cancels
             fractions = [
                 row["live_ctrl_steps"] * r / (e * go.envs * go.steps)
-                for e, r in zip(row["samples_s"], go.samples_s)
+                for e, r in zip(row["samples_s"], raw_s)
             ]
             row = {
                 "task": name,
