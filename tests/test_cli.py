@@ -381,10 +381,9 @@ def test_every_episode_restarts_from_its_collections_seed(original):
 
 
 def test_one_batch_reports_its_rate_without_claiming_a_first_batch(tmp_path):
-    # the compile is announced as it starts, whether it compiles or loads from the cache
-    code, out, err = run(
-        ["collect", "--episodes", 1, *TINY, "--steps", 41, "--out", tmp_path / "one"]
-    )
+    # the compile is announced as it starts, whether it compiles or, as here (the shapes of
+    # `original`, when it ran first), loads from the cache
+    code, out, err = run(["collect", "--episodes", 1, *TINY, "--out", tmp_path / "one"])
     assert code == 0, err
     timing = [line for line in out.splitlines() if "episodes/s" in line]
     assert len(timing) == 1 and "in its only batch, compile excluded" in timing[0]

@@ -124,20 +124,31 @@ def params():
 
 @pytest.fixture(scope="module")
 def batch(params):
-    """One compiled vmapped reset + auto-reset step over all 12 configurations."""
+    """One compiled vmapped auto-reset step over all 12 configurations, and its first states.
+
+    The states come out of the step's own reset: a batch of finished blank states (a
+    finished episode does not move) restarts as reset(params, key, config_id) would, so
+    MJX's reset is not compiled a second time on its own (a minute or more on a CPU)."""
     ids = base.config_ids(params, plug.CONFIG_NAMES)
     keys = jax.random.split(jax.random.key(0), N_CONFIGS)
-    reset = jax.jit(jax.vmap(plug.reset, in_axes=(None, 0, 0)))
     step_auto = jax.jit(
         jax.vmap(base.auto_reset(plug.reset, plug.step), in_axes=(None, 0, 0, 0, 0))
     )
-    states = reset(params, keys, ids)
+    shapes = jax.eval_shape(jax.vmap(plug.reset, in_axes=(None, 0, 0)), params, keys, ids)
+    blank = jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), shapes)
+    blank = replace(blank, done=jnp.ones_like(blank.done), info={**blank.info, "config_id": ids})
+    # committed to the device, as the step's own outputs are: the later calls then have the
+    # same argument shardings and reuse this compile
+    blank = jax.device_put(blank, jax.devices()[0])
     stats = jax.vmap(lambda _: base.EpisodeStats.zeros())(ids)
-    return reset, step_auto, states, stats
+    actions = jax.vmap(lambda _: plug.home_action())(ids)
+    states, _, finished, _ = step_auto(params, blank, stats, actions, keys)
+    assert bool(jnp.all(finished))
+    return step_auto, states, stats
 
 
 def test_a_batch_mixing_all_12_configurations_steps_in_one_jit(params, batch):
-    _, step_auto, states, stats = batch
+    step_auto, states, stats = batch
     actions = jax.vmap(lambda _: plug.home_action())(jnp.arange(N_CONFIGS))
     keys = jax.random.split(jax.random.key(1), N_CONFIGS)
     out, stats, finished, _ = step_auto(params, states, stats, actions, keys)
@@ -155,7 +166,7 @@ def test_a_batch_mixing_all_12_configurations_steps_in_one_jit(params, batch):
 def test_c_engine_resets_to_the_states_mjx_resets_to(batch):
     """Same seeds, every configuration: the C engine's mj_forward gives MJX's kinematics
     (closed-loop episodes on both engines: tests/test_engines_plug.py)."""
-    _, _, states, _ = batch
+    _, states, _ = batch
     c_params = plug.make_params(engine="c", threads=1)
     ids = base.config_ids(c_params, plug.CONFIG_NAMES)
     keys = jax.random.split(jax.random.key(0), N_CONFIGS)
@@ -168,7 +179,7 @@ def test_c_engine_resets_to_the_states_mjx_resets_to(batch):
 
 
 def test_a_diverged_environment_fails_and_resets_alone(params, batch):
-    _, step_auto, states, stats = batch
+    step_auto, states, stats = batch
     actions = jax.vmap(lambda _: plug.home_action())(jnp.arange(N_CONFIGS))
     keys = jax.random.split(jax.random.key(4), N_CONFIGS)
     clean, _, _, _ = step_auto(params, states, stats, actions, keys)
@@ -185,7 +196,7 @@ def test_a_diverged_environment_fails_and_resets_alone(params, batch):
 
 
 def test_finished_episodes_are_absorbing(params, batch):
-    _, step_auto, states, stats = batch
+    step_auto, states, stats = batch
     done = replace(states, done=jnp.ones_like(states.done), success=jnp.ones_like(states.done))
     actions = jax.vmap(lambda _: plug.home_action().at[0].set(1.0))(jnp.arange(N_CONFIGS))
     keys = jax.random.split(jax.random.key(5), N_CONFIGS)
@@ -200,7 +211,7 @@ def test_finished_episodes_are_absorbing(params, batch):
 def test_episode_recording_writes_an_rrd_file(tmp_path, params, batch, arm_model):
     from vinejax.viz.episode import record_episode
 
-    _, _, states, _ = batch
+    _, states, _ = batch
     qpos = np.repeat(np.asarray(states.data.qpos[:1]), 3, axis=0)
     path = record_episode(
         tmp_path / "ep.rrd",

@@ -1,5 +1,7 @@
 """The System 2 stand-in: KV-cached decoding against full re-forwards, and the SearchModels contract."""
 
+import functools
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -23,7 +25,13 @@ SHAPES = Shapes(instruction=3, state=2, node=4, edge=2, vocab=32)
 CFG = StandIn(
     nn.TransformerConfig(32, 16, 1, 2, 1, 32), SHAPES, depth=2, proposals=3, dtype="float32"
 )
-PARAMS = init_stand_in(jax.random.key(0), CFG)
+
+
+@functools.cache
+def stand_in_params():
+    """The stand-in's parameters, made on first use: an eager init compiles each of its
+    random draws (seconds on a CPU), and every pytest worker imports every test file."""
+    return init_stand_in(jax.random.key(0), CFG)
 
 
 def _problem(length: int, rows: int = 2):
@@ -56,9 +64,9 @@ def _greedy_without_cache(root, path, steps: int):
     @jax.jit
     def next_token(seq, i):
         # Causal: the zeros after position real + i - 1 do not reach it.
-        h, _ = nn.apply_transformer(PARAMS["lm"], CFG.lm, seq)
+        h, _ = nn.apply_transformer(stand_in_params()["lm"], CFG.lm, seq)
         last = jax.lax.dynamic_index_in_dim(h, real + i - 1, 1, keepdims=False)
-        return jnp.argmax(nn.lm_logits(PARAMS["lm"], CFG.lm, last), -1).astype(jnp.int32)
+        return jnp.argmax(nn.lm_logits(stand_in_params()["lm"], CFG.lm, last), -1).astype(jnp.int32)
 
     for i in range(steps):
         seq = seq.at[:, real + i].set(next_token(seq, i))
@@ -72,9 +80,11 @@ def test_cached_greedy_decode_equals_argmax_of_full_reforward():
     @jax.jit
     def cached(root, path):
         tokens, positions, valid = _sequence(CFG, root, path)
-        h, cache, valid = _prefill(CFG, PARAMS["lm"], tokens, positions, valid, steps)
-        first = jnp.argmax(nn.lm_logits(PARAMS["lm"], CFG.lm, h), -1).astype(jnp.int32)
-        return _decode(CFG, PARAMS["lm"], first, cache, valid, positions[:, -1], steps)[0]
+        h, cache, valid = _prefill(CFG, stand_in_params()["lm"], tokens, positions, valid, steps)
+        first = jnp.argmax(nn.lm_logits(stand_in_params()["lm"], CFG.lm, h), -1).astype(jnp.int32)
+        return _decode(CFG, stand_in_params()["lm"], first, cache, valid, positions[:, -1], steps)[
+            0
+        ]
 
     np.testing.assert_array_equal(cached(root, path), _greedy_without_cache(root, path, steps))
 
@@ -94,9 +104,9 @@ def test_models_satisfy_the_search_models_shapes():
 
     @jax.jit
     def calls(root, path):
-        edges, prob, done = models.propose(PARAMS, jax.random.key(1), root, path)
-        node, failure = models.predict(PARAMS, root, path, edges[:, 0])
-        return edges, prob, done, node, failure, models.value(PARAMS, root, path)
+        edges, prob, done = models.propose(stand_in_params(), jax.random.key(1), root, path)
+        node, failure = models.predict(stand_in_params(), root, path, edges[:, 0])
+        return edges, prob, done, node, failure, models.value(stand_in_params(), root, path)
 
     edges, prob, done, node, failure, value = calls(root, path)
     assert edges.shape == (3, CFG.proposals, SHAPES.edge) and edges.dtype == jnp.int32
@@ -109,7 +119,7 @@ def test_models_satisfy_the_search_models_shapes():
 def test_a_search_runs_on_the_stand_in():
     cfg = SearchConfig(iterations=2, frontier=1, width=CFG.proposals, node_len=4, edge_len=2)
     root, _ = _problem(length=0)
-    models = replace(stand_in_models(CFG), params=PARAMS)
+    models = replace(stand_in_models(CFG), params=stand_in_params())
     plan, tree = jax.jit(lambda m, r: search(m, r, jax.random.key(2), cfg))(models, root)
     assert 1 < int(tree.cursor) <= cfg.capacity and 0 <= int(plan.length) <= CFG.depth
 

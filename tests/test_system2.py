@@ -4,6 +4,7 @@ Data: a hand-built D_sys2 table of drawer episodes whose node strings are real p
 outputs (copied from a C-engine collection), so every node parses."""
 
 import dataclasses
+import functools
 import itertools
 
 import jax
@@ -24,7 +25,15 @@ from vinejax.system2 import model as M
 from vinejax.system2 import training as T
 
 CFG = M.Config(d_model=32, n_layers=2, n_heads=2, n_kv_heads=1, d_ff=64, max_len=256)
-PARAMS = M.init_model(jax.random.key(0), CFG)
+
+
+@functools.cache
+def model_params():
+    """The tiny model's parameters, made on first use: an eager init compiles each of its
+    random draws (seconds on a CPU), and every pytest worker imports every test file."""
+    return M.init_model(jax.random.key(0), CFG)
+
+
 TRAIN = T.TrainConfig(
     model=CFG, steps=6, batch_size=4, warmup=2, log_every=2, eval_every=3, save_every=2
 )
@@ -157,10 +166,10 @@ def test_config_rejects_bad_sizes():
         M.Config(max_len=50)
     instruction, s0, body = _random_rows(jax.random.key(0))
     with pytest.raises(ValueError, match="body: unknown token id 93 at row 1, position 5"):
-        M.apply_model(PARAMS, CFG, instruction, s0, body.at[1, 5].set(text.VOCAB_SIZE))
+        M.apply_model(model_params(), CFG, instruction, s0, body.at[1, 5].set(text.VOCAB_SIZE))
     with pytest.raises(ValueError, match="s0 has 200 features"):
         M.apply_model(
-            PARAMS,
+            model_params(),
             CFG,
             *_random_rows(jax.random.key(0))[:1],
             jnp.zeros((2, 200)),
@@ -170,15 +179,15 @@ def test_config_rejects_bad_sizes():
 
 def test_prefill_and_decode_steps_match_the_full_forward_pass():
     instruction, s0, body = _random_rows(jax.random.key(1))
-    full = _forward(PARAMS, instruction, s0, body)
+    full = _forward(model_params(), instruction, s0, body)
     split = 20
-    prefill = jax.jit(lambda i, s, b: M.prefill(PARAMS, CFG, i, s, b, extra=28))
+    prefill = jax.jit(lambda i, s, b: M.prefill(model_params(), CFG, i, s, b, extra=28))
     state, first = prefill(instruction, s0, body[:, :split])
     visible = np.asarray(body) != text.PAD
     for b in range(2):
         last = np.nonzero(visible[b, :split])[0].max()
         np.testing.assert_allclose(first.logits[b], full.logits[b, last], atol=1e-5)
-    step = jax.jit(lambda s, t: M.decode_step(PARAMS, CFG, s, t))
+    step = jax.jit(lambda s, t: M.decode_step(model_params(), CFG, s, t))
     for t in range(split, body.shape[1]):
         state, h = step(state, body[:, t])
         for b in np.nonzero(visible[:, t])[0]:
@@ -189,22 +198,22 @@ def test_prefill_and_decode_steps_match_the_full_forward_pass():
 
 def test_padding_is_invisible_so_compacted_rows_agree_with_fixed_slots():
     instruction, s0, body = _random_rows(jax.random.key(2))
-    full = _forward(PARAMS, instruction, s0, body)
+    full = _forward(model_params(), instruction, s0, body)
     compacted, where = M.compact(body, body.shape[1])
-    packed = _forward(PARAMS, instruction, s0, compacted)
+    packed = _forward(model_params(), instruction, s0, compacted)
     for b, t in zip(*np.nonzero(np.asarray(where) >= 0)):
         np.testing.assert_allclose(packed.logits[b, where[b, t]], full.logits[b, t], atol=1e-5)
 
 
 def test_body_is_causal_and_the_prefix_reaches_every_position():
     instruction, s0, body = _random_rows(jax.random.key(3))
-    base = _forward(PARAMS, instruction, s0, body)
-    later = _forward(PARAMS, instruction, s0, body.at[:, 30].set(text.NODE))
+    base = _forward(model_params(), instruction, s0, body)
+    later = _forward(model_params(), instruction, s0, body.at[:, 30].set(text.NODE))
     np.testing.assert_array_equal(base.logits[:, :30], later.logits[:, :30])
     assert not np.allclose(base.logits[:, 30:], later.logits[:, 30:])
     # s0 is the last prefix token: the instruction tokens before it see it (bidirectional).
-    h1, *_ = M._run(PARAMS, CFG, instruction, s0, body, None)
-    h2, *_ = M._run(PARAMS, CFG, instruction, s0 + 1.0, body, None)
+    h1, *_ = M._run(model_params(), CFG, instruction, s0, body, None)
+    h2, *_ = M._run(model_params(), CFG, instruction, s0 + 1.0, body, None)
     assert not np.allclose(h1[:, 0], h2[:, 0])
 
 
@@ -318,15 +327,16 @@ def test_the_episode_row_loss_is_the_tuple_row_loss_of_all_its_tuples():
     # Causal attention past the prefix: each tuple's terms come out of the shared pass as
     # out of its own row, so the two means agree (weights: one per tuple, one per token).
     cfg = Lo.LossConfig(tau=0.3, gamma=0.9)
-    target = jax.tree.map(lambda x: 0.9 * x, PARAMS)
+    target = jax.tree.map(lambda x: 0.9 * x, model_params())
     last = _last_tuples(TABLE)
     e = TABLE.episode[last]
-    loss = lambda *a, **k: Lo.reduce_sums(Lo.loss_sums(*a, **k), cfg)[1]
+    # jitted: op by op, the two passes compile hundreds of small programs
+    loss = jax.jit(lambda *a, **k: Lo.reduce_sums(Lo.loss_sums(*a, CFG, cfg, **k), cfg)[1])
     batch = datasets.sys2_batch(TABLE, last)
     episode = {"reward": TABLE.reward[e], "terminal": TABLE.terminal[e]}
-    whole = loss(PARAMS, target, batch, jnp.ones(len(last)), CFG, cfg, **episode)
+    whole = loss(model_params(), target, batch, jnp.ones(len(last)), **episode)
     batch = datasets.sys2_batch(TABLE, ALL_ROWS)
-    tuples = loss(PARAMS, target, batch, jnp.ones(len(ALL_ROWS)), CFG, cfg)
+    tuples = loss(model_params(), target, batch, jnp.ones(len(ALL_ROWS)))
     for name in ("lm", "value", "failure", "v_mean", "y_mean"):
         assert float(whole[name]) == pytest.approx(float(tuples[name]), rel=1e-5, abs=1e-6), name
 
@@ -334,7 +344,9 @@ def test_the_episode_row_loss_is_the_tuple_row_loss_of_all_its_tuples():
 def test_loss_is_finite_and_the_failure_target_marks_failed_transitions():
     table = _data().val  # the shapes of the training fixture's validation: one compile
     rows = jnp.arange(TRAIN.batch_size)
-    m = T.eval_step(PARAMS, PARAMS, table, rows, jnp.ones(len(rows)), None, cfg=TRAIN)
+    m = T.eval_step(
+        model_params(), model_params(), table, rows, jnp.ones(len(rows)), None, cfg=TRAIN
+    )
     assert np.isfinite(float(m["loss"])) and float(m["lm"]) > 0
     batch = datasets.sys2_batch(TABLE, ALL_ROWS)
     failed = np.asarray(batch.terminal & (batch.reward == 0))
@@ -536,9 +548,9 @@ def _teacher_forced(params, root, path, edges):
 
 def test_proposal_log_probabilities_match_teacher_forced_scoring():
     root, path = _problem(N0)
-    tokens, prob, done, valid = _propose["drawer"](PARAMS, root, path)
+    tokens, prob, done, valid = _propose["drawer"](model_params(), root, path)
     assert bool(valid[0].all())  # the root has more than J valid edges
-    want = _teacher_forced(PARAMS, root, path, tokens[0])
+    want = _teacher_forced(model_params(), root, path, tokens[0])
     np.testing.assert_allclose(np.log(prob[0]), want, atol=1e-4)
     assert np.all(np.diff(np.asarray(prob[0])) <= 0)  # best first
     np.testing.assert_array_equal(done[0], tokens[0, :, 1] == text.DONE_TOKEN)
@@ -547,13 +559,13 @@ def test_proposal_log_probabilities_match_teacher_forced_scoring():
 
 def test_proposals_below_the_support_threshold_are_invalid_but_the_best():
     root, path = _problem(N0)
-    _, prob, _, _ = _propose["drawer"](PARAMS, root, path)
+    _, prob, _, _ = _propose["drawer"](model_params(), root, path)
     prob = np.asarray(prob[0])
     between, above_all = (prob[1] + prob[2]) / 2, (1 + prob[0]) / 2
     for threshold, want in ((between, [1, 1, 0, 0]), (above_all, [1, 0, 0, 0])):
         m = D.search_models(CFG, DRAWER, J, min_edge_prob=float(threshold))
         _, p, _, valid = jax.jit(lambda p, r, pa, m=m: m.propose(p, None, r, pa))(
-            PARAMS, root, path
+            model_params(), root, path
         )
         np.testing.assert_array_equal(valid[0], np.array(want, bool))
         np.testing.assert_allclose(p[0], np.where(want, prob, 0.0), rtol=1e-6)
@@ -605,11 +617,11 @@ def test_greedy_node_decoding_over_the_cache_matches_full_forward_passes():
     edge = jnp.asarray(_tokens("<edge> push box </edge>", text.EDGE_LEN))[None]
     body = D.path_body(path, edge)
     args = (root.instruction[None], root.state[None])
-    node, value, failure = jax.jit(lambda b: D.decode_node(PARAMS, CFG, *args, b))(body)
+    node, value, failure = jax.jit(lambda b: D.decode_node(model_params(), CFG, *args, b))(body)
     # Reference: append one token at a time and re-run everything (pads are invisible,
     # so a row padded to full length reads the same at its last visible token).
     seq = jnp.concatenate([body, jnp.zeros((1, text.NODE_LEN), jnp.int32)], 1)
-    forward = jax.jit(lambda s: M.apply_model(PARAMS, CFG, *args, s))
+    forward = jax.jit(lambda s: M.apply_model(model_params(), CFG, *args, s))
     t, grammar, want = body.shape[1], D.node_grammar(1), []
     for i in range(text.NODE_LEN):
         heads = forward(seq)
@@ -695,12 +707,12 @@ def test_a_leaf_is_worth_its_v_or_p_done_times_the_survival_of_its_edges():
     pushed = extend(path, push)
     leaves = [path, extend(path, done), pushed, extend(pushed, done)]
     v = jax.jit(_MODELS["drawer"].value)(
-        PARAMS, root, jax.tree.map(lambda *a: jnp.concatenate(a), *leaves)
+        model_params(), root, jax.tree.map(lambda *a: jnp.concatenate(a), *leaves)
     )
     # by hand: one causal forward over n_0 <edge> push box </edge> n_1 <edge> <done> </edge>
     body = jnp.concatenate([n0, push, n0, done])[None]
     compacted = M.compact(body, body.shape[1])[0]
-    heads = _forward(PARAMS, root.instruction[None], root.state[None], compacted)
+    heads = _forward(model_params(), root.instruction[None], root.state[None], compacted)
     words = text.to_words(np.asarray(compacted[0])).split()
     n0_end, n1_end = [i for i, w in enumerate(words) if w == "</node>"]
     push_end = words.index("</edge>")
@@ -722,7 +734,7 @@ def test_a_leaf_is_worth_its_v_or_p_done_times_the_survival_of_its_edges():
 
 @pytest.mark.slow
 def test_search_plans_with_the_model_adapters():
-    models = dataclasses.replace(_MODELS["drawer"], params=PARAMS)
+    models = dataclasses.replace(_MODELS["drawer"], params=model_params())
     cfg = SearchConfig(
         iterations=2,
         frontier=1,
@@ -834,12 +846,13 @@ def test_a_step_over_several_buckets_has_the_loss_of_its_rows_as_one_batch():
     short, long = last[order[: len(order) // 2]], last[order[len(order) // 2 :]]
     w_short, w_long = jnp.full(len(short), 0.7), jnp.full(len(long), 1.6)
     cfg = dataclasses.replace(TRAIN, model=CFG)
-    target = jax.tree.map(lambda x: 0.9 * x, PARAMS)
+    target = jax.tree.map(lambda x: 0.9 * x, model_params())
     parts = ((jnp.asarray(short), w_short), (jnp.asarray(long), w_long))
     bounds = (int(lengths[order[len(order) // 2 - 1]]), CFG.max_len)
-    split = T._loss(PARAMS, target, TABLE, parts, None, cfg, bounds)
+    loss = jax.jit(T._loss, static_argnums=(5, 6))  # op by op it compiles hundreds of programs
+    split = loss(model_params(), target, TABLE, parts, None, cfg, bounds)
     one = ((jnp.concatenate([parts[0][0], parts[1][0]]), jnp.concatenate([w_short, w_long])),)
-    whole = T._loss(PARAMS, target, TABLE, one, None, cfg, (CFG.max_len,))
+    whole = loss(model_params(), target, TABLE, one, None, cfg, (CFG.max_len,))
     for name in ("loss", "lm", "value", "failure", "v_mean", "y_mean", "tokens"):
         assert float(split[1][name]) == pytest.approx(float(whole[1][name]), rel=1e-5), name
 
