@@ -30,8 +30,10 @@ CFG = StandIn(
 @functools.cache
 def stand_in_params():
     """The stand-in's parameters, made on first use: an eager init compiles each of its
-    random draws (seconds on a CPU), and every pytest worker imports every test file."""
-    return init_stand_in(jax.random.key(0), CFG)
+    random draws (seconds on a CPU), and every pytest worker imports every test file.
+    Eager even when first asked for inside a traced function, so no tracer is cached."""
+    with jax.ensure_compile_time_eval():
+        return init_stand_in(jax.random.key(0), CFG)
 
 
 def _problem(length: int, rows: int = 2):

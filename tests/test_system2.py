@@ -30,8 +30,10 @@ CFG = M.Config(d_model=32, n_layers=2, n_heads=2, n_kv_heads=1, d_ff=64, max_len
 @functools.cache
 def model_params():
     """The tiny model's parameters, made on first use: an eager init compiles each of its
-    random draws (seconds on a CPU), and every pytest worker imports every test file."""
-    return M.init_model(jax.random.key(0), CFG)
+    random draws (seconds on a CPU), and every pytest worker imports every test file.
+    Eager even when first asked for inside a traced function, so no tracer is cached."""
+    with jax.ensure_compile_time_eval():
+        return M.init_model(jax.random.key(0), CFG)
 
 
 TRAIN = T.TrainConfig(
