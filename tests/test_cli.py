@@ -381,8 +381,8 @@ def test_every_episode_restarts_from_its_collections_seed(original):
 
 
 def test_one_batch_reports_its_rate_without_claiming_a_first_batch(tmp_path):
-    # the compile is announced as it starts, whether it compiles or, as here (the shapes of
-    # `original`, when it ran first), loads from the cache
+    # the compile is announced as it starts, whether it compiles or (the shapes of
+    # `original`) loads from the cache
     code, out, err = run(["collect", "--episodes", 1, *TINY, "--out", tmp_path / "one"])
     assert code == 0, err
     timing = [line for line in out.splitlines() if "episodes/s" in line]
