@@ -63,12 +63,14 @@ def _greedy_without_cache(root, path, steps: int):
     real = int(valid[0].sum())  # all rows have the same length here
     seq = jnp.concatenate([tokens[:, -real:], jnp.zeros((tokens.shape[0], steps), jnp.int32)], 1)
 
+    lm = stand_in_params()["lm"]
+
     @jax.jit
     def next_token(seq, i):
         # Causal: the zeros after position real + i - 1 do not reach it.
-        h, _ = nn.apply_transformer(stand_in_params()["lm"], CFG.lm, seq)
+        h, _ = nn.apply_transformer(lm, CFG.lm, seq)
         last = jax.lax.dynamic_index_in_dim(h, real + i - 1, 1, keepdims=False)
-        return jnp.argmax(nn.lm_logits(stand_in_params()["lm"], CFG.lm, last), -1).astype(jnp.int32)
+        return jnp.argmax(nn.lm_logits(lm, CFG.lm, last), -1).astype(jnp.int32)
 
     for i in range(steps):
         seq = seq.at[:, real + i].set(next_token(seq, i))
@@ -78,15 +80,14 @@ def _greedy_without_cache(root, path, steps: int):
 def test_cached_greedy_decode_equals_argmax_of_full_reforward():
     root, path = _problem(length=1)  # right-aligned rows with padding in front
     steps = 4
+    lm = stand_in_params()["lm"]
 
     @jax.jit
     def cached(root, path):
         tokens, positions, valid = _sequence(CFG, root, path)
-        h, cache, valid = _prefill(CFG, stand_in_params()["lm"], tokens, positions, valid, steps)
-        first = jnp.argmax(nn.lm_logits(stand_in_params()["lm"], CFG.lm, h), -1).astype(jnp.int32)
-        return _decode(CFG, stand_in_params()["lm"], first, cache, valid, positions[:, -1], steps)[
-            0
-        ]
+        h, cache, valid = _prefill(CFG, lm, tokens, positions, valid, steps)
+        first = jnp.argmax(nn.lm_logits(lm, CFG.lm, h), -1).astype(jnp.int32)
+        return _decode(CFG, lm, first, cache, valid, positions[:, -1], steps)[0]
 
     np.testing.assert_array_equal(cached(root, path), _greedy_without_cache(root, path, steps))
 
@@ -102,13 +103,13 @@ def test_row_mask_hides_padding_and_the_future():
 
 def test_models_satisfy_the_search_models_shapes():
     root, path = _problem(length=1, rows=3)
-    models = stand_in_models(CFG)
+    models, params = stand_in_models(CFG), stand_in_params()
 
     @jax.jit
     def calls(root, path):
-        edges, prob, done = models.propose(stand_in_params(), jax.random.key(1), root, path)
-        node, failure = models.predict(stand_in_params(), root, path, edges[:, 0])
-        return edges, prob, done, node, failure, models.value(stand_in_params(), root, path)
+        edges, prob, done = models.propose(params, jax.random.key(1), root, path)
+        node, failure = models.predict(params, root, path, edges[:, 0])
+        return edges, prob, done, node, failure, models.value(params, root, path)
 
     edges, prob, done, node, failure, value = calls(root, path)
     assert edges.shape == (3, CFG.proposals, SHAPES.edge) and edges.dtype == jnp.int32
