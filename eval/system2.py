@@ -471,7 +471,7 @@ def _run_facts(run_dir, cfg, metrics) -> dict:
 def main(argv=None) -> int:
     from vinejax import runtime
 
-    runtime.configure()
+    runtime.configure(pin_cpu=False)  # no physics here: every core for the model
     sys.path.insert(0, str(REPO / "bench"))
     from common import run_info, write_result
 

@@ -480,3 +480,14 @@ def test_shell_scripts_parse(script):
     # a GPU lease is too rare to find a syntax error on the device
     r = subprocess.run(["bash", "-n", str(REPO / script)], capture_output=True, text=True)
     assert r.returncode == 0, r.stderr
+
+
+def test_only_commands_that_may_step_mjx_pin_the_process_to_one_core(tmp_path, monkeypatch):
+    from vinejax import runtime
+
+    asked = []
+    monkeypatch.setattr(runtime, "configure", lambda pin_cpu=None, **_: asked.append(pin_cpu))
+    run(["inspect", tmp_path / "none"])
+    run(["train-system2", "--data", tmp_path / "none", "--out", tmp_path / "run"])
+    run(["collect", "--episodes", "0", "--out", tmp_path / "data"])
+    assert asked == [False, False, None]  # None: pinned unless VINEJAX_PIN=0

@@ -470,8 +470,10 @@ def _interrupt(signum, frame):
 def main(argv=None) -> int:
     from vinejax import runtime
 
-    runtime.configure()
     argv = sys.argv[1:] if argv is None else list(argv)
+    # only MJX needs the one-core pin; training and inspection step no physics and keep
+    # every core (two pinned trainings would share the first core, the rest idle)
+    runtime.configure(pin_cpu=False if argv[:1] in (["train-system2"], ["inspect"]) else None)
     try:
         args = _parser().parse_args(argv)
         args.argv = argv  # provenance, kept in the manifest

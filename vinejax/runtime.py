@@ -26,7 +26,8 @@ def configure(pin_cpu: bool | None = None, cache_dir: str | None = None) -> None
     """Pins to one core on CPU-only machines (VINEJAX_PIN=0 disables) and enables the cache.
 
     Under `pytest -n N` each worker pins to its own core, so test files run in parallel
-    without any process using two XLA threads."""
+    without any process using two XLA threads. Entry points that step no physics
+    (training, inspection, System 2's evaluation) pass pin_cpu=False and keep every core."""
     if pin_cpu is None:
         pin_cpu = os.environ.get("VINEJAX_PIN", "1") != "0" and not _has_gpu()
     if pin_cpu and hasattr(os, "sched_setaffinity"):

@@ -364,6 +364,11 @@ def _line(step, total, m, rate, tokens) -> str:
     )
 
 
+def _usable_cores() -> int:
+    """Cores this process may run on (XLA sizes its CPU thread pool from them)."""
+    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
+
+
 def train(
     cfg: TrainConfig,
     data: Data,
@@ -408,7 +413,7 @@ def train(
         rows={"train": len(pool), "val": len(sample_rows(data.val, cfg))},
         tuples={"train": int(data.train.episode.shape[0]), "val": int(data.val.episode.shape[0])},
         device=f"{jax.device_count()} x {jax.devices()[0].device_kind}",
-        host_cpus=os.cpu_count(),
+        host_cpus=_usable_cores(),
     )
     if cfg.length_buckets:  # every step draws from every bucket (see TrainConfig)
         members = bucket_members(row_lengths(data.train)[pool], cfg.length_buckets)
