@@ -471,7 +471,6 @@ def _run_facts(run_dir, cfg, metrics) -> dict:
 def main(argv=None) -> int:
     from vinejax import runtime
 
-    runtime.configure(pin_cpu=False)  # no physics here: every core for the model
     sys.path.insert(0, str(REPO / "bench"))
     from common import run_info, write_result
 
@@ -494,6 +493,8 @@ def main(argv=None) -> int:
         "--episode-max", type=int, default=0, help="level 2 of the first N held-out episodes only"
     )
     args = ap.parse_args(argv)
+    # every core for the model, unless level 2 simulates (pinned as collection is)
+    runtime.configure(pin_cpu=None if args.episode_truth else False)
     data, truth_files = _pairs(args.data, "--data"), _pairs(args.truth, "--truth")
     own_files = _pairs(args.episode_truth, "--episode-truth")
     if args.episode_n < 1:

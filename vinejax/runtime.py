@@ -27,7 +27,7 @@ def configure(pin_cpu: bool | None = None, cache_dir: str | None = None) -> None
 
     Under `pytest -n N` each worker pins to its own core, so test files run in parallel
     without any process using two XLA threads. Entry points that step no physics
-    (training, inspection, System 2's evaluation) pass pin_cpu=False and keep every core."""
+    (training, inspection, System 2's evaluation without level 2) pass pin_cpu=False and keep every core."""
     if pin_cpu is None:
         pin_cpu = os.environ.get("VINEJAX_PIN", "1") != "0" and not _has_gpu()
     if pin_cpu and hasattr(os, "sched_setaffinity"):
