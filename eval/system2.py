@@ -29,7 +29,11 @@ Metrics of one (run, dataset), each over the held-out D_sys2 rows named:
   value_ece_outcomes is the calibration proper, beside value_ece_outcomes_floor, what a
   calibrated V would score against as many outcomes (`ece_floor`); the truths say what a
   V that knew only the configuration and the prefix (level 1), or also the initial state
-  (level 2), would read. value_ece_node_means: level 1 at its own resolution, the ECE of
+  (level 2), would read. value_ece_state (with --node-truth): against level 3, P_mix from
+  each node's own state (`truth.node_table`), which conditions on all V reads and is the
+  outcomes' calibration without their noise; beside it value_brier_state and
+  truth_state_brier, V's and level 3's squared errors on the same nodes' outcomes (level
+  3's is the lower if it knows at least what V does). value_ece_node_means: level 1 at its own resolution, the ECE of
   the mean V of each (configuration, prefix) against its P_mix (`grouped_calibration_error`):
   a calibrated V, however sharp, has E[V | configuration, prefix] = P_mix;
   value_ece_node_means_data (seen): the same for the training episodes' own success rate
@@ -63,6 +67,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from eval.truth import load_or_make_episodes as episode_truth
+from eval.truth import load_or_make_nodes as state_truth
 from eval.truth import node_truth
 from vinejax import checkpoint
 from vinejax.data import datasets
@@ -284,16 +289,19 @@ def schedule_weights(ds: datasets.Dataset) -> dict:
     return {c: {p: n / sum(per.values()) for p, n in per.items()} for c, per in out.items()}
 
 
-def row_truth(ds: datasets.Dataset, table, truth: dict, weights: dict, own=None) -> dict:
+def row_truth(
+    ds: datasets.Dataset, table, truth: dict, weights: dict, own=None, states=None
+) -> dict:
     """Per table row: its node's P_mix and P_best (nan where unknown), whether its recorded
     edges so far are its plan (aligned), k, and the (configuration, first edge) group.
     own: level-2 tables of episodes (`truth.episode_table`); "own" is then each row's P_mix
-    from its episode's own initial state (nan for episodes without one)."""
+    from its episode's own initial state (nan for episodes without one). states: a level-3
+    table (`truth.node_table`); "state" is then each row's P_mix from its node's own state."""
     task = registry.get(ds.manifest["task"])
     ep = ds.episodes
     e, k = np.asarray(table.episode), np.asarray(table.k)
     mix, best = np.full(len(e), np.nan), np.full(len(e), np.nan)
-    mine = np.full(len(e), np.nan)
+    mine, at_state = np.full(len(e), np.nan), np.full(len(e), np.nan)
     aligned = np.zeros(len(e), bool)
     group, node = [], []
     for i, (ei, ki) in enumerate(zip(e, k)):
@@ -309,10 +317,13 @@ def row_truth(ds: datasets.Dataset, table, truth: dict, weights: dict, own=None)
             mix[i], best[i] = node_truth(truth[config], w, prefix)
         if own is not None and str(int(ei)) in own:
             mine[i] = node_truth(own[str(int(ei))], w, prefix)[0]
+        if states is not None and f"{int(ei)}/{int(ki)}" in states:
+            at_state[i] = node_truth(states[f"{int(ei)}/{int(ki)}"], w, ())[0]
     return {
         "mix": mix,
         "best": best,
         "own": mine,
+        "state": at_state,
         "aligned": aligned,
         "k": k,
         "group": group,  # (configuration, first edge): the Spearman groups
@@ -354,9 +365,11 @@ def evaluate(
     batch: int = BATCH,
     own_truth: dict | None = None,
     train_episodes=None,
+    state_truth: dict | None = None,
 ) -> dict:
     """The metrics (module docstring) of one model on the given episodes of a dataset
     (batch: rows per model call; own_truth: level-2 tables of some of the episodes;
+    state_truth: a level-3 table of some of their nodes;
     train_episodes: the run's training episodes of this dataset, for
     value_ece_node_means_data)."""
     table = datasets.sys2_table(ds, episodes)
@@ -387,7 +400,7 @@ def evaluate(
     if variants.successful_only(cfg.variant):
         return {**out, "value_ece": None, "value_spearman": None}
     v = node_values(params, cfg.model, stats, table, rows, buckets, batch)
-    t = row_truth(ds, table, truth, weights, own_truth)
+    t = row_truth(ds, table, truth, weights, own_truth, state_truth)
     known = np.isfinite(t["mix"])
     success = np.asarray(ep.success, np.float64)[e]  # each row's episode outcome
     first = known & (t["k"] == 1)
@@ -395,12 +408,21 @@ def evaluate(
     rho_best, _ = _grouped_spearman(v, t["best"], t["group"], first)
     keep_best = np.isfinite(t["best"])
     own = known & np.isfinite(t["own"])
-    level2 = {}
+    simulated = {}
     if own.any():
-        level2 = {
+        simulated = {
             "value_ece_episode": expected_calibration_error(v[own], t["own"][own]),
             "n_nodes_episode": int(own.sum()),
             "truth_episode_mean": float(t["own"][own].mean()),
+        }
+    at = known & np.isfinite(t["state"])
+    if at.any():
+        simulated |= {
+            "value_ece_state": expected_calibration_error(v[at], t["state"][at]),
+            "n_nodes_state": int(at.sum()),
+            "truth_state_mean": float(t["state"][at].mean()),
+            "value_brier_state": float(np.mean(np.square(v[at] - success[at]))),
+            "truth_state_brier": float(np.mean(np.square(t["state"][at] - success[at]))),
         }
     data = {}
     if train_episodes is not None:
@@ -432,7 +454,7 @@ def evaluate(
         "n_spearman_groups": groups,
         "v_mean": float(v[known].mean()),
         "truth_mean": float(t["mix"][known].mean()),
-        **level2,
+        **simulated,
         **data,
     }
 
@@ -490,15 +512,29 @@ def main(argv=None) -> int:
     )
     ap.add_argument("--episode-n", type=int, default=8, help="level 2: operators per path")
     ap.add_argument(
-        "--episode-max", type=int, default=0, help="level 2 of the first N held-out episodes only"
+        "--node-truth",
+        nargs="+",
+        default=[],
+        help="seen=JSON [unseen=JSON]: level-3 tables of the held-out episodes' nodes (made "
+        "there if absent or made for other episodes; more simulation than level 2)",
+    )
+    ap.add_argument("--node-n", type=int, default=8, help="level 3: operators per path")
+    ap.add_argument(
+        "--episode-max",
+        type=int,
+        default=0,
+        help="levels 2 and 3 of the first N held-out episodes only",
     )
     args = ap.parse_args(argv)
-    # every core for the model, unless level 2 simulates (pinned as collection is)
-    runtime.configure(pin_cpu=None if args.episode_truth else False)
+    # every core for the model, unless levels 2 or 3 simulate (pinned as collection is)
+    simulates = args.episode_truth or args.node_truth
+    runtime.configure(pin_cpu=None if simulates else False)
     data, truth_files = _pairs(args.data, "--data"), _pairs(args.truth, "--truth")
     own_files = _pairs(args.episode_truth, "--episode-truth")
-    if args.episode_n < 1:
-        raise SystemExit(f"--episode-n {args.episode_n}: expected 1 or more operators per path")
+    node_files = _pairs(args.node_truth, "--node-truth")
+    for flag, n in (("--episode-n", args.episode_n), ("--node-n", args.node_n)):
+        if n < 1:
+            raise SystemExit(f"{flag} {n}: expected 1 or more operators per path")
     if args.episode_max < 0:
         raise SystemExit(f"--episode-max {args.episode_max}: expected 0 (all) or more episodes")
     if "seen" not in data:
@@ -508,11 +544,11 @@ def main(argv=None) -> int:
     evaluated = {"date": info["date"], "commit": info["git"]["commit"], "argv": info["argv"]}
     rows, runs = [], []  # this call's, merged into the file at each write
     sets = {s: datasets.load(d) for s, d in data.items()}
-    # level 2 simulates with the engine that collected each set (one engine per split)
+    # levels 2 and 3 simulate with the engine that collected each set (one per split)
     sims = {
         s: registry.get(args.task).make_params(engine=ds.manifest["info"]["engine"])
         for s, ds in sets.items()
-        if s in own_files
+        if s in own_files or s in node_files
     }
     truths = {s: json.loads(Path(f).read_text())["configs"] for s, f in truth_files.items()}
     for run_dir in args.runs:
@@ -527,10 +563,12 @@ def main(argv=None) -> int:
                 trained, episodes = training.split_episodes(ds, cfg)
             else:  # another dataset: every episode held out, none trained on
                 trained, episodes = None, np.arange(len(ds))
-            own = None
+            own = at_nodes = None
+            some = episodes[: args.episode_max or None]
             if split in own_files:
-                some = episodes[: args.episode_max or None]
                 own = episode_truth(own_files[split], ds, some, sims[split], args.episode_n)
+            if split in node_files:
+                at_nodes = state_truth(node_files[split], ds, some, sims[split], args.node_n)
             m = evaluate(
                 params,
                 cfg,
@@ -542,6 +580,7 @@ def main(argv=None) -> int:
                 args.batch,
                 own,
                 trained,
+                at_nodes,
             )
             shared = ("Tree", "Chain") if variants.successful_only(cfg.variant) else ("Full",)
             for variant in shared:

@@ -28,6 +28,16 @@ collection's seed), so its P_mix conditions on everything s0 can show, which lev
 averages over (object sizes, poses). It still averages over how the edges so far went,
 which V reads in the nodes: a V sharper than either truth is not miscalibrated for it
 (`eval.system2`, value_ece_outcomes).
+
+Level 3 of the nodes of held-out episodes (`node_table`): each episode replayed to the
+node (its collection's own steps, checked against the stored frames), then continued n
+times from there by its own operator (phase, pace, the held object as it measured it),
+the noise of every later edge drawn afresh, along each path that agrees with the episode
+so far, mixed by the schedule's shares. It conditions on everything the node's history
+can show, so E[level 3 | V] = E[outcome | V] for any V that reads the nodes: the
+calibration of such a V against it is that against the outcomes, without their noise.
+Continuing an episode along another path that agrees with it so far gives an episode of
+that path: the operator reads only the edge it is on, so such paths were executed alike.
 """
 
 from __future__ import annotations
@@ -35,6 +45,7 @@ from __future__ import annotations
 import ast
 import dataclasses
 import datetime
+import functools
 import hashlib
 import json
 import subprocess
@@ -47,6 +58,7 @@ import numpy as np
 
 from vinejax import io
 from vinejax.data import collect, datasets, ground_truth, pipeline
+from vinejax.data import operators as ops
 from vinejax.envs import base, registry
 
 SCHEMA = 1
@@ -270,10 +282,9 @@ def _shard_hashes(ds) -> list[str]:
     return [shard["sha256"] for shard in ds.manifest["shards"]]
 
 
-def load_or_make_episodes(path, ds, episodes, params, n: int, seed: int = 0, progress=sys.stderr):
-    """`episode_table` of `path` if made for the same dataset (its shards' hashes),
-    episodes, n, seed, engine and simulation code; otherwise made and written there."""
-    key = {
+def _episodes_key(ds, episodes, params, n: int, seed: int) -> dict:
+    """What a table of some of a dataset's episodes is made from."""
+    return {
         "schema": SCHEMA,
         "family": ds.manifest["task"],
         "dataset": _shard_hashes(ds),
@@ -283,8 +294,230 @@ def load_or_make_episodes(path, ds, episodes, params, n: int, seed: int = 0, pro
         "engine": params.engine,
         "simulation": simulation_digest(),
     }
+
+
+def load_or_make_episodes(path, ds, episodes, params, n: int, seed: int = 0, progress=sys.stderr):
+    """`episode_table` of `path` if made for the same dataset (its shards' hashes),
+    episodes, n, seed, engine and simulation code; otherwise made and written there."""
+    key = _episodes_key(ds, episodes, params, n, seed)
     make = lambda: episode_table(ds, episodes, params, n, seed, progress)
     return _cached(path, key, "episodes", make, progress)
+
+
+# ----------------------------------------------------------------------------- level 3 of nodes
+
+
+@functools.partial(jax.jit, static_argnames="task")
+def _states_at(task, params, keys, config_ids, profiles, plans, plan_lens, steps):
+    """(state, operator) [B, M] of the episodes `collect.rollout` runs from these inputs, as
+    they were before the action of control step steps[b, m]: the collection's own steps
+    (`collect._start`, `collect._tick`), so the episodes are the stored ones."""
+    state, op = jax.vmap(functools.partial(collect._start, task, params))(
+        keys, config_ids, profiles, plans, plan_lens
+    )
+    tick = jax.vmap(functools.partial(collect._tick, task, params))
+    snap = jax.tree.map(lambda x: jnp.repeat(x[:, None], steps.shape[1], axis=1), (state, op))
+
+    def body(t, carry):
+        state, op, snap = carry
+        hit = steps == t
+        snap = jax.tree.map(
+            lambda s, x: jnp.where(hit.reshape(hit.shape + (1,) * (x.ndim - 1)), x[:, None], s),
+            snap,
+            (state, op),
+        )
+        state, op, _ = tick(state, op)
+        return state, op, snap
+
+    return jax.lax.fori_loop(0, jnp.max(steps) + 1, body, (state, op, snap))[2]
+
+
+def scored_nodes(ds, episodes) -> np.ndarray:
+    """bool[E, M]: the nodes k < n_tuples of the episodes (indices) whose recorded edges so
+    far are the plan, the nodes `eval.system2` scores (M: the most tuples of any)."""
+    ep = ds.episodes
+    episodes = np.asarray(episodes)
+    m = int(ep.n_tuples[episodes].max())
+    keep = np.zeros((len(episodes), m), bool)
+    for i, e in enumerate(episodes):
+        for k in range(min(int(ep.n_tuples[e]), int(ep.plan_len[e]) + 1)):
+            keep[i, k] = np.array_equal(ep.edge[e, :k], ep.plan[e, :k])
+    return keep
+
+
+def node_states(ds, episodes, params, batch: int = 128):
+    """(episode [N], k [N], state [N], operator [N]) at every scored node (`scored_nodes`) of
+    the dataset's episodes (indices) where its episode is not over: each episode replayed
+    from its collection's seed and batch size (`pipeline.episode_keys`) to the frame of the
+    node, operator included. ValueError naming the first episode whose replay leaves its
+    stored frames (a set collected by other code, or appended to with another seed)."""
+    task = registry.get(ds.manifest["task"])
+    info, ep = ds.manifest["info"], ds.episodes
+    episodes = np.asarray(episodes)
+    frames = ep.node_frame[episodes, : scored_nodes(ds, episodes).shape[1]]
+    keep = scored_nodes(ds, episodes) & (frames < ep.length[episodes, None])
+    steps = np.where(keep, frames, 0).astype(np.int32)
+    first = datasets.frame_start(ds.record)[episodes]
+    key = jax.random.key(info["seed"])
+    parts = []
+    for lo in range(0, len(episodes), batch):  # fixed-size batches: one compiled replay
+        idx = np.arange(lo, lo + batch) % len(episodes)
+        e = episodes[idx]
+        state, op = _states_at(
+            task,
+            params,
+            pipeline.episode_keys(key, info["batch_size"], e),
+            jnp.asarray(ep.config_id[e]),
+            ops.profile_batch(jnp.asarray(ep.profile_id[e])),
+            jnp.asarray(ep.plan[e]),
+            jnp.asarray(ep.plan_len[e]),
+            jnp.asarray(steps[idx]),
+        )
+        n = min(batch, len(episodes) - lo)
+        parts.append(jax.tree.map(lambda x, n=n: x[:n], (state, op)))
+    state, op = jax.tree.map(lambda *xs: jnp.concatenate(xs), *parts)
+    stored = ds.frames.obs[first[:, None] + steps]
+    off = keep & ~np.isclose(np.asarray(state.obs), stored, atol=1e-4).all(-1)
+    if off.any():
+        i, k = np.argwhere(off)[0]
+        raise ValueError(
+            f"{ds.root}: episode {int(episodes[i])} replayed from its collection (seed "
+            f"{info['seed']}, batch {info['batch_size']}) leaves its stored frames by node {k}"
+        )
+    b, k = np.nonzero(keep & ~np.asarray(state.done))
+    state, op = jax.tree.map(lambda x: x[b, k], (state, op))
+    return episodes[b], k, state, op
+
+
+def _continued(params, state, op, key, plan, plan_len):
+    """(state, operator): one episode goes on from here with its own operator (its phase,
+    pace, what it measured of a held object and the running edge's noise) along `plan`,
+    which agrees with its own up to that edge, every later edge's noise drawn from `key`."""
+    op = dataclasses.replace(op, plan=plan, plan_len=plan_len, noise_key=key)
+    limit = jnp.minimum(ops.step_limit(op, params.sim.ctrl_dt), params.max_steps)
+    return dataclasses.replace(state, info={**state.info, "step_limit": limit}), op
+
+
+_continue = jax.jit(jax.vmap(_continued, in_axes=(None, 0, 0, 0, 0, 0)))
+
+
+def _continuation_rates(task, params, state, op, plans, plan_lens, n, keys, batch=256):
+    """[N][P] Rates of n continuations (`_continued`) of each of N episodes along each of
+    its P plans (plans [N, P, K, 3], plan_lens [N, P]); episode i's noise from keys[i]."""
+    e, p = plan_lens.shape
+    total = e * p * n
+    job = np.arange(total)
+    source, path = job // (p * n), (job // n) % p
+    job_keys = jax.vmap(lambda k: jax.random.split(k, p * n))(keys).reshape(total)
+    size = min(batch, total)
+    outs = []
+    for lo in range(0, total, size):
+        idx = np.arange(lo, lo + size) % total  # the last batch padded, the repeats dropped
+        s, o = _continue(
+            params,
+            *jax.tree.map(lambda a, take=source[idx]: a[take], (state, op)),
+            job_keys[idx],
+            jnp.asarray(plans[source[idx], path[idx]]),
+            jnp.asarray(plan_lens[source[idx], path[idx]]),
+        )
+        out, _ = collect.simulate(task, params, s, o, params.max_steps)
+        keep = min(size, total - lo)
+        outs.append([np.asarray(x)[:keep] for x in (out.success, out.cause, out.edges_done)])
+    success, cause, edges = map(np.concatenate, zip(*outs))
+    names, causes = tuple(str(i) for i in range(p)), base.failure_causes(task)
+    return [
+        ground_truth._rates(names, path[m], success[m], cause[m], causes, edges[m], plan_lens[i])
+        for i, m in ((i, source == i) for i in range(e))
+    ]
+
+
+def _outcome_entry(ds, e: int) -> dict:
+    """The level-3 entry of a node where episode e is over: its outcome, one episode of its
+    path (nothing is left to simulate)."""
+    ep = ds.episodes
+    one = lambda x: np.asarray(x)[[e]]
+    path = ds.manifest["info"]["paths"][int(ep.path_id[e])]
+    task = registry.get(ds.manifest["task"])
+    (rate,) = ground_truth._rates(
+        (path,),
+        np.zeros(1, int),
+        one(ep.success),
+        one(ep.cause),
+        base.failure_causes(task),
+        one(ep.plan_len),
+        [int(ep.plan_len[e])],
+    )
+    return {path: {"plan": ep.plan[e, : ep.plan_len[e]].tolist(), **dataclasses.asdict(rate)}}
+
+
+def node_table(ds, episodes, params, n: int, seed: int = 0, progress=sys.stderr) -> dict:
+    """{"EPISODE/K": {path: {"plan", **Rate}}}: level 3 of each scored node of the episodes
+    (indices into ds): n continuations from the node's own state (`node_states`) with the
+    episode's own operator, noise of every later edge from fold_in(fold_in(key(seed),
+    episode), k), along each path of its configuration that agrees with the episode's plan
+    up to the node and the edge its operator has begun; where the episode is over (a success's
+    `<done>` node), its outcome (`_outcome_entry`). An entry reads as a truth table's with
+    the empty prefix (`node_truth(entry, w, ())`: every continuation starts alive)."""
+    task = registry.get(ds.manifest["task"])
+    ep = ds.episodes
+    episodes = np.asarray(episodes)
+    episode, k, state, op = node_states(ds, episodes, params)
+    live = set(zip(episode.tolist(), k.tolist()))
+    table = {
+        f"{e}/{ki}": _outcome_entry(ds, e)
+        for e, ki in (
+            (int(episodes[i]), int(ki)) for i, ki in zip(*np.nonzero(scored_nodes(ds, episodes)))
+        )
+        if (e, ki) not in live
+    }
+    key = jax.random.key(seed)
+    conts = []  # per live node: (names, plans [P, K, 3], plan_lens [P]) of its continuations
+    begun = np.asarray(op.edge) + ((np.asarray(op.phase) > 0) | (np.asarray(op.t) > 0))
+    for e, ki, edges in zip(episode, k, begun):
+        own, own_len = ep.plan[e], int(ep.plan_len[e])
+        upto = max(int(ki), min(int(edges), own_len))  # the edges it is committed to
+        names, plans = zip(*task.paths(task.config(task.config_names[int(ep.config_id[e])])))
+        keep = [
+            (name, np.asarray(plan), int(plan_len))
+            for name, (plan, plan_len) in zip(names, plans)
+            if plan_len >= upto and np.array_equal(np.asarray(plan)[:upto], own[:upto])
+        ]
+        conts.append(tuple(zip(*keep)))
+    for n_paths in sorted({len(c[0]) for c in conts}):  # one batched simulation per count
+        mine = np.array([i for i, c in enumerate(conts) if len(c[0]) == n_paths])
+        rates = _continuation_rates(
+            task,
+            params,
+            *jax.tree.map(lambda a, mine=mine: a[mine], (state, op)),
+            np.stack([np.stack(conts[i][1]) for i in mine]),
+            np.array([conts[i][2] for i in mine], np.int32),
+            n,
+            jnp.stack(
+                [jax.random.fold_in(jax.random.fold_in(key, episode[i]), k[i]) for i in mine]
+            ),
+        )
+        for i, per_path in zip(mine, rates):
+            names, plans, plan_lens = conts[i]
+            table[f"{int(episode[i])}/{int(k[i])}"] = {
+                name: {"plan": plans[j][: plan_lens[j]].tolist(), **dataclasses.asdict(r)}
+                for j, (name, r) in enumerate(zip(names, per_path))
+            }
+        if progress is not None:
+            progress.write(f"node truth {task.name}: {len(table)} nodes\n")
+            progress.flush()
+    return table
+
+
+def load_or_make_nodes(path, ds, episodes, params, n: int, seed: int = 0, progress=sys.stderr):
+    """`node_table` of `path` if made for the same dataset, episodes, n, seed, engine and
+    simulation code (and this module's replay, `_code` of it); otherwise made and written."""
+    key = {
+        **_episodes_key(ds, episodes, params, n, seed),
+        "level": 3,
+        "replay": hashlib.sha256(_code(Path(__file__).read_text())).hexdigest(),
+    }
+    make = lambda: node_table(ds, episodes, params, n, seed, progress)
+    return _cached(path, key, "nodes", make, progress)
 
 
 # ----------------------------------------------------------------------------- main
@@ -295,21 +528,24 @@ def remake(path, data=None, progress=sys.stderr) -> bool:
     written there (its key then names the current code), and returns whether its contents
     came out the same: after an edit of the simulation's code, whether the edit changed
     what it computes. A table the current code made is left as it is (True). A level-2
-    table needs its dataset (`data`, the directory whose shards the key names)."""
+    or level-3 table needs its dataset (`data`, the directory whose shards the key names)."""
     path = Path(path)
     old = json.loads(path.read_text())
     key = old["key"]
     task = registry.get(key["family"])
     params = task.make_params(engine=key["engine"])
-    if "episodes" in old:
+    if "episodes" in old or "nodes" in old:
+        level = 2 if "episodes" in old else 3
         if data is None:
-            raise ValueError(f"{path}: a level-2 table; pass the dataset it was made from")
+            raise ValueError(f"{path}: a level-{level} table; pass the dataset it was made from")
         ds = datasets.load(data)
         if _shard_hashes(ds) != key["dataset"]:
             raise ValueError(f"{path} was made from other data than {data}")
-        episodes = np.array(sorted(int(e) for e in old["episodes"]), np.int64)
-        load_or_make_episodes(path, ds, episodes, params, key["n"], key["seed"], progress)
-        field = "episodes"
+        field = "episodes" if level == 2 else "nodes"
+        made = {int(e.split("/")[0]) for e in old[field]}
+        episodes = np.array(sorted(made), np.int64)
+        again = load_or_make_episodes if level == 2 else load_or_make_nodes
+        again(path, ds, episodes, params, key["n"], key["seed"], progress)
     else:
         load_or_make(path, task, params, key["configs"], key["n"], key["seed"], progress)
         field = "configs"

@@ -28,7 +28,7 @@ from monitoring import jax_events
 
 from eval import truth
 from vinejax import cli
-from vinejax.data import datasets, pipeline
+from vinejax.data import collect, datasets, pipeline
 from vinejax.envs import plug
 
 pytestmark = pytest.mark.timeout(600)
@@ -378,6 +378,55 @@ def test_every_episode_restarts_from_its_collections_seed(original):
     other = dataclasses.replace(ds, manifest={**ds.manifest, "info": info})
     with pytest.raises(ValueError, match="episode 1 does not start where"):
         truth.initial_states(other, [1, 0], params)
+
+
+@pytest.fixture(scope="module")
+def whole(tmp_path_factory):
+    """Two whole plug episodes (no step cap), for what replays them to their nodes."""
+    root = tmp_path_factory.mktemp("cli") / "whole"
+    args = ["collect", "--episodes", 2, "--batch", 2, *TINY[:2], *TINY[4:], "--out", root]
+    code, out, err = run(args)
+    assert code == 0, err
+    return datasets.load(root)
+
+
+def test_a_node_continued_with_its_own_noise_is_the_stored_episode(whole):
+    """Level 3 (eval/truth.py) replays each episode to its nodes; continued from there with
+    the noise key it had, along its own plan, every node ends as the episode did."""
+    params = plug.make_params(engine="c", threads=1)
+    episode, k, state, op = truth.node_states(whole, [1, 0], params)
+    ep = whole.episodes
+    keep = truth.scored_nodes(whole, [1, 0])
+    over = ep.node_frame[[1, 0], : keep.shape[1]] >= ep.length[[1, 0], None]
+    assert (keep & over).sum() == ep.success.sum()  # a success's <done> node: no state left
+    assert len(episode) == (keep & ~over).sum() and (k > 0).any()  # not only the first
+    first = episode == 0
+    start = truth.initial_states(whole, [0], params)
+    np.testing.assert_array_equal(state.obs[first & (k == 0)], np.asarray(start.obs))
+    s, o = truth._continue(params, state, op, op.noise_key, op.plan, op.plan_len)
+    out, _ = collect.simulate(plug, params, s, o, params.max_steps)
+    np.testing.assert_array_equal(np.asarray(out.success), ep.success[episode])
+    np.testing.assert_array_equal(np.asarray(out.cause), ep.cause[episode])
+
+
+def test_level_3_continues_every_node_along_the_paths_that_agree_with_it(whole):
+    params = plug.make_params(engine="c", threads=1)
+    table = truth.node_table(whole, [0, 1], params, n=2, progress=None)
+    ep = whole.episodes
+    assert len(table) == truth.scored_nodes(whole, [0, 1]).sum()
+    for name, entry in table.items():
+        e, k = map(int, name.split("/"))
+        over = ep.node_frame[e, k] >= ep.length[e]  # its outcome: one episode, as it went
+        for rate in entry.values():
+            assert rate["plan"][:k] == ep.plan[e, :k].tolist()
+            assert (rate["n"], rate["successes"]) == (
+                (1, int(ep.success[e])) if over else (2, rate["successes"])
+            )
+        p = truth.node_truth(entry, {path: 1.0 for path in entry}, ())[0]
+        assert 0.0 <= p <= 1.0
+    # the root goes on along both orders of the strip, a node past the first insertion
+    # along its own order only
+    assert len(table["0/0"]) == 2 and min(len(entry) for entry in table.values()) == 1
 
 
 def test_one_batch_reports_its_rate_without_claiming_a_first_batch(tmp_path):

@@ -229,6 +229,23 @@ def test_rows_read_level_2_from_their_own_episode_and_level_1_from_their_configu
     assert np.isnan(t["own"][2])
 
 
+def test_rows_read_level_3_from_their_own_node_with_every_continuation_alive_there():
+    """Node 0/1 continues along "a" (3 of 4 succeed) and "b" (1 of 4); node 1/1 has no
+    entry. Level 3 mixes the continuations by the schedule's shares alone."""
+    plan = np.array([[[0, 1, 0], [1, 1, 0]]] * 2)
+    episodes = types.SimpleNamespace(
+        plan=plan, plan_len=np.array([2, 2]), config_id=np.array([0, 0]), edge=plan
+    )
+    ds = types.SimpleNamespace(manifest={"task": "plug"}, episodes=episodes)
+    table = types.SimpleNamespace(episode=np.array([0, 1]), k=np.array([1, 1]))
+    rate = lambda s: {"plan": [[1, 1, 0]], "n": 4, "successes": s, "reached": [4, 4]}
+    states = {"0/1": {"a": rate(3), "b": rate(1)}}
+    config = plug.CONFIG_NAMES[0]
+    t = E.row_truth(ds, table, {}, {config: WEIGHTS}, states=states)
+    assert t["state"][0] == pytest.approx((0.25 * 0.75 + 0.25 * 0.25) / 0.5)
+    assert np.isnan(t["state"][1])
+
+
 def test_a_truth_table_of_other_simulation_source_is_remade(tmp_path, monkeypatch):
     assert len(T.simulation_digest()) == 64
     made = []
