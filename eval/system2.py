@@ -33,7 +33,8 @@ Metrics of one (run, dataset), each over the held-out D_sys2 rows named:
   each node's own state (`truth.node_table`), which conditions on all V reads and is the
   outcomes' calibration without their noise; beside it value_brier_state and
   truth_state_brier, V's and level 3's squared errors on the same nodes' outcomes (level
-  3's is the lower if it knows at least what V does). value_ece_node_means: level 1 at its own resolution, the ECE of
+  3's is the lower if it knows at least what V does), and value_reliability_state, the
+  bins of V with the mean of level 3, level 1 and the outcomes in each. value_ece_node_means: level 1 at its own resolution, the ECE of
   the mean V of each (configuration, prefix) against its P_mix (`grouped_calibration_error`):
   a calibrated V, however sharp, has E[V | configuration, prefix] = P_mix;
   value_ece_node_means_data (seen): the same for the training episodes' own success rate
@@ -137,6 +138,26 @@ def ece_floor(v, draws: int = 200, seed: int = 0) -> float:
     return float(
         np.mean([expected_calibration_error(v, rng.random(len(v)) < v) for _ in range(draws)])
     )
+
+
+def reliability(v, references: dict, bins: int = ECE_BINS) -> list[dict]:
+    """The reliability diagram of V: per non-empty equal-width bin of V (the bins of
+    `expected_calibration_error`), its node count, mean V and the mean of each reference
+    (references: {name: float[N]}, e.g. truths and outcomes of the same nodes)."""
+    v = np.asarray(v, np.float64)
+    b = np.minimum((v * bins).astype(int), bins - 1)
+    return [
+        {
+            "bin": [i / bins, (i + 1) / bins],
+            "n": int((b == i).sum()),
+            "v": float(v[b == i].mean()),
+            **{
+                name: float(np.asarray(r, np.float64)[b == i].mean())
+                for name, r in references.items()
+            },
+        }
+        for i in np.unique(b)
+    ]
 
 
 def ranks(x) -> np.ndarray:
@@ -423,6 +444,9 @@ def evaluate(
             "truth_state_mean": float(t["state"][at].mean()),
             "value_brier_state": float(np.mean(np.square(v[at] - success[at]))),
             "truth_state_brier": float(np.mean(np.square(t["state"][at] - success[at]))),
+            "value_reliability_state": reliability(
+                v[at], {"state": t["state"][at], "mix": t["mix"][at], "outcome": success[at]}
+            ),
         }
     data = {}
     if train_episodes is not None:

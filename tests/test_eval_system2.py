@@ -73,6 +73,16 @@ def test_data_node_means_score_the_reference_rows_success_rate_of_each_group():
     assert E.data_node_means_error(["c"], [0.9], ref_groups, ref_success)[1] == 0
 
 
+def test_reliability_bins_are_the_bins_ece_sums_over():
+    v = np.array([0.05, 0.15, 0.12, 0.95, 1.0])
+    p = np.array([0.0, 0.3, 0.1, 1.0, 0.8])
+    rows = E.reliability(v, {"p": p})
+    assert [r["n"] for r in rows] == [1, 2, 2] and rows[2]["bin"] == [0.9, 1.0]
+    assert rows[1]["v"] == pytest.approx(0.135) and rows[1]["p"] == pytest.approx(0.2)
+    ece = sum(r["n"] * abs(r["v"] - r["p"]) for r in rows) / len(v)
+    assert ece == pytest.approx(E.expected_calibration_error(v, p))
+
+
 def test_ece_refuses_mismatched_inputs():
     with pytest.raises(ValueError, match="equal"):
         E.expected_calibration_error([0.1, 0.2], [0.1])
