@@ -34,9 +34,10 @@ Metrics of one (run, dataset), each over the held-out D_sys2 rows named:
   outcomes' calibration without their noise; beside it value_brier_state and
   truth_state_brier, V's and level 3's squared errors on the same nodes' outcomes (level
   3's is the lower if it knows at least what V does), and value_reliability_state, the
-  bins of V with the mean of level 3, level 1 and the outcomes in each. value_ece_node_means: level 1 at its own resolution, the ECE of
-  the mean V of each (configuration, prefix) against its P_mix (`grouped_calibration_error`):
-  a calibrated V, however sharp, has E[V | configuration, prefix] = P_mix;
+  bins of V with the mean of level 3, level 1 and the outcomes in each.
+  value_ece_node_means: level 1 at its own resolution, the ECE of the mean V of each
+  (configuration, prefix) against its P_mix (`grouped_calibration_error`): a calibrated
+  V, however sharp, has E[V | configuration, prefix] = P_mix;
   value_ece_node_means_data (seen): the same for the training episodes' own success rate
   at each node, what learning the data's node means exactly would score. value_brier:
   mean (V - outcome)^2 over the same nodes, beside truth_brier, that of P_mix: a V lower
