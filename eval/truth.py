@@ -47,6 +47,7 @@ import dataclasses
 import datetime
 import functools
 import hashlib
+import inspect
 import json
 import subprocess
 import sys
@@ -354,8 +355,9 @@ def node_states(ds, episodes, params, batch: int = 128):
     task = registry.get(ds.manifest["task"])
     info, ep = ds.manifest["info"], ds.episodes
     episodes = np.asarray(episodes)
-    frames = ep.node_frame[episodes, : scored_nodes(ds, episodes).shape[1]]
-    keep = scored_nodes(ds, episodes) & (frames < ep.length[episodes, None])
+    scored = scored_nodes(ds, episodes)
+    frames = ep.node_frame[episodes, : scored.shape[1]]
+    keep = scored & (frames < ep.length[episodes, None])
     steps = np.where(keep, frames, 0).astype(np.int32)
     first = datasets.frame_start(ds.record)[episodes]
     key = jax.random.key(info["seed"])
@@ -508,13 +510,35 @@ def node_table(ds, episodes, params, n: int, seed: int = 0, progress=sys.stderr)
     return table
 
 
+# what makes a level-3 table besides the simulation (`simulation_digest`)
+_LEVEL_3 = (
+    _states_at,
+    scored_nodes,
+    node_states,
+    _continued,
+    _continuation_rates,
+    _outcome_entry,
+    node_table,
+)
+
+
+def _level_3_digest() -> str:
+    """sha256 of the syntax trees (`_code`) of the functions that make a level-3 table, so
+    an edit elsewhere in this module leaves the tables as they are."""
+    h = hashlib.sha256()
+    for f in _LEVEL_3:
+        h.update(_code(inspect.getsource(inspect.unwrap(f))) + b"\0")
+    return h.hexdigest()
+
+
 def load_or_make_nodes(path, ds, episodes, params, n: int, seed: int = 0, progress=sys.stderr):
     """`node_table` of `path` if made for the same dataset, episodes, n, seed, engine and
-    simulation code (and this module's replay, `_code` of it); otherwise made and written."""
+    simulation code (and the code of level 3, `_level_3_digest`); otherwise made and
+    written."""
     key = {
         **_episodes_key(ds, episodes, params, n, seed),
         "level": 3,
-        "replay": hashlib.sha256(_code(Path(__file__).read_text())).hexdigest(),
+        "replay": _level_3_digest(),
     }
     make = lambda: node_table(ds, episodes, params, n, seed, progress)
     return _cached(path, key, "nodes", make, progress)

@@ -278,6 +278,15 @@ def test_the_simulation_digest_reads_code_not_comments_docstrings_or_layout():
     assert T._code('x = 1\n"""not a docstring: a statement after code"""\n') != T._code("x = 1\n")
 
 
+def test_the_level_3_digest_reads_the_functions_that_make_the_table(monkeypatch):
+    """Level-3 tables name the code of the functions that make them (jitted ones read
+    through their wrapper): the digest is stable, and a function added to them counts."""
+    mine = T._level_3_digest()
+    assert T._states_at in T._LEVEL_3 and mine == T._level_3_digest()
+    monkeypatch.setattr(T, "_LEVEL_3", (*T._LEVEL_3, T.node_truth))
+    assert T._level_3_digest() != mine
+
+
 def test_a_remade_table_says_whether_the_simulation_changed_what_it_computes(tmp_path, monkeypatch):
     path = tmp_path / "truth.json"
     rates = {"c": {"p": {"n": 4, "successes": 1, "reached": (4, 2)}}}  # a tuple, as Rates hold
