@@ -33,8 +33,11 @@ Metrics of one (run, dataset), each over the held-out D_sys2 rows named:
   each node's own state (`truth.node_table`), which conditions on all V reads and is the
   outcomes' calibration without their noise; beside it value_brier_state and
   truth_state_brier, V's and level 3's squared errors on the same nodes' outcomes (level
-  3's is the lower if it knows at least what V does), and value_reliability_state, the
-  bins of V with the mean of level 3, level 1 and the outcomes in each.
+  3's is the lower if it knows at least what V does), value_reliability_state, the
+  bins of V with the mean of level 3, level 1 and the outcomes in each, and
+  truth_state_ece_mix, the value_ece that level 3 itself would score in V's place: what
+  a V that knew each node's own success probability would lose against level 1 (it is
+  estimated from n continuations per path, whose noise adds to it).
   value_ece_node_means: level 1 at its own resolution, the ECE of the mean V of each
   (configuration, prefix) against its P_mix (`grouped_calibration_error`): a calibrated
   V, however sharp, has E[V | configuration, prefix] = P_mix;
@@ -445,6 +448,7 @@ def evaluate(
             "truth_state_mean": float(t["state"][at].mean()),
             "value_brier_state": float(np.mean(np.square(v[at] - success[at]))),
             "truth_state_brier": float(np.mean(np.square(t["state"][at] - success[at]))),
+            "truth_state_ece_mix": expected_calibration_error(t["state"][at], t["mix"][at]),
             "value_reliability_state": reliability(
                 v[at], {"state": t["state"][at], "mix": t["mix"][at], "outcome": success[at]}
             ),
