@@ -55,8 +55,10 @@ the search), so a run of either gives both rows.
 The result JSON (`eval/results/system2.json`) keeps one row per (family, split, variant,
 tau_e); a run replaces its own rows and keeps the others, written atomically with the
 provenance of every run that contributed (commit, date, hardware, versions, command,
-training time and hardware of each checkpoint) and, in each row, of the evaluation that
-made it. Each write re-reads the file, so evaluations of other rows may share it.
+training time and hardware of each checkpoint, the digest of the data it trained on) and,
+in each row, of the evaluation that made it and of the dataset it was measured on
+(`dataset_sha256`: collections made with one seed on other hosts can differ in a few
+episodes). Each write re-reads the file, so evaluations of other rows may share it.
 """
 
 from __future__ import annotations
@@ -74,7 +76,7 @@ import numpy as np
 from eval.truth import load_or_make_episodes as episode_truth
 from eval.truth import load_or_make_nodes as state_truth
 from eval.truth import node_truth
-from vinejax import checkpoint
+from vinejax import checkpoint, io
 from vinejax.data import datasets
 from vinejax.envs import registry
 from vinejax.scene import text
@@ -501,6 +503,11 @@ def _pairs(items: list[str], flag: str) -> dict:
     return out
 
 
+def dataset_digest(ds: datasets.Dataset) -> str:
+    """sha256 of a dataset's shard hashes: which collection a row was measured on."""
+    return io.sha256(" ".join(shard["sha256"] for shard in ds.manifest["shards"]).encode())
+
+
 def _run_facts(run_dir, cfg, metrics) -> dict:
     return {
         "run": str(run_dir),
@@ -515,6 +522,7 @@ def _run_facts(run_dir, cfg, metrics) -> dict:
         "train_device": metrics.get("device"),
         "train_host_cpus": metrics.get("host_cpus"),
         "dataset": metrics.get("dataset"),
+        "data": metrics.get("data"),  # training's digest of its shards and split
         "rows": metrics.get("rows"),
     }
 
@@ -624,11 +632,14 @@ def main(argv=None) -> int:
                     "train_hardware": f"{facts['train_device']}, {facts['train_host_cpus']} host CPUs",
                     "run": str(run_dir),
                     "dataset": str(ds.root),
+                    "dataset_sha256": dataset_digest(ds),
                     "truth": truth_files.get(split),
                     "evaluated": evaluated,
                 }
                 shown = {
-                    k: row[k] for k in row if k not in ("run", "dataset", "truth", "evaluated")
+                    k: row[k]
+                    for k in row
+                    if k not in ("run", "dataset", "dataset_sha256", "truth", "evaluated")
                 }
                 print(json.dumps(shown))
                 rows = [r for r in rows if _row_id(r) != _row_id(row)] + [row]
