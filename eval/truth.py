@@ -156,7 +156,9 @@ def _cached(path, key: dict, field: str, make, progress) -> dict:
         if old.get("key") == key:
             return old[field]
         if progress is not None:
-            progress.write(f"{path}: made for {old.get('key')}; remaking for {key}\n")
+            progress.write(
+                f"{path}: made for another {_key_change(old.get('key'), key)}; remaking\n"
+            )
     t = datetime.datetime.now(datetime.UTC)
     made = make()
     io.atomic_write_json(
@@ -171,6 +173,20 @@ def _cached(path, key: dict, field: str, make, progress) -> dict:
         },
     )
     return made
+
+
+def _key_change(old, new: dict) -> str:
+    """The fields in which a table's key differs from the one wanted, e.g. "simulation
+    (3f2a... -> 9c1b...)": long values (digests, lists of shards) shortened."""
+    if not isinstance(old, dict):
+        return f"key ({old!r})"
+    short = lambda v: s if len(s := json.dumps(v)) <= 24 else s[:21] + "..."
+    changed = [
+        f"{name} ({short(old.get(name))} -> {short(new.get(name))})"
+        for name in sorted(set(old) | set(new))
+        if old.get(name) != new.get(name)
+    ]
+    return ", ".join(changed)
 
 
 def load_or_make(path, task, params, configs, n: int, seed: int = 0, progress=sys.stderr) -> dict:

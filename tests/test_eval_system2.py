@@ -1,6 +1,7 @@
 """The System 2 evaluation's metrics and ground truth (eval/), on tables small enough to
 compute by hand."""
 
+import io
 import json
 import types
 
@@ -266,8 +267,12 @@ def test_a_truth_table_of_other_simulation_source_is_remade(tmp_path, monkeypatc
     T.load_or_make(path, "plug", params, ["c"], n=4, progress=None)
     assert len(made) == 1  # same key: reused
     monkeypatch.setattr(T, "simulation_digest", lambda: "other physics")
-    T.load_or_make(path, "plug", params, ["c"], n=4, progress=None)
+    said = io.StringIO()
+    T.load_or_make(path, "plug", params, ["c"], n=4, progress=said)
     assert len(made) == 2
+    # the message names the field that changed, not the whole key
+    assert "another simulation (" in said.getvalue() and '-> "other physics")' in said.getvalue()
+    assert "configs" not in said.getvalue()
 
 
 def test_the_simulation_digest_reads_code_not_comments_docstrings_or_layout():
