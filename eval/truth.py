@@ -176,8 +176,9 @@ def _cached(path, key: dict, field: str, make, progress) -> dict:
 
 
 def _key_change(old, new: dict) -> str:
-    """The fields in which a table's key differs from the one wanted, e.g. "simulation
-    (3f2a... -> 9c1b...)": long values (digests, lists of shards) shortened."""
+    """The fields in which a table's key differs from the one wanted, as JSON, long values
+    (digests, lists of shards) cut short: e.g.
+    'simulation ("e185ac3200720c91d724... -> "9c1b4ab7e185ac320072...)'."""
     if not isinstance(old, dict):
         return f"key ({old!r})"
     short = lambda v: s if len(s := json.dumps(v)) <= 24 else s[:21] + "..."
