@@ -505,7 +505,7 @@ def _pairs(items: list[str], flag: str) -> dict:
 
 def dataset_digest(ds: datasets.Dataset) -> str:
     """sha256 of a dataset's shard hashes: which collection a row was measured on."""
-    return io.sha256(" ".join(shard["sha256"] for shard in ds.manifest["shards"]).encode())
+    return io.sha256(" ".join(ds.shard_hashes).encode())
 
 
 def _run_facts(run_dir, cfg, metrics) -> dict:

@@ -295,17 +295,12 @@ def episode_table(ds, episodes, params, n: int, seed: int = 0, progress=sys.stde
     return table
 
 
-def _shard_hashes(ds) -> list[str]:
-    """What names a dataset in a level-2 table's key: its shards' sha256."""
-    return [shard["sha256"] for shard in ds.manifest["shards"]]
-
-
 def _episodes_key(ds, episodes, params, n: int, seed: int) -> dict:
     """What a table of some of a dataset's episodes is made from."""
     return {
         "schema": SCHEMA,
         "family": ds.manifest["task"],
-        "dataset": _shard_hashes(ds),
+        "dataset": ds.shard_hashes,
         "episodes": hashlib.sha256(np.asarray(episodes, np.int64).tobytes()).hexdigest(),
         "n": n,
         "seed": seed,
@@ -580,7 +575,7 @@ def remake(path, data=None, progress=sys.stderr) -> bool:
         if data is None:
             raise ValueError(f"{path}: a level-{level} table; pass the dataset it was made from")
         ds = datasets.load(data)
-        if _shard_hashes(ds) != key["dataset"]:
+        if ds.shard_hashes != key["dataset"]:
             raise ValueError(f"{path} was made from other data than {data}")
         field = "episodes" if level == 2 else "nodes"
         made = {int(e.split("/")[0]) for e in old[field]}

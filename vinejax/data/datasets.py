@@ -518,6 +518,11 @@ class Dataset:
     def frames(self) -> Frames:
         return self.record.frames
 
+    @property
+    def shard_hashes(self) -> list[str]:
+        """The shards' sha256, in order: what names this collection's contents."""
+        return [shard["sha256"] for shard in self.manifest["shards"]]
+
     def __len__(self) -> int:
         return len(self.episodes.length)
 

@@ -287,8 +287,7 @@ def prepare_data(ds: datasets.Dataset, cfg: TrainConfig) -> Data:
         "mean": jnp.asarray(s0.mean(0), jnp.float32),
         "std": jnp.asarray(np.maximum(s0.std(0), 1e-3), jnp.float32),
     }
-    shards = [s["sha256"] for s in ds.manifest["shards"]]
-    digest = io.sha256(repr((shards, train_eps.tolist(), val_eps.tolist())).encode())
+    digest = io.sha256(repr((ds.shard_hashes, train_eps.tolist(), val_eps.tolist())).encode())
     return Data(train, val, stats, digest, f"{ds.root} ({ds.manifest['task']})")
 
 
