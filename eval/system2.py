@@ -90,13 +90,18 @@ ECE_BINS = 10
 # ----------------------------------------------------------------------------- metrics
 
 
+def _bin_of(v: np.ndarray, bins: int) -> np.ndarray:
+    """Each V's equal-width bin in [0, 1] (V = 1 in the last)."""
+    return np.minimum((v * bins).astype(int), bins - 1)
+
+
 def expected_calibration_error(v, p, bins: int = ECE_BINS) -> float:
     """sum_b (n_b / N) |mean V_b - mean p_b| over `bins` equal-width bins of V in [0, 1]
     (V = 1 falls in the last bin); v, p float[N] (p: the true probabilities)."""
     v, p = np.asarray(v, np.float64), np.asarray(p, np.float64)
     if v.shape != p.shape or v.ndim != 1 or len(v) == 0:
         raise ValueError(f"expected two equal non-empty 1-d arrays; got {v.shape} and {p.shape}")
-    b = np.minimum((v * bins).astype(int), bins - 1)
+    b = _bin_of(v, bins)
     total = 0.0
     for i in np.unique(b):
         hit = b == i
@@ -151,7 +156,7 @@ def reliability(v, references: dict, bins: int = ECE_BINS) -> list[dict]:
     `expected_calibration_error`), its node count, mean V and the mean of each reference
     (references: {name: float[N]}, e.g. truths and outcomes of the same nodes)."""
     v = np.asarray(v, np.float64)
-    b = np.minimum((v * bins).astype(int), bins - 1)
+    b = _bin_of(v, bins)
     return [
         {
             "bin": [i / bins, (i + 1) / bins],
