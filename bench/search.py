@@ -146,10 +146,18 @@ def mctx_search(models: SearchModels, cfg: SearchConfig):
         )
 
     def propose(params, roots, path, key):
+        """(edges, logits, done, valid) of each path's proposals. An invalid one (the
+        model's mask, or a non-finite probability, as vinejax reads them) is masked at the
+        root (`invalid_actions`); below it mctx has no mask, so it gets logit -1e9 (not
+        -inf: a node with no valid proposal would make mctx's softmax NaN)."""
         keys = jax.random.split(key, roots.node.shape[0])
-        return jax.vmap(
+        out = jax.vmap(
             lambda r, p, kk: jax.tree.map(lambda y: y[0], models.propose(params, kk, r, one(p)))
         )(roots, path, keys)
+        edges, prob, done = out[:3]
+        valid = (out[3] if len(out) == 4 else True) & jnp.isfinite(prob)
+        logits = jnp.where(valid, jnp.log(jnp.clip(prob, 0.0, 1.0) + 1e-9), -1e9)
+        return edges, logits, done, valid
 
     def recurrent_fn(params, key, action, embedding):
         model_params, roots = params
@@ -160,11 +168,11 @@ def mctx_search(models: SearchModels, cfg: SearchConfig):
         ids = jnp.full(action.shape, -1, jnp.int32)  # mctx keeps its own node indices
         child = extend_paths(path, edge, node, ids)
         value = jnp.where(failure, 0.0, calls(models.value, model_params, roots, child))
-        next_edges, prob, next_done = propose(model_params, roots, child, key)
+        next_edges, logits, next_done, _ = propose(model_params, roots, child, key)
         out = mctx.RecurrentFnOutput(
             reward=jnp.zeros_like(value),
             discount=jnp.where(is_done | failure, 0.0, 1.0),
-            prior_logits=jnp.log(prob + 1e-9),
+            prior_logits=logits,
             value=value,
         )
         return out, (child, next_edges, next_done)
@@ -178,9 +186,9 @@ def mctx_search(models: SearchModels, cfg: SearchConfig):
             node_ids=jnp.full((n, d + 1), -1, jnp.int32).at[:, 0].set(0),
         )
         key_root, key_search = jax.random.split(key)
-        edges, prob, done = propose(params, roots, path, key_root)
+        edges, logits, done, valid = propose(params, roots, path, key_root)
         root = mctx.RootFnOutput(
-            prior_logits=jnp.log(prob + 1e-9),
+            prior_logits=logits,
             value=calls(models.value, params, roots, path),
             embedding=(path, edges, done),
         )
@@ -192,6 +200,7 @@ def mctx_search(models: SearchModels, cfg: SearchConfig):
             num_simulations=sims,
             max_depth=d,
             max_num_considered_actions=k,
+            invalid_actions=~valid,
             loop_fn=functools.partial(jax.lax.fori_loop, unroll=True)
             if cfg.unroll
             else jax.lax.fori_loop,
