@@ -19,7 +19,10 @@ Side by side in one run:
   per repeat, and `fraction_of_raw` is the median of the per-repeat ratios), and MJX on
   the same CPU at `--mjx-batches` with the same protocol. Writes bench/results/env_c.json.
 - `--engine mjx` (accelerators): MJX at `--batches`, and a C-engine reference row on the
-  host's cores in the same run. Writes bench/results/env_{task}.json.
+  host's cores in the same run. With `--physics`, each row also times MJX's physics alone
+  on the same states (the control held, no operator or task code), in alternation with
+  the whole loop: `physics_share` is physics' part of a control step. Writes
+  bench/results/env_{task}.json.
 
     python bench/envs.py --engine c --task all        # CPU: C vs raw C vs MJX-on-CPU
     python bench/envs.py --engine mjx --task plug     # GPU: batches 1024 ... 16384
@@ -112,6 +115,28 @@ def time_engine(
     )
 
 
+@jax.jit
+def _mjx_physics_loop(params, data, info, n_steps):
+    """n_steps control periods of MJX physics alone, each environment's control held."""
+    period = jax.vmap(lambda d, i: base.physics(params, d, i, d.ctrl)[0])
+    return jax.lax.fori_loop(0, n_steps, lambda _, d: period(d, info), data)
+
+
+def mjx_physics(params, steps: int):
+    """A `time_engine` partner: MJX's physics alone on the same episodes (no operator, no
+    task code), `steps` control periods from the same states with the control held: what
+    MJX's share of a control step is. Returns partner(state, op) -> a zero-argument callable."""
+
+    def partner(state, op):
+        def go():
+            jax.block_until_ready(_mjx_physics_loop(params, state.data, state.info, steps))
+
+        go.envs, go.steps = int(state.done.shape[0]), steps
+        return go
+
+    return partner
+
+
 def raw_c_physics(task, params, state, op, steps: int, threads: int):
     """MuJoCo C alone on the same episodes: `mujoco.rollout` from the same states with the
     controls the operator gave in the timed window (recorded once), one MjModel per
@@ -166,6 +191,23 @@ def raw_c_row(go, threads: int, substeps: int, samples: list[float]) -> dict:
         "ctrl_steps_per_s": ctrl_steps / median,
         "median_s": median,
         "samples_s": samples,
+    }
+
+
+def physics_row(row: dict, go, samples: list[float]) -> dict:
+    """physics_only (the `mjx_physics` partner's rate) and physics_share: per repeat, the
+    time of an environment's control period of physics alone over that of a live control
+    step of the whole loop (run back to back), median over repeats."""
+    steps = go.envs * go.steps
+    shares = [(p / steps) / (e / row["live_ctrl_steps"]) for e, p in zip(row["samples_s"], samples)]
+    median = float(np.median(samples))
+    return {
+        "physics_only": {
+            "ctrl_steps_per_s": steps / median,
+            "median_s": median,
+            "samples_s": samples,
+        },
+        "physics_share": float(np.median(shares)),
     }
 
 
@@ -264,22 +306,34 @@ def bench_mjx(args, tasks) -> None:
             f"{'row':34} {'batch':>6} {'ctrl/s':>12} {'physics/s':>12} {'compile':>8} {'prog MiB':>9}"
         )
         params = task.make_params(engine="mjx")
+        partner = mjx_physics(params, args.steps) if args.physics else None
         for b in args.batches:
             t = time.perf_counter()
-            row, _, _ = time_engine(task, params, b, args.steps, args.warmup_steps, args.repeats)
+            row, _, physics = time_engine(
+                task, params, b, args.steps, args.warmup_steps, args.repeats, partner=partner
+            )
             row = {"task": name, "engine": "mjx", **row, "wall_s": time.perf_counter() - t}
+            if physics is not None:
+                row |= physics_row(row, *physics)
             print_row(f"{name} mjx", row)
+            if physics is not None:
+                print(
+                    f"   physics alone {row['physics_only']['ctrl_steps_per_s']:.0f} ctrl/s: "
+                    f"{row['physics_share']:.2f} of a control step",
+                    flush=True,
+                )
             result["rows"].append(row)
             write_result(out, result)
-        # the C engine's JAX side belongs on the host CPU, next to its physics threads
-        threads = len(engine._cores())
-        with jax.default_device(jax.devices("cpu")[0]):
-            cparams = task.make_params(engine="c", threads=threads)
-            row, _, _ = time_engine(
-                task, cparams, args.c_batch, args.steps, args.warmup_steps, min(args.repeats, 3)
-            )
-        result["c_reference"] = {"task": name, "engine": "c", "threads": threads, **row}
-        print_row(f"{name} c x{threads} (reference)", row)
+        if args.c_batch:
+            # the C engine's JAX side belongs on the host CPU, next to its physics threads
+            threads = len(engine._cores())
+            with jax.default_device(jax.devices("cpu")[0]):
+                cparams = task.make_params(engine="c", threads=threads)
+                row, _, _ = time_engine(
+                    task, cparams, args.c_batch, args.steps, args.warmup_steps, min(args.repeats, 3)
+                )
+            result["c_reference"] = {"task": name, "engine": "c", "threads": threads, **row}
+            print_row(f"{name} c x{threads} (reference)", row)
         write_result(out, result, complete=True)
         print(f"wrote {out}")
 
@@ -293,7 +347,14 @@ def main():
     ap.add_argument(
         "--c-batches", default="16,64", help="C engine batches (--engine c; include MJX's)"
     )
-    ap.add_argument("--c-batch", type=int, default=256, help="C reference batch (--engine mjx)")
+    ap.add_argument(
+        "--c-batch", type=int, default=256, help="C reference batch (--engine mjx; 0: none)"
+    )
+    ap.add_argument(
+        "--physics",
+        action="store_true",
+        help="--engine mjx: also time MJX's physics alone on the same episodes",
+    )
     ap.add_argument("--mjx-batches", default="16,64", help="MJX-on-CPU batches (--engine c)")
     ap.add_argument("--steps", type=int, default=40, help="timed control steps per call")
     ap.add_argument("--mjx-steps", type=int, default=5, help="timed steps of MJX on a CPU")
