@@ -559,6 +559,40 @@ def test_proposal_log_probabilities_match_teacher_forced_scoring():
     assert len({tuple(np.asarray(t)) for t in tokens[0]}) == J  # distinct edges
 
 
+def test_a_path_is_read_through_the_model_context_and_one_past_it_is_flagged():
+    """fit_context moves a fixed-slot body's visible tokens into the model's context: the
+    heads there are the fixed slots' heads; a history longer than the context takes no
+    proposal, predicts a failure and is worth 0."""
+    root, _ = _problem(N0)
+    words = (N0, "<edge> pick box </edge>", PUSHED, "<edge> pick spam </edge>", HOLDING)
+    nodes = jnp.asarray(np.stack([_tokens(w, text.NODE_LEN) for w in words[::2]]))[None]
+    edges = jnp.asarray(np.stack([_tokens(w, text.EDGE_LEN) for w in words[1::2]]))[None]
+    path = Path(nodes, edges, jnp.array([2]), jnp.arange(3)[None])
+    body = D.path_body(path)  # 3 node slots: 330 > CFG.max_len
+    fit, where, overflow = D.fit_context(CFG, body)
+    at = np.flatnonzero(np.asarray(body[0]) != text.PAD)
+    assert fit.shape == (1, CFG.max_len) and not bool(overflow[0])
+    np.testing.assert_array_equal(np.asarray(fit[0, : len(at)]), np.asarray(body[0, at]))
+    np.testing.assert_array_equal(np.asarray(where[0, at]), np.arange(len(at)))
+    heads = jax.jit(lambda p, b: M.apply_model(p, CFG, root.instruction[None], root.state[None], b))
+    for a, b in zip(
+        jax.tree.leaves(heads(model_params(), body)), jax.tree.leaves(heads(model_params(), fit))
+    ):
+        np.testing.assert_allclose(np.asarray(a)[0, at], np.asarray(b)[0, : len(at)], atol=1e-5)
+
+    short = dataclasses.replace(CFG, max_len=len(at) - 1)
+    models = D.search_models(short, DRAWER, J)
+    assert bool(D.fit_context(short, body)[2][0])
+    valid, failure, value = jax.jit(
+        lambda p: (
+            models.propose(p, None, root, path)[3],
+            models.predict(p, root, path, edges[:, 0])[1],
+            models.value(p, root, path),
+        )
+    )(model_params())
+    assert not bool(valid.any()) and bool(failure[0]) and float(value[0]) == 0.0
+
+
 def test_proposals_below_the_support_threshold_are_invalid_but_the_best():
     root, path = _problem(N0)
     _, prob, _, _ = _propose["drawer"](model_params(), root, path)

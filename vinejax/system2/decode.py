@@ -504,6 +504,23 @@ def path_body(path: Path, edge: jax.Array | None = None) -> jax.Array:
     return pairs if edge is not None else pairs[:, : -edges.shape[-1]]
 
 
+def fit_context(cfg: M.Config, body: jax.Array):
+    """A fixed-slot body in the model's context: its visible tokens moved to the front and
+    cut to cfg.max_len (the longest history a training row holds) when the slots are more.
+
+    Fixed slots leave most of a short path `<pad>` (a root shows ~50 of 560), and every
+    prefill and cached decoding step pays for each slot; the model reads the same tokens
+    at the same positions either way (positions count visible tokens only). Returns
+    (body int[n, <= max_len], where int[n, T]: each input slot's index in it, -1 for a
+    `<pad>`, overflow bool[n]: rows whose history is longer than the context, which the
+    model has never been trained to read)."""
+    n, t = body.shape
+    if t <= cfg.max_len:
+        return body, jnp.where(body != text.PAD, jnp.arange(t), -1), jnp.zeros((n,), bool)
+    compacted, where = M.compact(body, cfg.max_len)
+    return compacted, where, jnp.sum(body != text.PAD, 1) > cfg.max_len
+
+
 # min_edge_prob for planning: well below the share of any choice the demonstrations make
 # (balanced schedules of 2-6 paths a configuration), well above edges they never show
 PLAN_MIN_EDGE_PROB = 0.05
@@ -545,9 +562,11 @@ def search_models(
         n = path.length.shape[0]
         node = path.nodes[jnp.arange(n), path.length]
         instruction, s0 = rows(root, n)
+        body, _, overflow = fit_context(cfg, path_body(path))
         tokens, logp, valid = decode_edges(
-            params, cfg, task, instruction, s0, path_body(path), node, proposals, preconditions
+            params, cfg, task, instruction, s0, body, node, proposals, preconditions
         )
+        valid = valid & ~overflow[:, None]
         done = tokens[..., 1] == text.DONE_TOKEN
         # An edge the demonstrators (almost) never take after this path has no data
         # behind the node the world model predicts for it nor behind V there, and both
@@ -560,11 +579,13 @@ def search_models(
 
     def predict(params, root: SearchRoot, path: Path, edge):
         instruction, s0 = rows(root, edge.shape[0])
-        node, _, failure = decode_node(params, cfg, instruction, s0, path_body(path, edge))
+        body, _, overflow = fit_context(cfg, path_body(path, edge))
+        node, _, failure = decode_node(params, cfg, instruction, s0, body)
         # After `<done>` the scene stays as it is: D_sys2's (n_K, <done>, n_K).
         done = edge[:, 1] == text.DONE_TOKEN
         parent = path.nodes[jnp.arange(edge.shape[0]), path.length]
-        return jnp.where(done[:, None], parent, node), (failure > 0.0) & ~done
+        # a history past the context cannot be read: its child is pruned as a failure
+        return jnp.where(done[:, None], parent, node), ((failure > 0.0) | overflow) & ~done
 
     def value(params, root: SearchRoot, path: Path):
         n = path.length.shape[0]
@@ -582,7 +603,8 @@ def search_models(
         edges = jnp.where(
             (jnp.arange(path.edges.shape[1]) < path.length[:, None])[..., None], path.edges, 0
         )
-        body = path_body(Path(nodes, edges, upto, path.node_ids))  # ... n_upto [<done>]
+        fixed = path_body(Path(nodes, edges, upto, path.node_ids))  # ... n_upto [<done>]
+        body, where, overflow = fit_context(cfg, fixed)
         heads = M.apply_model(params, cfg, instruction, s0, body)
         t = jnp.arange(body.shape[1])
         node_end = jnp.argmax(jnp.where(body == text.END_NODE, t, -1), 1)
@@ -594,9 +616,11 @@ def search_models(
         # an edge mostly works; V there assumes the edge worked. A leaf is worth V times
         # the chance that every edge on the way works: P(no failure) from the failure
         # head at each edge's `</edge>` (without it a 30%-success push scored 1.0).
-        fail = heads.failure[rows_[:, None], M.fixed_edge_ends(edges, path.nodes.shape[-1])]
+        ends = jnp.clip(M.fixed_edge_ends(edges, path.nodes.shape[-1]), 0, fixed.shape[1] - 1)
+        ends = jnp.maximum(jnp.take_along_axis(where, ends, 1), 0)  # the same tokens in body
+        fail = heads.failure[rows_[:, None], ends]
         taken = jnp.arange(edges.shape[1])[None, :] < upto[:, None]  # edges followed by a node
         survival = jnp.exp(jnp.sum(jnp.where(taken, jax.nn.log_sigmoid(-fail), 0.0), 1))
-        return survival * worth
+        return jnp.where(overflow, 0.0, survival * worth)
 
     return SearchModels(propose, predict, value, params)
