@@ -544,6 +544,8 @@ def search_models(
     value:   V at the `</node>` of the path's last node (for a `<done>` leaf, the LM's
       P(<done> | path), the chance that stopping there completes the task), times the
       chance that no edge of the path fails, prod_j (1 - sigmoid(failure at e_j)).
+    Paths are read through the model's context (`fit_context`): one longer than it takes
+    no proposal, predicts a failure and is worth 0.
     root.state is the raw s0 (normalised here with `state_stats`); preconditions: see
     `edge_candidates`; min_edge_prob: proposals below this P(e | path) are invalid, all
     but the most probable (the data's support: see `propose`).
