@@ -231,6 +231,25 @@ def test_kv_cache_decoding_gives_the_full_forward_logits(base):
     np.testing.assert_allclose(jnp.concatenate(got, axis=1), full, atol=1e-5, rtol=1e-5)
 
 
+def test_one_layer_cache_decoding_gives_causal_attention():
+    """apply_attention over its own cache (init_kv_cache, no stack): 3 tokens filled at
+    once, then 3 one at a time, equal causal attention over all 6 (float32)."""
+    cfg = TINY.attention
+    p = nn.init_attention(jax.random.key(0), cfg)
+    x = jax.random.normal(jax.random.key(1), (2, 6, cfg.d_model))
+    pos = jnp.broadcast_to(jnp.arange(6), (2, 6))
+    full, _ = nn.apply_attention(p, cfg, x, pos, nn.causal_mask(6))
+    cache = nn.init_kv_cache(cfg, 2, 8)
+    mask = lambda t0, t: nn.cache_causal_mask(pos[:, t0 : t0 + t], nn.cache_slots(cache))
+    first, cache = nn.apply_attention(p, cfg, x[:, :3], pos[:, :3], mask(0, 3), cache)
+    got = [first]
+    for i in range(3, 6):
+        y, cache = nn.apply_attention(p, cfg, x[:, i : i + 1], pos[:, i : i + 1], mask(i, 1), cache)
+        got.append(y)
+    assert int(cache["end"]) == 6 and cache["k"].shape == (2, cfg.n_kv_heads, 8, cfg.head_dim)
+    np.testing.assert_allclose(jnp.concatenate(got, axis=1), full, atol=1e-5, rtol=1e-5)
+
+
 # ----------------------------------------------------------------------------- LoRA
 
 

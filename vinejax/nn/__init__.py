@@ -5,6 +5,7 @@ from vinejax.nn.attention import (
     apply_attention,
     block_mask,
     cache_causal_mask,
+    cache_slots,
     causal_mask,
     init_attention,
     init_kv_cache,

@@ -108,7 +108,9 @@ def cache_causal_mask(positions: jax.Array, num_slots: int) -> jax.Array:
 
 
 def init_kv_cache(cfg: AttentionConfig, batch: int, num_slots: int, dtype=jnp.float32) -> dict:
-    shape = (batch, num_slots, cfg.n_kv_heads, cfg.head_dim)
+    """Keys and values head-major, [B, Hkv, S, Dh]: the layout attention contracts in, so a
+    decoding step reads the cache where it lies rather than transposing all of it."""
+    shape = (batch, cfg.n_kv_heads, num_slots, cfg.head_dim)
     return {
         "k": jnp.zeros(shape, dtype),
         "v": jnp.zeros(shape, dtype),
@@ -116,13 +118,26 @@ def init_kv_cache(cfg: AttentionConfig, batch: int, num_slots: int, dtype=jnp.fl
     }
 
 
-def _write_cache(cache: dict, k: jax.Array, v: jax.Array) -> dict:
-    start = (0, cache["end"], 0, 0)
-    return {
-        "k": jax.lax.dynamic_update_slice(cache["k"], k.astype(cache["k"].dtype), start),
-        "v": jax.lax.dynamic_update_slice(cache["v"], v.astype(cache["v"].dtype), start),
-        "end": cache["end"] + k.shape[1],
-    }
+def cache_slots(cache: dict) -> int:
+    """S of a cache from init_kv_cache (or a stack of them, with a leading layer axis)."""
+    return cache["k"].shape[-2]
+
+
+def _write_cache(cache: dict, k: jax.Array, v: jax.Array) -> tuple[dict, jax.Array, jax.Array]:
+    """k, v: [B, Hkv, T, Dh] written at slots end..end+T. Returns (cache, the layer's keys,
+    values [B, Hkv, S, Dh]).
+
+    With cache["layer"], cache["k"] and cache["v"] are a whole stack's [L, B, Hkv, S, Dh]
+    (`transformer.apply_stack`) and only this layer's new slots are written, in place:
+    a decoding step then copies no cache, it only reads its own layer's."""
+    layer = cache.get("layer")
+    lead = () if layer is None else (layer,)
+    new = {}
+    for name, x in (("k", k), ("v", v)):
+        x = x.astype(cache[name].dtype).reshape((1,) * len(lead) + x.shape)
+        new[name] = jax.lax.dynamic_update_slice(cache[name], x, (*lead, 0, 0, cache["end"], 0))
+    own = lambda a: a if layer is None else jax.lax.dynamic_index_in_dim(a, layer, 0, False)
+    return {**cache, **new, "end": cache["end"] + k.shape[2]}, own(new["k"]), own(new["v"])
 
 
 # ----------------------------------------------------------------------------- attention
@@ -148,10 +163,11 @@ def apply_attention(
     k = apply_dense(params["k"], x).reshape(b, t, cfg.n_kv_heads, cfg.head_dim)
     v = apply_dense(params["v"], x).reshape(b, t, cfg.n_kv_heads, cfg.head_dim)
     q = apply_rope(q, positions, cfg.rope_base)
-    k = apply_rope(k, positions, cfg.rope_base)
+    k = apply_rope(k, positions, cfg.rope_base).swapaxes(1, 2)  # [B, Hkv, T, Dh]
+    v = v.swapaxes(1, 2)
     if cache is not None:
-        cache = _write_cache(cache, k, v)
-        k, v = cache["k"].astype(x.dtype), cache["v"].astype(x.dtype)
+        cache, k, v = _write_cache(cache, k, v)
+        k, v = k.astype(x.dtype), v.astype(x.dtype)
     if cfg.implementation == "xla":
         if mask is None and is_causal:
             mask = causal_mask(t)
@@ -161,8 +177,8 @@ def apply_attention(
             mask = jnp.broadcast_to(mask, (b,) + mask.shape[-2:])[:, None]  # [B, 1, T, S]
         y = jax.nn.dot_product_attention(
             q,
-            k,
-            v,
+            k.swapaxes(1, 2),  # [B, S, Hkv, Dh]
+            v.swapaxes(1, 2),
             mask=mask,
             is_causal=is_causal and mask is None,
             implementation=cfg.implementation,
@@ -171,18 +187,18 @@ def apply_attention(
 
 
 def _attend(q, k, v, mask):
-    """Softmax attention with grouped KV heads. q: [B, T, H, Dh], k/v: [B, S, Hkv, Dh].
+    """Softmax attention with grouped KV heads. q: [B, T, H, Dh], k/v: [B, Hkv, S, Dh].
 
     Logits and softmax in >= float32 (exact in float64, unlike the fused kernels).
     """
     b, t, h, d = q.shape
-    hkv = k.shape[2]
+    hkv = k.shape[1]
     q = q.reshape(b, t, hkv, h // hkv, d)
     dt = stat_dtype(q.dtype)
-    logits = jnp.einsum("btkgd,bskd->bkgts", q, k, preferred_element_type=dt) / jnp.sqrt(d)
+    logits = jnp.einsum("btkgd,bksd->bkgts", q, k, preferred_element_type=dt) / jnp.sqrt(d)
     if mask is not None:
         mask = jnp.broadcast_to(mask, (b,) + mask.shape[-2:])[:, None, None]  # [B, 1, 1, T, S]
         logits = jnp.where(mask, logits, jnp.finfo(dt).min)
     weights = jax.nn.softmax(logits, axis=-1).astype(v.dtype)
-    y = jnp.einsum("bkgts,bskd->btkgd", weights, v)
+    y = jnp.einsum("bkgts,bksd->btkgd", weights, v)
     return y.reshape(b, t, h, d)

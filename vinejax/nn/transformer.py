@@ -2,7 +2,7 @@
 
 Layer parameters are stacked on a leading [L] axis and the stack runs under
 `lax.scan`, so compile time does not grow with depth. A KV cache for the whole
-stack is {"k": [L, B, S, Hkv, Dh], "v": ..., "end": int32[]}.
+stack is {"k": [L, B, Hkv, S, Dh], "v": ..., "end": int32[]}.
 """
 
 from __future__ import annotations
@@ -126,22 +126,33 @@ def apply_stack(
 ) -> tuple[jax.Array, dict | None]:
     """Runs the stacked blocks with lax.scan. x: [B, T, D]."""
 
-    def layer(x, xs):
-        layer_params, layer_cache = xs
-        if layer_cache is not None:
-            layer_cache = {**layer_cache, "end": cache["end"]}
-        y, layer_cache = apply_block(layer_params, cfg, x, positions, mask, layer_cache, is_causal)
-        if layer_cache is not None:
-            layer_cache = {"k": layer_cache["k"], "v": layer_cache["v"]}
-        return y, layer_cache
+    if cache is None:
+        block = lambda x, layer_params: (
+            apply_block(layer_params, cfg, x, positions, mask, None, is_causal)[0],
+            None,
+        )
+        x, _ = jax.lax.scan(jax.checkpoint(block) if cfg.remat else block, x, params)
+        return x, None
 
-    if cfg.remat:
-        layer = jax.checkpoint(layer)
-    kv = None if cache is None else {"k": cache["k"], "v": cache["v"]}
-    x, kv = jax.lax.scan(layer, x, (params, kv))
-    if cache is not None:
-        cache = {**kv, "end": cache["end"] + x.shape[1]}
-    return x, cache
+    # The whole stack's cache is the scan's carry, and each layer writes only its new
+    # slots of it (attention._write_cache): as scanned inputs and outputs it would be
+    # copied whole at every call, at every decoding step.
+    def layer(carry, layer_params):
+        x, kv, i = carry
+        y, kv = apply_block(
+            layer_params,
+            cfg,
+            x,
+            positions,
+            mask,
+            {**kv, "end": cache["end"], "layer": i},
+            is_causal,
+        )
+        return (y, {"k": kv["k"], "v": kv["v"]}, i + 1), None
+
+    kv = {"k": cache["k"], "v": cache["v"]}
+    (x, kv, _), _ = jax.lax.scan(layer, (x, kv, jnp.int32(0)), params)
+    return x, {**kv, "end": cache["end"] + x.shape[1]}
 
 
 def init_stack_cache(cfg: TransformerConfig, batch: int, num_slots: int, dtype=jnp.float32):
@@ -190,7 +201,7 @@ def apply_transformer(
         if cache is None:
             is_causal = True
         else:
-            mask = attn.cache_causal_mask(positions, cache["k"].shape[2])
+            mask = attn.cache_causal_mask(positions, attn.cache_slots(cache))
     x = apply_embed(params["embed"], tokens, dtype)
     x, cache = apply_stack(params["layers"], cfg, x, positions, mask, cache, is_causal)
     return apply_norm(params["final_norm"], cfg.norm_cfg, x), cache

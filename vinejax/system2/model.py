@@ -193,7 +193,7 @@ def _run(params, cfg: Config, instruction, s0, body, cache):
     positions = jnp.maximum(jnp.cumsum(visible, 1) - 1, 0)
     keys = visible
     if cache is not None:
-        extra = cache["k"].shape[2] - x.shape[1]
+        extra = nn.cache_slots(cache) - x.shape[1]
         keys = jnp.concatenate([visible, jnp.zeros((x.shape[0], extra), bool)], 1)
     mask = _mask(keys, x.shape[1], 0, cfg.prefix_len)
     h, cache = nn.apply_stack(params["lm"]["layers"], cfg.lm, x, positions, mask, cache)
