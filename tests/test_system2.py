@@ -169,6 +169,9 @@ def test_config_rejects_bad_sizes():
     instruction, s0, body = _random_rows(jax.random.key(0))
     with pytest.raises(ValueError, match="body: unknown token id 93 at row 1, position 5"):
         M.apply_model(model_params(), CFG, instruction, s0, body.at[1, 5].set(text.VOCAB_SIZE))
+    bad = body.at[1, 5].set(text.VOCAB_SIZE)  # a constant of a jitted closure: still known
+    with pytest.raises(ValueError, match="body: unknown token id 93 at row 1, position 5"):
+        jax.jit(lambda p: M.apply_model(p, CFG, instruction, s0, bad))(model_params())
     with pytest.raises(ValueError, match="s0 has 200 features"):
         M.apply_model(
             model_params(),

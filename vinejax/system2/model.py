@@ -173,11 +173,12 @@ def _check_tokens(name: str, tokens) -> None:
         raise ValueError(f"{name} must be int tokens [B, T]; got {tokens.dtype}{tokens.shape}")
     if isinstance(tokens, jax.core.Tracer):
         return
-    bad = np.argwhere((np.asarray(tokens) < 0) | (np.asarray(tokens) >= text.VOCAB_SIZE))
+    ids = np.asarray(tokens)  # numpy: under a trace, jnp indexing of a constant is traced too
+    bad = np.argwhere((ids < 0) | (ids >= text.VOCAB_SIZE))
     if len(bad):
         row, pos = bad[0]
         raise ValueError(
-            f"{name}: unknown token id {int(tokens[row, pos])} at row {row}, position {pos}; "
+            f"{name}: unknown token id {int(ids[row, pos])} at row {row}, position {pos}; "
             f"vocabulary size {text.VOCAB_SIZE}"
         )
 
