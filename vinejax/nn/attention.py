@@ -7,9 +7,9 @@ System 1 layout (prefix, a done token that reads only the prefix, an action
 chunk that reads the prefix and itself) is `block_mask` with a visibility table.
 
 A KV cache is a dict {"k": [B, Hkv, S, Dh], "v": [B, Hkv, S, Dh], "end": int32[]}
-holding S slots of which the first `end` are written (head-major: see `init_kv_cache`). With a cache, `x` holds the
-T new tokens, which are written at slots [end, end + T), and the mask has S key
-columns (use `cache_causal_mask` for plain incremental decoding).
+holding S slots of which the first `end` are written (head-major: see `init_kv_cache`).
+With a cache, `x` holds the T new tokens, which are written at slots [end, end + T),
+and the mask has S key columns (use `cache_causal_mask` for plain incremental decoding).
 """
 
 from __future__ import annotations
