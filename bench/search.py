@@ -281,7 +281,8 @@ def bench_row(impl: str, model: str, k: int, batch: int, args, shapes: Shapes) -
         models, params, flops = null_models(shapes, k), None, None
     elif real:
         train_cfg, params, stats, task, held_out = trained(args.checkpoint, args.data)
-        models, flops = decode.search_models(train_cfg.model, task, k, stats), None
+        model_cfg = dataclasses.replace(train_cfg.model, unroll_cached=args.unroll_layers)
+        models, flops = decode.search_models(model_cfg, task, k, stats), None
         idx = jnp.arange(batch) % held_out.node.shape[0]
         roots = jax.tree.map(lambda a: a[idx], held_out)
     else:
@@ -399,6 +400,12 @@ def main():
         "model replaces the random-weight stand-in (needs --data)",
     )
     ap.add_argument("--data", default=None, help="the dataset of --checkpoint (problems)")
+    ap.add_argument(
+        "--unroll-layers",
+        action="store_true",
+        help="with --checkpoint: unroll the model's layer scan in cached calls "
+        "(system2.model.Config.unroll_cached)",
+    )
     args = ap.parse_args()
     if (args.checkpoint is None) != (args.data is None):
         ap.error("--checkpoint and --data go together")
@@ -424,7 +431,11 @@ def main():
         "shapes": dataclasses.asdict(shapes),
         "transformer": io.config_to_json(args.lm)
         if args.checkpoint is None
-        else {"checkpoint": args.checkpoint, "data": args.data},
+        else {
+            "checkpoint": args.checkpoint,
+            "data": args.data,
+            "unroll_cached": args.unroll_layers,
+        },
         "dtype": args.dtype,
         "max_rows": args.max_rows,
         "repeats": args.repeats,

@@ -209,8 +209,10 @@ def test_grouped_kv_heads_equal_full_heads_with_repeated_kv_weights():
 # ----------------------------------------------------------------------------- KV cache
 
 
-def test_kv_cache_decoding_gives_the_full_forward_logits(base):
-    """Prefill a bidirectional prefix, then decode token by token; tolerance 1e-5 (float32)."""
+@pytest.mark.parametrize("unroll", [False, True], ids=["scan", "unrolled"])
+def test_kv_cache_decoding_gives_the_full_forward_logits(base, unroll):
+    """Prefill a bidirectional prefix, then decode token by token; tolerance 1e-5 (float32).
+    With the layer scan of cached calls unrolled too (`unroll_cached`)."""
     params = base
     tokens = jax.random.randint(jax.random.key(1), (3, 9), 0, TINY.vocab_size)
     prefix, slots = 4, 12
@@ -218,15 +220,16 @@ def test_kv_cache_decoding_gives_the_full_forward_logits(base):
     hidden, _ = nn.apply_transformer(params, TINY, tokens, mask=full_mask)
     full = nn.lm_logits(params, TINY, hidden)
 
-    cache = nn.init_stack_cache(TINY, 3, slots)
+    cfg = dataclasses.replace(TINY, unroll_cached=unroll)
+    cache = nn.init_stack_cache(cfg, 3, slots)
     pre_mask = jnp.pad(nn.prefix_lm_mask(prefix, prefix), ((0, 0), (0, slots - prefix)))
-    step = jax.jit(lambda c, tok, m: nn.apply_transformer(params, TINY, tok, mask=m, cache=c))
+    step = jax.jit(lambda c, tok, m: nn.apply_transformer(params, cfg, tok, mask=m, cache=c))
     hidden, cache = step(cache, tokens[:, :prefix], pre_mask)
-    got = [nn.lm_logits(params, TINY, hidden)]
-    decode = jax.jit(lambda c, tok: nn.apply_transformer(params, TINY, tok, cache=c))
+    got = [nn.lm_logits(params, cfg, hidden)]
+    decode = jax.jit(lambda c, tok: nn.apply_transformer(params, cfg, tok, cache=c))
     for i in range(prefix, 9):
         hidden, cache = decode(cache, tokens[:, i : i + 1])
-        got.append(nn.lm_logits(params, TINY, hidden))
+        got.append(nn.lm_logits(params, cfg, hidden))
     assert int(cache["end"]) == 9
     np.testing.assert_allclose(jnp.concatenate(got, axis=1), full, atol=1e-5, rtol=1e-5)
 

@@ -42,6 +42,10 @@ class TransformerConfig:
     tie_embeddings: bool = False
     attention_impl: str | None = "xla"
     remat: bool = False  # recompute block activations in the backward pass
+    # unroll the layer scan of cached calls (prefill, decoding): on a GPU each scan
+    # iteration is a loop-condition round trip to the host, which a small decoding step
+    # at batch 1 pays once per layer; longer compiles
+    unroll_cached: bool = False
 
     @property
     def head_dim(self) -> int:
@@ -151,7 +155,9 @@ def apply_stack(
         return (y, {"k": kv["k"], "v": kv["v"]}, i + 1), None
 
     kv = {"k": cache["k"], "v": cache["v"]}
-    (x, kv, _), _ = jax.lax.scan(layer, (x, kv, jnp.int32(0)), params)
+    (x, kv, _), _ = jax.lax.scan(
+        layer, (x, kv, jnp.int32(0)), params, unroll=cfg.unroll_cached or 1
+    )
     return x, {**kv, "end": cache["end"] + x.shape[1]}
 
 

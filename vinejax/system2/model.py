@@ -60,6 +60,7 @@ class Config:
     max_len: int = 1024  # T of a training row: the longest compacted history it may hold
     dtype: str = "float32"  # activations and KV cache (params stay float32)
     attention_impl: str | None = "xla"
+    unroll_cached: bool = False  # nn.TransformerConfig.unroll_cached: cached calls' layers
 
     def __post_init__(self):
         for name in ("d_model", "n_layers", "n_heads", "n_kv_heads", "d_ff", "state_tokens"):
@@ -84,6 +85,7 @@ class Config:
             n_kv_heads=self.n_kv_heads,
             d_ff=self.d_ff,
             attention_impl=self.attention_impl,
+            unroll_cached=self.unroll_cached,
         )
 
     @property
@@ -216,7 +218,7 @@ def apply_model(params, cfg: Config, instruction, s0, body) -> Heads:
 class DecodeState:
     """A batch of rows being extended one token at a time.
 
-    cache: the stack's KV cache (k, v: [L, B, C, Hkv, Dh], end: int32[], the next slot);
+    cache: the stack's KV cache (k, v: [L, B, Hkv, C, Dh], end: int32[], the next slot);
     keys: bool[B, C], which cache slots hold visible tokens;
     position: int32[B], the rotary position the next visible token takes.
     """
