@@ -1,0 +1,114 @@
+"""Where a round of the trained System 2 search spends its time: propose, predict, value.
+
+One round of `vinejax.system2.search` makes three model calls per problem: propose over
+its B selected leaves (a constrained beam search of EDGE_LEN steps), predict over the
+B K kept children (a prefill, then greedy node decoding of up to NODE_LEN steps) and
+value over the same children (one full forward pass). Each is jitted and vmapped over
+P problems on its own and timed at the first round's shapes (the roots' B = 2 leaves,
+K = 3 children each); the fixed-slot bodies give every round the same shapes, so a
+search of M rounds costs about M times the row's round_ms plus the root's value call.
+Rows with and without the cached calls' layer scan unrolled (`Config.unroll_cached`).
+
+    python bench/search_parts.py --checkpoint runs/sys2/drawer-full-t05-mix \
+        --data runs/eval/drawer_seen --batches 1,1024
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+from common import measure, run_info, write_result
+from search import trained
+
+from vinejax.scene import text
+from vinejax.system2 import SearchConfig, decode
+from vinejax.system2.tree import extend_paths, gather_paths, init_tree
+
+FRONTIER, WIDTH = 2, 3
+
+
+def time_round(models, params, held_out, problems: int, budget_s: float) -> dict:
+    """Milliseconds of each model call of one round for `problems` problems."""
+    cfg = SearchConfig(
+        iterations=4,
+        frontier=FRONTIER,
+        width=WIDTH,
+        node_len=text.NODE_LEN,
+        edge_len=text.EDGE_LEN,
+    )
+    roots = jax.tree.map(lambda a: a[jnp.arange(problems) % a.shape[0]], held_out)
+    root_leaves = lambda r: gather_paths(
+        init_tree(r.node, cfg.capacity, cfg.depth, cfg.edge_len), jnp.zeros(FRONTIER, jnp.int32)
+    )
+    paths = jax.jit(jax.vmap(root_leaves))(roots)
+    key = jax.random.key(0)
+    propose = jax.jit(jax.vmap(lambda p, r, a: models.propose(p, key, r, a), (None, 0, 0)))
+    edges = propose(params, roots, paths)[0]
+    leaf = jnp.repeat(jnp.arange(FRONTIER), WIDTH)
+    rank = jnp.tile(jnp.arange(WIDTH), FRONTIER)
+    parents = jax.tree.map(lambda x: x[:, leaf], paths)
+    edge = edges[:, leaf, rank]
+    predict = jax.jit(jax.vmap(models.predict, (None, 0, 0, 0)))
+    nodes = predict(params, roots, parents, edge)[0]
+    ids = jnp.arange(FRONTIER * WIDTH) + 1
+    children = jax.vmap(lambda a, e, n: extend_paths(a, e, n, ids))(parents, edge, nodes)
+    value = jax.jit(jax.vmap(models.value, (None, 0, 0)))
+    row = {"batch": problems}
+    for name, fn, args in (
+        ("propose", propose, (params, roots, paths)),
+        ("predict", predict, (params, roots, parents, edge)),
+        ("value", value, (params, roots, children)),
+    ):
+        timing = measure(fn, *args, budget_s=budget_s)
+        row[f"{name}_ms"] = 1e3 * timing.median_s
+        row[f"{name}_timing"] = timing.to_json()
+    row["round_ms"] = row["propose_ms"] + row["predict_ms"] + row["value_ms"]
+    return row
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
+    ap.add_argument("--checkpoint", required=True, help="a System 2 training run")
+    ap.add_argument("--data", required=True, help="its dataset (the held-out problems)")
+    ap.add_argument("--batches", default="1,1024", help="problems per call")
+    ap.add_argument("--budget-s", type=float, default=2.0, help="timing seconds per call")
+    ap.add_argument("--out", default="bench/results/search_system2_parts.json")
+    args = ap.parse_args()
+    train_cfg, params, stats, task, held_out = trained(args.checkpoint, args.data)
+    result = {
+        **run_info(),
+        "setup": {
+            "checkpoint": args.checkpoint,
+            "data": args.data,
+            "frontier": FRONTIER,
+            "width": WIDTH,
+            "node_len": text.NODE_LEN,
+            "edge_len": text.EDGE_LEN,
+        },
+        "rows": [],
+    }
+    print(f"{'unroll':>6} {'batch':>6} {'propose ms':>11} {'predict ms':>11} {'value ms':>9}")
+    for unroll in (False, True):
+        model_cfg = dataclasses.replace(train_cfg.model, unroll_cached=unroll)
+        models = decode.search_models(model_cfg, task, WIDTH, stats)
+        for problems in (int(b) for b in args.batches.split(",")):
+            row = {
+                "unroll_cached": unroll,
+                **time_round(models, params, held_out, problems, args.budget_s),
+            }
+            print(
+                f"{unroll!s:>6} {problems:6d} {row['propose_ms']:11.2f} "
+                f"{row['predict_ms']:11.2f} {row['value_ms']:9.2f}",
+                flush=True,
+            )
+            result["rows"].append(row)
+            write_result(args.out, result)
+    write_result(args.out, result, complete=True)
+    print(f"wrote {args.out}")
+
+
+if __name__ == "__main__":
+    main()
