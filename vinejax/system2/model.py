@@ -235,9 +235,12 @@ def prefill(params, cfg: Config, instruction, s0, body, extra: int) -> tuple[Dec
     the first decoded token.
     """
     b, t = body.shape
-    slots = cfg.prefix_len + t + extra
-    cache = nn.init_stack_cache(cfg.lm, b, slots, jnp.dtype(cfg.dtype))
+    # The rows attend to their own slots only; the free slots are added afterwards (an
+    # S-slot cache would make every prefill query score `extra` empty slots too).
+    cache = nn.init_stack_cache(cfg.lm, b, cfg.prefix_len + t, jnp.dtype(cfg.dtype))
     h, visible, positions, cache = _run(params, cfg, instruction, s0, body, cache)
+    free = [(0, 0)] * (cache["k"].ndim - 2) + [(0, extra), (0, 0)]
+    cache = {**cache, "k": jnp.pad(cache["k"], free), "v": jnp.pad(cache["v"], free)}
     last = jnp.argmax(jnp.where(visible, jnp.arange(visible.shape[1]), -1), 1)
     h_last = h[jnp.arange(b), last]
     keys = jnp.concatenate([visible, jnp.zeros((b, extra), bool)], 1)
