@@ -281,7 +281,9 @@ def bench_row(impl: str, model: str, k: int, batch: int, args, shapes: Shapes) -
         models, params, flops = null_models(shapes, k), None, None
     elif real:
         train_cfg, params, stats, task, held_out = trained(args.checkpoint, args.data)
-        model_cfg = dataclasses.replace(train_cfg.model, unroll_cached=args.unroll_layers)
+        model_cfg = train_cfg.model
+        if args.unroll_layers is not None:
+            model_cfg = dataclasses.replace(model_cfg, unroll_cached=args.unroll_layers == "on")
         models, flops = decode.search_models(model_cfg, task, k, stats), None
         idx = jnp.arange(batch) % held_out.node.shape[0]
         roots = jax.tree.map(lambda a: a[idx], held_out)
@@ -291,6 +293,7 @@ def bench_row(impl: str, model: str, k: int, batch: int, args, shapes: Shapes) -
         params = jax.jit(init_stand_in, static_argnums=1)(jax.random.key(SEEDS["params"]), stand_in)
         per_row = flops_per_row(stand_in)
         flops = sum(rows[c] * per_row[c] for c in per_row)
+    unroll_cached = model_cfg.unroll_cached if real else None
     chunk = search_chunk(model, batch, cfg, args.max_rows)
     run = (vinejax_search if impl.startswith("vinejax") else mctx_search)(models, cfg)
     fn = jax.jit(chunked(run, batch, chunk))
@@ -317,6 +320,7 @@ def bench_row(impl: str, model: str, k: int, batch: int, args, shapes: Shapes) -
         "compile_s": timing.compile_s,
         "runs": len(timing.samples_s),
         "chunk": chunk,
+        "unroll_cached": unroll_cached,
         "timing": timing.to_json(),
     }
 
@@ -402,9 +406,11 @@ def main():
     ap.add_argument("--data", default=None, help="the dataset of --checkpoint (problems)")
     ap.add_argument(
         "--unroll-layers",
-        action="store_true",
-        help="with --checkpoint: unroll the model's layer scan in cached calls "
-        "(system2.model.Config.unroll_cached)",
+        default=None,
+        choices=("on", "off"),
+        help="with --checkpoint: the model's cached calls run their layers unrolled over "
+        "per-layer caches (on) or as a scan over a stacked cache (off); default: the "
+        "checkpoint's system2.model.Config.unroll_cached",
     )
     args = ap.parse_args()
     if (args.checkpoint is None) != (args.data is None):
@@ -434,7 +440,7 @@ def main():
         else {
             "checkpoint": args.checkpoint,
             "data": args.data,
-            "unroll_cached": args.unroll_layers,
+            "unroll_layers": args.unroll_layers or "the checkpoint's",
         },
         "dtype": args.dtype,
         "max_rows": args.max_rows,

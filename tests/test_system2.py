@@ -182,17 +182,23 @@ def test_config_rejects_bad_sizes():
         )
 
 
-def test_prefill_and_decode_steps_match_the_full_forward_pass():
+@pytest.mark.parametrize("unroll", [False, True], ids=["scan", "per-layer cache"])
+def test_prefill_and_decode_steps_match_the_full_forward_pass(unroll):
+    """Also after swapping the rows with take_rows, in both cache layouts."""
     instruction, s0, body = _random_rows(jax.random.key(1))
     full = _forward(model_params(), instruction, s0, body)
+    cfg = dataclasses.replace(CFG, unroll_cached=unroll)
     split = 20
-    prefill = jax.jit(lambda i, s, b: M.prefill(model_params(), CFG, i, s, b, extra=28))
+    prefill = jax.jit(lambda i, s, b: M.prefill(model_params(), cfg, i, s, b, extra=28))
     state, first = prefill(instruction, s0, body[:, :split])
     visible = np.asarray(body) != text.PAD
     for b in range(2):
         last = np.nonzero(visible[b, :split])[0].max()
         np.testing.assert_allclose(first.logits[b], full.logits[b, last], atol=1e-5)
-    step = jax.jit(lambda s, t: M.decode_step(model_params(), CFG, s, t))
+    swap = jnp.array([1, 0])
+    state, body, visible = M.take_rows(state, swap), body[swap], visible[swap]
+    full = jax.tree.map(lambda a: a[swap], full)
+    step = jax.jit(lambda s, t: M.decode_step(model_params(), cfg, s, t))
     for t in range(split, body.shape[1]):
         state, h = step(state, body[:, t])
         for b in np.nonzero(visible[:, t])[0]:

@@ -34,6 +34,7 @@ from vinejax.nn.transformer import (
     init_stack_cache,
     init_transformer,
     lm_logits,
+    take_cache_rows,
 )
 
 __all__ = [name for name in dir() if not name.startswith("_")]

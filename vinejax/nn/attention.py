@@ -119,8 +119,8 @@ def init_kv_cache(cfg: AttentionConfig, batch: int, num_slots: int, dtype=jnp.fl
 
 
 def cache_slots(cache: dict) -> int:
-    """S of a cache from init_kv_cache (or a stack of them, with a leading layer axis)."""
-    return cache["k"].shape[-2]
+    """S of a cache from init_kv_cache (or of a stack's, `transformer.init_stack_cache`)."""
+    return jax.tree.leaves(cache["k"])[0].shape[-2]
 
 
 def _write_cache(cache: dict, k: jax.Array, v: jax.Array) -> tuple[dict, jax.Array, jax.Array]:

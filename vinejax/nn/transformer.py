@@ -42,9 +42,10 @@ class TransformerConfig:
     tie_embeddings: bool = False
     attention_impl: str | None = "xla"
     remat: bool = False  # recompute block activations in the backward pass
-    # unroll the layer scan of cached calls (prefill, decoding): on a GPU each scan
-    # iteration is a loop-condition round trip to the host, which a small decoding step
-    # at batch 1 pays once per layer; longer compiles
+    # cached calls (prefill, decoding) run the layers as a Python loop over one cache
+    # buffer per layer (`init_stack_cache`), not a scan over a stacked cache: a scan
+    # iteration is a loop-condition round trip to the host on a GPU, and a layer's slice
+    # of a stacked cache is copied out for its attention at every call; longer compiles
     unroll_cached: bool = False
 
     @property
@@ -128,7 +129,8 @@ def apply_stack(
     cache: dict | None = None,
     is_causal: bool = False,
 ) -> tuple[jax.Array, dict | None]:
-    """Runs the stacked blocks with lax.scan. x: [B, T, D]."""
+    """Runs the stacked blocks (lax.scan, or a Python loop over a per-layer cache with
+    cfg.unroll_cached). x: [B, T, D]."""
 
     if cache is None:
         block = lambda x, layer_params: (
@@ -137,6 +139,16 @@ def apply_stack(
         )
         x, _ = jax.lax.scan(jax.checkpoint(block) if cfg.remat else block, x, params)
         return x, None
+
+    if isinstance(cache["k"], tuple):  # one buffer per layer: read and written in place
+        ks, vs = [], []
+        for i, (k, v) in enumerate(zip(cache["k"], cache["v"], strict=True)):
+            layer_params = jax.tree.map(lambda a, i=i: a[i], params)
+            kv = {"k": k, "v": v, "end": cache["end"]}
+            x, kv = apply_block(layer_params, cfg, x, positions, mask, kv, is_causal)
+            ks.append(kv["k"])
+            vs.append(kv["v"])
+        return x, {"k": tuple(ks), "v": tuple(vs), "end": cache["end"] + x.shape[1]}
 
     # The whole stack's cache is the scan's carry, and each layer writes only its new
     # slots of it (attention._write_cache): as scanned inputs and outputs it would be
@@ -155,16 +167,28 @@ def apply_stack(
         return (y, {"k": kv["k"], "v": kv["v"]}, i + 1), None
 
     kv = {"k": cache["k"], "v": cache["v"]}
-    (x, kv, _), _ = jax.lax.scan(
-        layer, (x, kv, jnp.int32(0)), params, unroll=cfg.unroll_cached or 1
-    )
+    (x, kv, _), _ = jax.lax.scan(layer, (x, kv, jnp.int32(0)), params)
     return x, {**kv, "end": cache["end"] + x.shape[1]}
 
 
 def init_stack_cache(cfg: TransformerConfig, batch: int, num_slots: int, dtype=jnp.float32):
+    """The stack's KV cache: k and v stacked [L, B, Hkv, S, Dh] for the layer scan, or with
+    cfg.unroll_cached a tuple of L buffers [B, Hkv, S, Dh] (see TransformerConfig)."""
     one = attn.init_kv_cache(cfg.attention, batch, num_slots, dtype)
-    stack = lambda a: jnp.broadcast_to(a, (cfg.n_layers,) + a.shape)
-    return {"k": stack(one["k"]), "v": stack(one["v"]), "end": one["end"]}
+    if cfg.unroll_cached:
+        layers = lambda a: (a,) * cfg.n_layers
+    else:
+        layers = lambda a: jnp.broadcast_to(a, (cfg.n_layers,) + a.shape)
+    return {"k": layers(one["k"]), "v": layers(one["v"]), "end": one["end"]}
+
+
+def take_cache_rows(cache: dict, rows) -> dict:
+    """Rows int[B'] of a stack's KV cache (beam reordering), in either layout."""
+    if isinstance(cache["k"], tuple):
+        pick = lambda a: a[rows]
+    else:
+        pick = lambda a: a[:, rows]
+    return {**jax.tree.map(pick, {"k": cache["k"], "v": cache["v"]}), "end": cache["end"]}
 
 
 # ----------------------------------------------------------------------------- language model

@@ -60,7 +60,9 @@ class Config:
     max_len: int = 1024  # T of a training row: the longest compacted history it may hold
     dtype: str = "float32"  # activations and KV cache (params stay float32)
     attention_impl: str | None = "xla"
-    unroll_cached: bool = False  # nn.TransformerConfig.unroll_cached: cached calls' layers
+    # nn.TransformerConfig.unroll_cached: decoding reads each layer's own cache buffer in
+    # place (32 steps at 256 rows on a CPU 2.3x faster, the same plans; longer compiles)
+    unroll_cached: bool = True
 
     def __post_init__(self):
         for name in ("d_model", "n_layers", "n_heads", "n_kv_heads", "d_ff", "state_tokens"):
@@ -218,7 +220,8 @@ def apply_model(params, cfg: Config, instruction, s0, body) -> Heads:
 class DecodeState:
     """A batch of rows being extended one token at a time.
 
-    cache: the stack's KV cache (k, v: [L, B, Hkv, C, Dh], end: int32[], the next slot);
+    cache: the stack's KV cache (`nn.init_stack_cache`: k, v [L, B, Hkv, C, Dh] or L
+      buffers [B, Hkv, C, Dh], end: int32[], the next slot);
     keys: bool[B, C], which cache slots hold visible tokens;
     position: int32[B], the rotary position the next visible token takes.
     """
@@ -239,8 +242,8 @@ def prefill(params, cfg: Config, instruction, s0, body, extra: int) -> tuple[Dec
     # S-slot cache would make every prefill query score `extra` empty slots too).
     cache = nn.init_stack_cache(cfg.lm, b, cfg.prefix_len + t, jnp.dtype(cfg.dtype))
     h, visible, positions, cache = _run(params, cfg, instruction, s0, body, cache)
-    free = [(0, 0)] * (cache["k"].ndim - 2) + [(0, extra), (0, 0)]
-    cache = {**cache, "k": jnp.pad(cache["k"], free), "v": jnp.pad(cache["v"], free)}
+    free = lambda a: jnp.pad(a, [(0, 0)] * (a.ndim - 2) + [(0, extra), (0, 0)])
+    cache = {**cache, **jax.tree.map(free, {"k": cache["k"], "v": cache["v"]})}
     last = jnp.argmax(jnp.where(visible, jnp.arange(visible.shape[1]), -1), 1)
     h_last = h[jnp.arange(b), last]
     keys = jnp.concatenate([visible, jnp.zeros((b, extra), bool)], 1)
@@ -266,9 +269,8 @@ def decode_step(params, cfg: Config, state: DecodeState, tokens) -> tuple[Decode
 
 def take_rows(state: DecodeState, rows) -> DecodeState:
     """The decode state of rows int[B'] (beam reordering, repeating a prefill per beam)."""
-    cache = state.cache
     return DecodeState(
-        cache={"k": cache["k"][:, rows], "v": cache["v"][:, rows], "end": cache["end"]},
+        cache=nn.take_cache_rows(state.cache, rows),
         keys=state.keys[rows],
         position=state.position[rows],
     )
