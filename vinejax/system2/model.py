@@ -61,7 +61,7 @@ class Config:
     dtype: str = "float32"  # activations and KV cache (params stay float32)
     attention_impl: str | None = "xla"
     # nn.TransformerConfig.unroll_cached: decoding reads each layer's own cache buffer in
-    # place (32 steps at 256 rows on a CPU 2.3x faster, the same plans; longer compiles)
+    # place (32 steps at 256 rows on a CPU 2-3x faster, the same plans; longer compiles)
     unroll_cached: bool = True
 
     def __post_init__(self):
