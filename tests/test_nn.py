@@ -209,10 +209,10 @@ def test_grouped_kv_heads_equal_full_heads_with_repeated_kv_weights():
 # ----------------------------------------------------------------------------- KV cache
 
 
-@pytest.mark.parametrize("unroll", [False, True], ids=["scan", "unrolled"])
+@pytest.mark.parametrize("unroll", [False, True], ids=["scan", "per-layer cache"])
 def test_kv_cache_decoding_gives_the_full_forward_logits(base, unroll):
     """Prefill a bidirectional prefix, then decode token by token; tolerance 1e-5 (float32).
-    With the layer scan of cached calls unrolled too (`unroll_cached`)."""
+    In both stack-cache layouts: stacked for the layer scan, and per layer (`unroll_cached`)."""
     params = base
     tokens = jax.random.randint(jax.random.key(1), (3, 9), 0, TINY.vocab_size)
     prefix, slots = 4, 12

@@ -2,7 +2,9 @@
 
 Layer parameters are stacked on a leading [L] axis and the stack runs under
 `lax.scan`, so compile time does not grow with depth. A KV cache for the whole
-stack is {"k": [L, B, Hkv, S, Dh], "v": ..., "end": int32[]}.
+stack is {"k": [L, B, Hkv, S, Dh], "v": ..., "end": int32[]}, or with
+`TransformerConfig.unroll_cached` a tuple of L [B, Hkv, S, Dh] buffers for k and v
+(cached calls then loop over the layers in Python; `init_stack_cache`).
 """
 
 from __future__ import annotations

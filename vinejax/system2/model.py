@@ -188,7 +188,7 @@ def _check_tokens(name: str, tokens) -> None:
 
 
 def _run(params, cfg: Config, instruction, s0, body, cache):
-    """Prefix + body through the stack; the cache (if any) receives every slot."""
+    """Prefix + body through the stack; the cache (if any) has exactly their slots."""
     _check_tokens("body", body)
     _check_tokens("instruction", instruction)
     dtype = jnp.dtype(cfg.dtype)
@@ -196,11 +196,7 @@ def _run(params, cfg: Config, instruction, s0, body, cache):
     x = jnp.concatenate([x_pre, nn.apply_embed(params["lm"]["embed"], body, dtype)], 1)
     visible = jnp.concatenate([vis_pre, body != text.PAD], 1)
     positions = jnp.maximum(jnp.cumsum(visible, 1) - 1, 0)
-    keys = visible
-    if cache is not None:
-        extra = nn.cache_slots(cache) - x.shape[1]
-        keys = jnp.concatenate([visible, jnp.zeros((x.shape[0], extra), bool)], 1)
-    mask = _mask(keys, x.shape[1], 0, cfg.prefix_len)
+    mask = _mask(visible, x.shape[1], 0, cfg.prefix_len)
     h, cache = nn.apply_stack(params["lm"]["layers"], cfg.lm, x, positions, mask, cache)
     h = nn.apply_norm(params["lm"]["final_norm"], cfg.lm.norm_cfg, h)
     return h, visible, positions, cache
