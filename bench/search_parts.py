@@ -7,7 +7,9 @@ value over the same children (one full forward pass). Each is jitted and vmapped
 P problems on its own and timed at the first round's shapes (the roots' B = 2 leaves,
 K = 3 children each); the fixed-slot bodies give every round the same shapes, so a
 search of M rounds costs about M times the row's round_ms plus the root's value call.
-Rows with and without the cached calls' layer scan unrolled (`Config.unroll_cached`).
+Rows with and without the cached calls' layer scan unrolled (`Config.unroll_cached`),
+and per speculative decoding block of predict (`search_models(draft_block=...)`; 1: one
+token a decoding call).
 
     python bench/search_parts.py --checkpoint runs/sys2/drawer-full-t05-mix \
         --data runs/eval/drawer_seen --batches 1,1024
@@ -75,6 +77,8 @@ def main():
     ap.add_argument("--data", required=True, help="its dataset (the held-out problems)")
     ap.add_argument("--batches", default="1,1024", help="problems per call")
     ap.add_argument("--budget-s", type=float, default=2.0, help="timing seconds per call")
+    ap.add_argument("--unroll", default="off,on", help="Config.unroll_cached settings")
+    ap.add_argument("--draft-blocks", default="1,8", help="predict's tokens a decoding call")
     ap.add_argument("--out", default="bench/results/search_system2_parts.json")
     args = ap.parse_args()
     train_cfg, params, stats, task, held_out = trained(args.checkpoint, args.data)
@@ -90,22 +94,28 @@ def main():
         },
         "rows": [],
     }
-    print(f"{'unroll':>6} {'batch':>6} {'propose ms':>11} {'predict ms':>11} {'value ms':>9}")
-    for unroll in (False, True):
+    print(
+        f"{'unroll':>6} {'draft':>5} {'batch':>6} {'propose ms':>11} {'predict ms':>11} "
+        f"{'value ms':>9}"
+    )
+    blocks = [int(b) for b in args.draft_blocks.split(",")]
+    for unroll in (u == "on" for u in args.unroll.split(",")):
         model_cfg = dataclasses.replace(train_cfg.model, unroll_cached=unroll)
-        models = decode.search_models(model_cfg, task, WIDTH, stats)
-        for problems in (int(b) for b in args.batches.split(",")):
-            row = {
-                "unroll_cached": unroll,
-                **time_round(models, params, held_out, problems, args.budget_s),
-            }
-            print(
-                f"{unroll!s:>6} {problems:6d} {row['propose_ms']:11.2f} "
-                f"{row['predict_ms']:11.2f} {row['value_ms']:9.2f}",
-                flush=True,
-            )
-            result["rows"].append(row)
-            write_result(args.out, result)
+        for block in blocks:
+            models = decode.search_models(model_cfg, task, WIDTH, stats, draft_block=block)
+            for problems in (int(b) for b in args.batches.split(",")):
+                row = {
+                    "unroll_cached": unroll,
+                    "draft_block": block,
+                    **time_round(models, params, held_out, problems, args.budget_s),
+                }
+                print(
+                    f"{unroll!s:>6} {block:5d} {problems:6d} {row['propose_ms']:11.2f} "
+                    f"{row['predict_ms']:11.2f} {row['value_ms']:9.2f}",
+                    flush=True,
+                )
+                result["rows"].append(row)
+                write_result(args.out, result)
     write_result(args.out, result, complete=True)
     print(f"wrote {args.out}")
 

@@ -207,6 +207,41 @@ def test_prefill_and_decode_steps_match_the_full_forward_pass(unroll):
             np.testing.assert_allclose(h.failure[b], full.failure[b, t], atol=1e-5)
 
 
+@pytest.mark.parametrize("unroll", [False, True], ids=["scan", "per-layer cache"])
+def test_rows_keep_different_numbers_of_a_fed_block_as_if_fed_only_those(unroll):
+    """decode_block then keep_first: the kept tokens read as in the full forward pass and
+    the dropped ones (junk here) leave no trace on the tokens fed after them."""
+    instruction, s0, body = _random_rows(jax.random.key(3))
+    full = _forward(model_params(), instruction, s0, body)
+    cfg = dataclasses.replace(CFG, unroll_cached=unroll)
+    split, block = 20, 4
+    prefill = jax.jit(lambda i, s, b: M.prefill(model_params(), cfg, i, s, b, extra=28 + block))
+    state, _ = prefill(instruction, s0, body[:, :split])
+    state = M.per_row_ends(state)
+    feed = jax.jit(lambda s, t: M.decode_block(model_params(), cfg, s, t))
+    keep = jax.jit(lambda s, k: M.keep_first(s, block, k))
+    junk = np.asarray(jax.random.randint(jax.random.key(4), (64, 2, block), 1, text.VOCAB_SIZE))
+    rng, at, ids = np.random.default_rng(0), np.full(2, split), np.asarray(body)
+    for i in itertools.count():
+        if (at >= body.shape[1]).all():
+            break
+        kept = np.minimum(rng.integers(1, block + 1, 2), body.shape[1] - at)
+        tokens = junk[i].copy()
+        for b in range(2):
+            tokens[b, : kept[b]] = ids[b, at[b] : at[b] + kept[b]]
+        state, h = feed(state, jnp.asarray(tokens))
+        for b in range(2):
+            for j in range(kept[b]):
+                if ids[b, at[b] + j] != text.PAD:
+                    np.testing.assert_allclose(h.logits[b, j], full.logits[b, at[b] + j], atol=1e-5)
+                    np.testing.assert_allclose(h.value[b, j], full.value[b, at[b] + j], atol=1e-6)
+        state, at = keep(state, jnp.asarray(kept)), at + kept
+        assert (np.asarray(state.cache["end"]) == cfg.prefix_len + at).all()
+    whole, _ = prefill(instruction, s0, body)  # the same tokens, none dropped
+    np.testing.assert_array_equal(state.position, whole.position)
+    np.testing.assert_array_equal(state.keys.sum(1), whole.keys.sum(1))
+
+
 def test_padding_is_invisible_so_compacted_rows_agree_with_fixed_slots():
     instruction, s0, body = _random_rows(jax.random.key(2))
     full = _forward(model_params(), instruction, s0, body)
@@ -685,6 +720,33 @@ def test_greedy_node_decoding_over_the_cache_matches_full_forward_passes():
     assert want[0] == text.NODE and all(
         w == text.PAD for w in want[want.index(text.END_NODE) + 1 :]
     )
+
+
+def test_speculative_node_decoding_gives_the_greedy_node():
+    """Drafts the greedy node itself (every guess kept: a block of tokens a call), the
+    parent (some kept) and a shifted, corrupted node (few kept)."""
+    rows = [_problem(words) for words in (N0, PUSHED, HOLDING)]
+    edge = jnp.asarray(_tokens("<edge> push box </edge>", text.EDGE_LEN))[None]
+    body = jnp.concatenate([D.path_body(path, edge) for _, path in rows])
+    args = (
+        jnp.stack([root.instruction for root, _ in rows]),
+        jnp.stack([root.state for root, _ in rows]),
+        body,
+    )
+    greedy = jax.jit(lambda *a: D.decode_node(model_params(), CFG, *a))
+    drafted = jax.jit(lambda *a: D._decode_drafted(model_params(), CFG, *a, block=4))
+    node, value, failure = jax.tree.map(np.asarray, greedy(*args))
+    corrupted = np.roll(np.where(np.arange(text.NODE_LEN) % 5 == 0, text.NODE, node[2]), 1)
+    parent = np.asarray(rows[1][0].node)
+    for draft in (node, np.stack([node[0], parent, corrupted])):
+        got = drafted(*args, jnp.asarray(draft))
+        np.testing.assert_array_equal(got[0], node)
+        np.testing.assert_allclose(got[1], value, atol=1e-6)
+        np.testing.assert_array_equal(got[2], failure)
+    length = 1 + max(list(row).index(text.END_NODE) for row in node)
+    assert int(drafted(*args, jnp.asarray(node))[3]) == -(-length // 4)
+    with pytest.raises(ValueError, match="draft has shape"):
+        D.decode_node(model_params(), CFG, *args, jnp.asarray(node[:, :10]))
 
 
 _grammar_step = jax.jit(D.node_grammar_step)

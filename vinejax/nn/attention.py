@@ -10,6 +10,8 @@ A KV cache is a dict {"k": [B, Hkv, S, Dh], "v": [B, Hkv, S, Dh], "end": int32[]
 holding S slots of which the first `end` are written (head-major: see `init_kv_cache`).
 With a cache, `x` holds the T new tokens, which are written at slots [end, end + T),
 and the mask has S key columns (use `cache_causal_mask` for plain incremental decoding).
+`end` may also be int32[B], each row's own next slot (rows that keep different numbers
+of tokens, as in speculative decoding).
 """
 
 from __future__ import annotations
@@ -124,20 +126,25 @@ def cache_slots(cache: dict) -> int:
 
 
 def _write_cache(cache: dict, k: jax.Array, v: jax.Array) -> tuple[dict, jax.Array, jax.Array]:
-    """k, v: [B, Hkv, T, Dh] written at slots end..end+T. Returns (cache, the layer's keys,
-    values [B, Hkv, S, Dh]).
+    """k, v: [B, Hkv, T, Dh] written at slots end..end+T (a row's own with end int32[B]).
+    Returns (cache, the layer's keys, values [B, Hkv, S, Dh]).
 
     With cache["layer"], cache["k"] and cache["v"] are a whole stack's [L, B, Hkv, S, Dh]
     (`transformer.apply_stack`) and only this layer's new slots are written, in place:
     a decoding step then copies no cache, it only reads its own layer's."""
-    layer = cache.get("layer")
+    layer, end = cache.get("layer"), cache["end"]
     lead = () if layer is None else (layer,)
     new = {}
     for name, x in (("k", k), ("v", v)):
         x = x.astype(cache[name].dtype).reshape((1,) * len(lead) + x.shape)
-        new[name] = jax.lax.dynamic_update_slice(cache[name], x, (*lead, 0, 0, cache["end"], 0))
+        if end.ndim:  # a row's own slots: vmap over the rows, axis len(lead) of the cache
+            write = lambda c, u, e: jax.lax.dynamic_update_slice(c, u, (*lead, 0, e, 0))
+            rows = len(lead)
+            new[name] = jax.vmap(write, (rows, rows, 0), rows)(cache[name], x, end)
+        else:
+            new[name] = jax.lax.dynamic_update_slice(cache[name], x, (*lead, 0, 0, end, 0))
     own = lambda a: a if layer is None else jax.lax.dynamic_index_in_dim(a, layer, 0, False)
-    return {**cache, **new, "end": cache["end"] + k.shape[2]}, own(new["k"]), own(new["v"])
+    return {**cache, **new, "end": end + k.shape[2]}, own(new["k"]), own(new["v"])
 
 
 # ----------------------------------------------------------------------------- attention

@@ -190,7 +190,8 @@ def take_cache_rows(cache: dict, rows) -> dict:
         pick = lambda a: a[rows]
     else:
         pick = lambda a: a[:, rows]
-    return {**jax.tree.map(pick, {"k": cache["k"], "v": cache["v"]}), "end": cache["end"]}
+    end = cache["end"][rows] if cache["end"].ndim else cache["end"]
+    return {**jax.tree.map(pick, {"k": cache["k"], "v": cache["v"]}), "end": end}
 
 
 # ----------------------------------------------------------------------------- language model

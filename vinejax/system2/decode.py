@@ -455,20 +455,31 @@ def node_grammar_step(g: NodeGrammar, tok) -> NodeGrammar:
     return NodeGrammar(phase, pos, count, binary, listed, held, lo, holding, last, current)
 
 
-def decode_node(params, cfg: M.Config, instruction, s0, body):
+def _greedy(logits, grammar: NodeGrammar):
+    """int32[n]: the most likely token the grammar allows after each row's tokens so far."""
+    return jnp.argmax(jnp.where(node_allowed(grammar), logits, -jnp.inf), -1).astype(jnp.int32)
+
+
+def decode_node(params, cfg: M.Config, instruction, s0, body, draft=None, block: int = 8):
     """Greedy node after each row's history (ending with an edge).
 
     Stops once every row has closed its node (the rest of each slot is `<pad>`), so a
     short node costs its own length, not NODE_LEN steps.
+    With a draft int[n, L] (the parent node: an edge changes few of its tokens) decoding
+    is speculative: each call feeds `block` tokens, greedy's next one and the draft's
+    guesses of those after it at the same place, and keeps the guesses greedy would have
+    chosen, up to the first it would not. The node is greedy's either way, up to the
+    float rounding of a `block`-token call against one-token calls.
     Returns (node int[n, L], value float[n] read at its `</node>`, failure logit float[n]
     of the edge, read at its `</edge>`)."""
+    if draft is not None and block > 1:
+        return _decode_drafted(params, cfg, instruction, s0, body, draft, block)[:3]
     n, length = body.shape[0], text.NODE_LEN
     state, heads = M.prefill(params, cfg, instruction, s0, body, extra=length)
 
     def step(carry):
         i, state, logits, out, grammar, value = carry
-        ok = node_allowed(grammar)
-        tok = jnp.argmax(jnp.where(ok, logits, -jnp.inf), -1).astype(jnp.int32)
+        tok = _greedy(logits, grammar)
         out = out.at[:, i].set(tok)
         state, h = M.decode_step(params, cfg, state, tok)
         value = jnp.where(tok == text.END_NODE, h.value, value)
@@ -485,6 +496,63 @@ def decode_node(params, cfg: M.Config, instruction, s0, body):
     running = lambda c: (c[0] < length) & ~jnp.all(c[4].phase == _ENDED)
     _, _, _, out, _, value = jax.lax.while_loop(running, step, init)
     return out, value, heads.failure
+
+
+def _decode_drafted(params, cfg: M.Config, instruction, s0, body, draft, block: int):
+    """decode_node with a draft: per row, `count` tokens are out and `nxt` is greedy's
+    next; a call feeds nxt and the draft's block - 1 tokens after it and keeps `kept`.
+    Returns decode_node's three and the number of calls."""
+    n, length = body.shape[0], text.NODE_LEN
+    if draft.shape != (n, length):
+        raise ValueError(f"draft has shape {draft.shape}; expected ({n}, {length})")
+    state, heads = M.prefill(params, cfg, instruction, s0, body, extra=length + block)
+    state = M.per_row_ends(state)
+    rows = jnp.arange(n)
+    guess = jnp.pad(draft.astype(jnp.int32), ((0, 0), (0, block)))  # <pad> past the draft
+    active = lambda count, grammar: (count < length) & (grammar.phase != _ENDED)
+
+    def step(carry):
+        state, nxt, grammar, out, count, value, calls = carry
+        on = active(count, grammar)
+        ahead = jnp.take_along_axis(guess, count[:, None] + 1 + jnp.arange(block - 1), 1)
+        fed = jnp.where(on[:, None], jnp.concatenate([nxt[:, None], ahead], 1), text.PAD)
+        state, h = M.decode_block(params, cfg, state, fed)
+        # greedy's choice after each fed token, under the grammar the tokens before lead to
+        # (past a guess greedy would not have made, the states are never used)
+        after, choice, g = [], [], grammar
+        for j in range(block):
+            g = node_grammar_step(g, fed[:, j])
+            after.append(g)
+            choice.append(_greedy(h.logits[:, j], g))
+        choice = jnp.stack(choice, 1)
+        agreed = jnp.sum(jnp.cumprod(choice[:, :-1] == fed[:, 1:], 1), 1)
+        kept = jnp.where(on, jnp.minimum(agreed + 1, length - count), 0)
+        last = jnp.maximum(kept - 1, 0)
+        moved = lambda new, old: jnp.where(
+            (kept > 0).reshape((n,) + (1,) * (old.ndim - 1)), new[last, rows], old
+        )
+        grammar = jax.tree.map(moved, jax.tree.map(lambda *a: jnp.stack(a), *after), grammar)
+        keep = jnp.arange(block)[None] < kept[:, None]
+        cols = jnp.where(keep, count[:, None] + jnp.arange(block), length)  # length: dropped
+        out = out.at[rows[:, None], cols].set(fed, mode="drop")
+        closed = keep & (fed == text.END_NODE)
+        value = jnp.where(closed.any(1), jnp.sum(jnp.where(closed, h.value, 0.0), 1), value)
+        state = M.keep_first(state, block, kept)
+        return state, choice[rows, last], grammar, out, count + kept, value, calls + 1
+
+    grammar = node_grammar(n)
+    init = (
+        state,
+        _greedy(heads.logits, grammar),
+        grammar,
+        jnp.zeros((n, length), jnp.int32),  # <pad>
+        jnp.zeros((n,), jnp.int32),
+        jnp.zeros((n,), jnp.float32),
+        jnp.int32(0),
+    )
+    running = lambda c: jnp.any(active(c[4], c[2]))
+    _, _, _, out, _, value, calls = jax.lax.while_loop(running, step, init)
+    return out, value, heads.failure, calls
 
 
 # ----------------------------------------------------------------------------- SearchModels
@@ -534,6 +602,7 @@ def search_models(
     params=None,
     preconditions: bool = False,
     min_edge_prob: float = 0.0,
+    draft_block: int = 8,
 ) -> SearchModels:
     """The three SearchModels calls served by the System 2 model of `cfg` for `task`.
 
@@ -548,10 +617,14 @@ def search_models(
     no proposal, predicts a failure and is worth 0.
     root.state is the raw s0 (normalised here with `state_stats`); preconditions: see
     `edge_candidates`; min_edge_prob: proposals below this P(e | path) are invalid, all
-    but the most probable (the data's support: see `propose`).
+    but the most probable (the data's support: see `propose`); draft_block: predict
+    decodes the node speculatively with the parent as the draft, `draft_block` tokens a
+    call (`decode_node`; 1: one token a call).
     """
     if not 0.0 <= min_edge_prob < 1.0:
         raise ValueError(f"min_edge_prob={min_edge_prob!r}; expected a number in [0, 1)")
+    if draft_block < 1:
+        raise ValueError(f"draft_block={draft_block!r}; expected a positive number of tokens")
     task = registry.get(task)
 
     def rows(root: SearchRoot, n: int):
@@ -582,10 +655,10 @@ def search_models(
     def predict(params, root: SearchRoot, path: Path, edge):
         instruction, s0 = rows(root, edge.shape[0])
         body, _, overflow = fit_context(cfg, path_body(path, edge))
-        node, _, failure = decode_node(params, cfg, instruction, s0, body)
+        parent = path.nodes[jnp.arange(edge.shape[0]), path.length]
+        node, _, failure = decode_node(params, cfg, instruction, s0, body, parent, draft_block)
         # After `<done>` the scene stays as it is: D_sys2's (n_K, <done>, n_K).
         done = edge[:, 1] == text.DONE_TOKEN
-        parent = path.nodes[jnp.arange(edge.shape[0]), path.length]
         # a history past the context cannot be read: its child is pruned as a failure
         return jnp.where(done[:, None], parent, node), ((failure > 0.0) | overflow) & ~done
 

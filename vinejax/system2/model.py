@@ -157,10 +157,11 @@ def _prefix(params, cfg: Config, instruction, s0, dtype):
 
 
 def _mask(visible_keys, n_queries: int, query_start, prefix_len: int):
-    """bool[B, Tq, C]: a query at slot q sees visible keys k <= q and the whole prefix."""
-    q = query_start + jnp.arange(n_queries)[:, None]
-    k = jnp.arange(visible_keys.shape[1])[None, :]
-    return ((k <= q) | (k < prefix_len))[None] & visible_keys[:, None, :]
+    """bool[B, Tq, C]: a query at slot q sees visible keys k <= q and the whole prefix.
+    query_start: the first query's slot, int32[] or each row's int32[B]."""
+    q = jnp.asarray(query_start)[..., None, None] + jnp.arange(n_queries)[:, None]
+    k = jnp.arange(visible_keys.shape[1])[None, None, :]
+    return ((k <= q) | (k < prefix_len)) & visible_keys[:, None, :]
 
 
 def _heads(params, cfg: Config, hidden) -> Heads:
@@ -217,7 +218,7 @@ class DecodeState:
     """A batch of rows being extended one token at a time.
 
     cache: the stack's KV cache (`nn.init_stack_cache`: k, v [L, B, Hkv, C, Dh] or L
-      buffers [B, Hkv, C, Dh], end: int32[], the next slot);
+      buffers [B, Hkv, C, Dh], end: the next slot, int32[] or each row's int32[B]);
     keys: bool[B, C], which cache slots hold visible tokens;
     position: int32[B], the rotary position the next visible token takes.
     """
@@ -247,20 +248,58 @@ def prefill(params, cfg: Config, instruction, s0, body, extra: int) -> tuple[Dec
     return state, _heads(params, cfg, h_last)
 
 
+def _feed(params, cfg: Config, state: DecodeState, tokens) -> tuple[DecodeState, jax.Array]:
+    """tokens int[B, T] at each row's next T slots -> (state, final hidden [B, T, d])."""
+    end = state.cache["end"]
+    visible = tokens != text.PAD
+    if end.ndim:
+        write = lambda keys, new, e: jax.lax.dynamic_update_slice(keys, new, (e,))
+        keys = jax.vmap(write)(state.keys, visible, end)
+    else:
+        keys = jax.lax.dynamic_update_slice(state.keys, visible, (0, end))
+    # visible tokens take the next positions in order; a `<pad>` takes none
+    positions = state.position[:, None] + jnp.cumsum(visible, 1) - visible
+    x = nn.apply_embed(params["lm"]["embed"], tokens, jnp.dtype(cfg.dtype))
+    mask = _mask(keys, tokens.shape[1], end, cfg.prefix_len)
+    h, cache = nn.apply_stack(params["lm"]["layers"], cfg.lm, x, positions, mask, state.cache)
+    h = nn.apply_norm(params["lm"]["final_norm"], cfg.lm.norm_cfg, h)
+    return DecodeState(cache=cache, keys=keys, position=state.position + visible.sum(1)), h
+
+
 def decode_step(params, cfg: Config, state: DecodeState, tokens) -> tuple[DecodeState, Heads]:
     """Feeds one token per row (int[B]) at the next cache slot. A `<pad>` is written but
     stays invisible and takes no position. Returns (state, Heads at the fed tokens [B])."""
-    slot = state.cache["end"]
-    visible = tokens != text.PAD
-    keys = jax.lax.dynamic_update_slice(state.keys, visible[:, None], (0, slot))
-    x = nn.apply_embed(params["lm"]["embed"], tokens[:, None], jnp.dtype(cfg.dtype))
-    mask = _mask(keys, 1, slot, cfg.prefix_len)
-    h, cache = nn.apply_stack(
-        params["lm"]["layers"], cfg.lm, x, state.position[:, None], mask, state.cache
+    state, h = _feed(params, cfg, state, tokens[:, None])
+    return state, _heads(params, cfg, h[:, 0])
+
+
+def decode_block(params, cfg: Config, state: DecodeState, tokens) -> tuple[DecodeState, Heads]:
+    """Feeds T tokens per row (int[B, T]) at its next T cache slots, each seeing those
+    before it (`<pad>` as in decode_step). Returns (state, Heads at the fed tokens [B, T]).
+    With `keep_first` after it, rows keep different numbers of them (speculative decoding)."""
+    state, h = _feed(params, cfg, state, tokens)
+    return state, _heads(params, cfg, h)
+
+
+def per_row_ends(state: DecodeState) -> DecodeState:
+    """The state with the cache's next slot held per row (int32[B]), as `keep_first` leaves it."""
+    end = jnp.broadcast_to(state.cache["end"], state.position.shape)
+    return DecodeState(cache={**state.cache, "end": end}, keys=state.keys, position=state.position)
+
+
+def keep_first(state: DecodeState, fed: int, kept) -> DecodeState:
+    """Keeps the first kept int[B] (0 to `fed`) of the `fed` tokens each row was last fed:
+    the others leave the cache (their slots are invisible and the row's next tokens are
+    written over them) and give back their positions."""
+    state = per_row_ends(state)
+    start = state.cache["end"] - fed
+    slot = jnp.arange(state.keys.shape[1])[None]
+    dropped = (slot >= (start + kept)[:, None]) & (slot < state.cache["end"][:, None])
+    return DecodeState(
+        cache={**state.cache, "end": start + kept},
+        keys=state.keys & ~dropped,
+        position=state.position - jnp.sum(dropped & state.keys, 1),
     )
-    h = nn.apply_norm(params["lm"]["final_norm"], cfg.lm.norm_cfg, h[:, 0])
-    new = DecodeState(cache=cache, keys=keys, position=state.position + visible)
-    return new, _heads(params, cfg, h)
 
 
 def take_rows(state: DecodeState, rows) -> DecodeState:
