@@ -284,7 +284,8 @@ def bench_row(impl: str, model: str, k: int, batch: int, args, shapes: Shapes) -
         model_cfg = train_cfg.model
         if args.unroll_layers is not None:
             model_cfg = dataclasses.replace(model_cfg, unroll_cached=args.unroll_layers == "on")
-        models, flops = decode.search_models(model_cfg, task, k, stats), None
+        models = decode.search_models(model_cfg, task, k, stats, draft_block=args.draft_block)
+        flops = None
         idx = jnp.arange(batch) % held_out.node.shape[0]
         roots = jax.tree.map(lambda a: a[idx], held_out)
     else:
@@ -321,6 +322,7 @@ def bench_row(impl: str, model: str, k: int, batch: int, args, shapes: Shapes) -
         "runs": len(timing.samples_s),
         "chunk": chunk,
         "unroll_cached": unroll_cached,
+        "draft_block": args.draft_block if real else None,
         "timing": timing.to_json(),
     }
 
@@ -412,6 +414,13 @@ def main():
         "per-layer caches (on) or as a scan over a stacked cache (off); default: the "
         "checkpoint's system2.model.Config.unroll_cached",
     )
+    ap.add_argument(
+        "--draft-block",
+        type=int,
+        default=8,
+        help="with --checkpoint: predict decodes nodes speculatively with the parent as the "
+        "draft, this many tokens a decoding call (1: one token a call)",
+    )
     args = ap.parse_args()
     if (args.checkpoint is None) != (args.data is None):
         ap.error("--checkpoint and --data go together")
@@ -441,6 +450,7 @@ def main():
             "checkpoint": args.checkpoint,
             "data": args.data,
             "unroll_layers": args.unroll_layers or "the checkpoint's",
+            "draft_block": args.draft_block,
         },
         "dtype": args.dtype,
         "max_rows": args.max_rows,
