@@ -417,7 +417,7 @@ def main():
     ap.add_argument(
         "--draft-block",
         type=int,
-        default=8,
+        default=4,
         help="with --checkpoint: predict decodes nodes speculatively with the parent as the "
         "draft, this many tokens a decoding call (1: one token a call)",
     )

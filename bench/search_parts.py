@@ -78,7 +78,7 @@ def main():
     ap.add_argument("--batches", default="1,1024", help="problems per call")
     ap.add_argument("--budget-s", type=float, default=2.0, help="timing seconds per call")
     ap.add_argument("--unroll", default="off,on", help="Config.unroll_cached settings")
-    ap.add_argument("--draft-blocks", default="1,8", help="predict's tokens a decoding call")
+    ap.add_argument("--draft-blocks", default="1,4", help="predict's tokens a decoding call")
     ap.add_argument("--out", default="bench/results/search_system2_parts.json")
     args = ap.parse_args()
     train_cfg, params, stats, task, held_out = trained(args.checkpoint, args.data)

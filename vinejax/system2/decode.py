@@ -460,7 +460,7 @@ def _greedy(logits, grammar: NodeGrammar):
     return jnp.argmax(jnp.where(node_allowed(grammar), logits, -jnp.inf), -1).astype(jnp.int32)
 
 
-def decode_node(params, cfg: M.Config, instruction, s0, body, draft=None, block: int = 8):
+def decode_node(params, cfg: M.Config, instruction, s0, body, draft=None, block: int = 4):
     """Greedy node after each row's history (ending with an edge).
 
     Stops once every row has closed its node (the rest of each slot is `<pad>`), so a
@@ -602,7 +602,7 @@ def search_models(
     params=None,
     preconditions: bool = False,
     min_edge_prob: float = 0.0,
-    draft_block: int = 8,
+    draft_block: int = 4,
 ) -> SearchModels:
     """The three SearchModels calls served by the System 2 model of `cfg` for `task`.
 
@@ -619,7 +619,8 @@ def search_models(
     `edge_candidates`; min_edge_prob: proposals below this P(e | path) are invalid, all
     but the most probable (the data's support: see `propose`); draft_block: predict
     decodes the node speculatively with the parent as the draft, `draft_block` tokens a
-    call (`decode_node`; 1: one token a call).
+    call (`decode_node`; 1: one token a call; on an H200 predict took 12.0, 8.2, 9.0 and
+    11.5 ms at one problem with 1, 4, 8 and 16: `bench/search_parts.py`).
     """
     if not 0.0 <= min_edge_prob < 1.0:
         raise ValueError(f"min_edge_prob={min_edge_prob!r}; expected a number in [0, 1)")
