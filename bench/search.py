@@ -11,6 +11,8 @@ transformer) and the ratios are given raw and per unit of work (`model_rows`):
     vinejax  propose M B,      predict M B K,  value 1 + M B K
     mctx     propose 1 + S,    predict S,      value 1 + S
 
+(value 1 for both with the trained model, whose predict gives the children's V).
+
 Loops: "vinejax" runs its rounds in a lax.fori_loop, "vinejax_unrolled" with
 SearchConfig.unroll=True; "mctx" runs its simulations in mctx's default fori_loop,
 "mctx_unrolled" passes an unrolled one as `loop_fn`; inside a simulation mctx's descent
@@ -164,10 +166,13 @@ def mctx_search(models: SearchModels, cfg: SearchConfig):
         path, edges, done = embedding
         rows = jnp.arange(action.shape[0])
         edge, is_done = edges[rows, action], done[rows, action]
-        node, failure = calls(models.predict, model_params, roots, path, edge)
+        out = calls(models.predict, model_params, roots, path, edge)
+        node, failure = out[:2]
         ids = jnp.full(action.shape, -1, jnp.int32)  # mctx keeps its own node indices
         child = extend_paths(path, edge, node, ids)
-        value = jnp.where(failure, 0.0, calls(models.value, model_params, roots, child))
+        # predict's own value where it gives one, as vinejax's search takes it
+        value = out[2] if len(out) == 3 else calls(models.value, model_params, roots, child)
+        value = jnp.where(failure, 0.0, value)
         next_edges, logits, next_done, _ = propose(model_params, roots, child, key)
         out = mctx.RecurrentFnOutput(
             reward=jnp.zeros_like(value),
@@ -227,14 +232,17 @@ def chunked(run, batch: int, chunk: int):
 # ----------------------------------------------------------------------------- work and timing
 
 
-def model_rows(impl: str, cfg: SearchConfig) -> dict[str, int]:
-    """Rows each model call runs per problem and search, as executed (static shapes)."""
+def model_rows(impl: str, cfg: SearchConfig, predict_values: bool = False) -> dict[str, int]:
+    """Rows each model call runs per problem and search, as executed (static shapes);
+    predict_values: predict gives the children's values (only the root's is a value call)."""
     b, k, m = cfg.frontier, cfg.width, cfg.iterations
     if impl.startswith("vinejax"):
         rows = {"propose": m * b, "predict": m * b * k, "value": 1 + m * b * k}
     else:
         sims = m * b * k
         rows = {"propose": 1 + sims, "predict": sims, "value": 1 + sims}
+    if predict_values:
+        rows["value"] = 1
     return {**rows, "total": sum(rows.values())}
 
 
@@ -275,7 +283,7 @@ def bench_row(impl: str, model: str, k: int, batch: int, args, shapes: Shapes) -
         edge_len=text.EDGE_LEN if real else shapes.edge,
         unroll=impl.endswith("_unrolled"),
     )
-    rows = model_rows(impl, cfg)
+    rows = model_rows(impl, cfg, predict_values=real)
     roots = make_roots(jax.random.key(SEEDS["roots"]), shapes, batch)
     if model == "null":
         models, params, flops = null_models(shapes, k), None, None

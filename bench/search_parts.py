@@ -1,9 +1,10 @@
 """Where a round of the trained System 2 search spends its time: propose, predict, value.
 
-One round of `vinejax.system2.search` makes three model calls per problem: propose over
-its B selected leaves (a constrained beam search of EDGE_LEN steps), predict over the
-B K kept children (a prefill, then greedy node decoding of up to NODE_LEN steps) and
-value over the same children (one full forward pass). Each is jitted and vmapped over
+One round of `vinejax.system2.search` makes up to three model calls per problem: propose
+over its B selected leaves (a constrained beam search of EDGE_LEN steps), predict over
+the B K kept children (a prefill, then greedy node decoding of up to NODE_LEN steps) and
+value over the same children (one full forward pass), unless predict gives their values
+(the trained model's does: then round_ms leaves value out, timed here all the same). Each is jitted and vmapped over
 P problems on its own and timed at the first round's shapes (the roots' B = 2 leaves,
 K = 3 children each); the fixed-slot bodies give every round the same shapes, so a
 search of M rounds costs about M times the row's round_ms plus the root's value call.
@@ -54,9 +55,9 @@ def time_round(models, params, held_out, problems: int, budget_s: float) -> dict
     parents = jax.tree.map(lambda x: x[:, leaf], paths)
     edge = edges[:, leaf, rank]
     predict = jax.jit(jax.vmap(models.predict, (None, 0, 0, 0)))
-    nodes = predict(params, roots, parents, edge)[0]
+    predicted = predict(params, roots, parents, edge)
     ids = jnp.arange(FRONTIER * WIDTH) + 1
-    children = jax.vmap(lambda a, e, n: extend_paths(a, e, n, ids))(parents, edge, nodes)
+    children = jax.vmap(lambda a, e, n: extend_paths(a, e, n, ids))(parents, edge, predicted[0])
     value = jax.jit(jax.vmap(models.value, (None, 0, 0)))
     row = {"batch": problems}
     for name, fn, args in (
@@ -67,7 +68,10 @@ def time_round(models, params, held_out, problems: int, budget_s: float) -> dict
         timing = measure(fn, *args, budget_s=budget_s)
         row[f"{name}_ms"] = 1e3 * timing.median_s
         row[f"{name}_timing"] = timing.to_json()
-    row["round_ms"] = row["propose_ms"] + row["predict_ms"] + row["value_ms"]
+    # the search makes no value call for the children when predict gives their V
+    row["value_in_round"] = len(predicted) < 3
+    row["round_ms"] = row["propose_ms"] + row["predict_ms"]
+    row["round_ms"] += row["value_ms"] if row["value_in_round"] else 0.0
     return row
 
 

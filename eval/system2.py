@@ -268,7 +268,7 @@ def _next_nodes(params, cfg: M.Config, stats, table, rows):
     batch = datasets.sys2_batch(table, rows)
     body = history_to_edge(batch, cfg.max_len)
     s0 = M.normalise_state(stats, batch.s0)
-    return decode.decode_node(params, cfg, batch.instruction, s0, body)[0]
+    return decode.decode_node(params, cfg, batch.instruction, s0, body).node
 
 
 _values_jit = jax.jit(_values, static_argnames="cfg")

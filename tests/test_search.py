@@ -32,6 +32,7 @@ from vinejax.system2 import (
     search_batch,
 )
 from vinejax.system2.search import dfs_config
+from vinejax.system2.tree import extend_paths
 
 NODE_LEN, EDGE_LEN, VOCAB = 4, 3, 61
 PROBLEMS = 6
@@ -286,6 +287,33 @@ def test_reference_comparison_exercises_branching_terminals_and_failures():
         t.expanded[i] & ~np.isin(np.arange(STARVE.capacity), t.parent[i]) for i in range(PROBLEMS)
     ]
     assert np.any(childless)  # leaves expanded with every proposal out-scored or invalid
+
+
+def test_values_that_predict_gives_replace_the_value_calls_for_children():
+    """A predict that also returns V of the extended paths, with a value call that is
+    wrong past the root: the same trees as the plain models, so V came from predict."""
+    cfg, hashed, dfs = HASH["full"]
+    plain = _JAX_MODELS["full"]
+
+    def predict(params, root, path, edge):
+        node, failure = plain.predict(params, root, path, edge)
+        child = extend_paths(path, edge, node, jnp.zeros_like(path.length))
+        return node, failure, hashed.value(jnp, params, child)
+
+    def value(params, root, path):
+        return jnp.where(path.length == 0, plain.value(params, root, path), jnp.nan)
+
+    given = SearchModels(propose=plain.propose, predict=predict, value=value)
+    rng = np.random.default_rng(3)
+    roots, params = hash_roots(rng), salts(rng)
+    keys = KEYS[:PROBLEMS]
+    want = run(with_params(plain, params), roots, keys, cfg, dfs=dfs)
+    got = run(with_params(given, params), roots, keys, cfg, dfs=dfs)
+    for a, b in zip(jax.tree.leaves(want), jax.tree.leaves(got), strict=True):
+        np.testing.assert_array_equal(a, b)
+    with pytest.raises(ValueError, match="predict returned 4 outputs"):
+        bad = lambda params, root, path, edge: (*predict(params, root, path, edge), None)
+        run(with_params(dataclasses.replace(given, predict=bad), params), roots, keys, cfg)
 
 
 # ----------------------------------------------------------------------------- invariants

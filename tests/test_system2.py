@@ -23,6 +23,7 @@ from vinejax.system2 import decode as D
 from vinejax.system2 import losses as Lo
 from vinejax.system2 import model as M
 from vinejax.system2 import training as T
+from vinejax.system2.tree import extend_paths
 
 CFG = M.Config(d_model=32, n_layers=2, n_heads=2, n_kv_heads=1, d_ff=64, max_len=256)
 
@@ -697,7 +698,8 @@ def test_greedy_node_decoding_over_the_cache_matches_full_forward_passes():
     edge = jnp.asarray(_tokens("<edge> push box </edge>", text.EDGE_LEN))[None]
     body = D.path_body(path, edge)
     args = (root.instruction[None], root.state[None])
-    node, value, failure = jax.jit(lambda b: D.decode_node(model_params(), CFG, *args, b))(body)
+    out = jax.jit(lambda b: D.decode_node(model_params(), CFG, *args, b))(body)
+    node, value, failure = out.node, out.value, out.failure
     # Reference: append one token at a time and re-run everything (pads are invisible,
     # so a row padded to full length reads the same at its last visible token).
     seq = jnp.concatenate([body, jnp.zeros((1, text.NODE_LEN), jnp.int32)], 1)
@@ -734,17 +736,19 @@ def test_speculative_node_decoding_gives_the_greedy_node():
         body,
     )
     greedy = jax.jit(lambda *a: D.decode_node(model_params(), CFG, *a))
-    drafted = jax.jit(lambda *a: D._decode_drafted(model_params(), CFG, *a, block=4))
-    node, value, failure = jax.tree.map(np.asarray, greedy(*args))
+    drafted = jax.jit(lambda *a: D.decode_node(model_params(), CFG, *a, block=4))
+    want = jax.tree.map(np.asarray, greedy(*args))
+    node = want.node
     corrupted = np.roll(np.where(np.arange(text.NODE_LEN) % 5 == 0, text.NODE, node[2]), 1)
     parent = np.asarray(rows[1][0].node)
     for draft in (node, np.stack([node[0], parent, corrupted])):
         got = drafted(*args, jnp.asarray(draft))
-        np.testing.assert_array_equal(got[0], node)
-        np.testing.assert_allclose(got[1], value, atol=1e-6)
-        np.testing.assert_array_equal(got[2], failure)
+        np.testing.assert_array_equal(got.node, node)
+        np.testing.assert_allclose(got.value, want.value, atol=1e-6)
+        np.testing.assert_array_equal(got.failure, want.failure)
     length = 1 + max(list(row).index(text.END_NODE) for row in node)
-    assert int(drafted(*args, jnp.asarray(node))[3]) == -(-length // 4)
+    assert int(want.calls) == length
+    assert int(drafted(*args, jnp.asarray(node)).calls) == -(-length // 4)
     with pytest.raises(ValueError, match="draft has shape"):
         D.decode_node(model_params(), CFG, *args, jnp.asarray(node[:, :10]))
 
@@ -834,6 +838,27 @@ def test_a_leaf_is_worth_its_v_or_p_done_times_the_survival_of_its_edges():
         survival * p_done(n1_end),
     ]
     np.testing.assert_allclose(v, np.array(want), rtol=1e-5)
+
+
+def test_predict_gives_the_value_that_value_gives_the_extended_path():
+    """From the root and from a pushed leaf, after a push and after `<done>` (and through
+    the search's own `extend_paths`)."""
+    root, path = _problem(N0)
+    push = jnp.asarray(_tokens("<edge> push box </edge>", text.EDGE_LEN))
+    done = jnp.asarray(_tokens("<edge> <done> </edge>", text.EDGE_LEN))
+    pushed = extend_paths(path, push[None], path.nodes[:, 0], jnp.array([1]))
+    paths = jax.tree.map(lambda *a: jnp.concatenate(a), path, path, pushed, pushed)
+    edges = jnp.stack([push, done, push, done])
+    models = _MODELS["drawer"]
+
+    def both(params):
+        node, _, value = models.predict(params, root, paths, edges)
+        child = extend_paths(paths, edges, node, jnp.arange(4) + 2)
+        return value, models.value(params, root, child)
+
+    given, want = jax.jit(both)(model_params())
+    assert np.ptp(np.asarray(want)) > 1e-3  # four different leaves
+    np.testing.assert_allclose(given, want, rtol=1e-5, atol=1e-6)
 
 
 # ----------------------------------------------------------------------------- search

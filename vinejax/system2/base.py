@@ -148,13 +148,16 @@ class Plan:
 #   the edge is terminal (`<done>`) and, optionally, whether the slot holds a proposal
 #   at all (constrained decoding may find fewer than J valid edges). The 3-tuple means
 #   every slot is valid.
-# predict(params, root, path[N], edge int[N, E]) -> (node int[N, L], failure bool[N])
-#   the next node after `edge` from the last node of each path (greedy world model), and
-#   whether that node is predicted to be in the failure set F.
+# predict(params, root, path[N], edge int[N, E])
+#     -> (node int[N, L], failure bool[N][, value float[N]])
+#   the next node after `edge` from the last node of each path (greedy world model),
+#   whether that node is predicted to be in the failure set F and, optionally, the value
+#   of the path extended by them, as `value` would give it (a model that reads the same
+#   history to predict the node can give it for less than another call).
 # value(params, root, path[N]) -> float[N] in [0, 1]
 #   V(last node | z, l, s0): the success probability of each path's last node.
 ProposeFn = Callable[[Any, jax.Array, SearchRoot, Path], tuple[jax.Array, ...]]
-PredictFn = Callable[[Any, SearchRoot, Path, jax.Array], tuple[jax.Array, jax.Array]]
+PredictFn = Callable[[Any, SearchRoot, Path, jax.Array], tuple[jax.Array, ...]]
 ValueFn = Callable[[Any, SearchRoot, Path], jax.Array]
 
 

@@ -460,7 +460,23 @@ def _greedy(logits, grammar: NodeGrammar):
     return jnp.argmax(jnp.where(node_allowed(grammar), logits, -jnp.inf), -1).astype(jnp.int32)
 
 
-def decode_node(params, cfg: M.Config, instruction, s0, body, draft=None, block: int = 4):
+@pytree_dataclass
+class NodeDecoding:
+    """decode_node's output for n rows: node int[n, L]; value float[n], V at its
+    `</node>`; failure float[n], the edge's failure logit at its `</edge>`; read: the
+    prefill's Heads at the body positions asked for ([n, R]; None unless asked); calls:
+    int32[], the model calls of the decoding loop."""
+
+    node: jax.Array
+    value: jax.Array
+    failure: jax.Array
+    read: M.Heads | None
+    calls: jax.Array
+
+
+def decode_node(
+    params, cfg: M.Config, instruction, s0, body, draft=None, block: int = 4, read=None
+) -> NodeDecoding:
     """Greedy node after each row's history (ending with an edge).
 
     Stops once every row has closed its node (the rest of each slot is `<pad>`), so a
@@ -470,12 +486,23 @@ def decode_node(params, cfg: M.Config, instruction, s0, body, draft=None, block:
     guesses of those after it at the same place, and keeps the guesses greedy would have
     chosen, up to the first it would not. The node is greedy's either way, up to the
     float rounding of a `block`-token call against one-token calls.
-    Returns (node int[n, L], value float[n] read at its `</node>`, failure logit float[n]
-    of the edge, read at its `</edge>`)."""
-    if draft is not None and block > 1:
-        return _decode_drafted(params, cfg, instruction, s0, body, draft, block)[:3]
+    read: body positions int[n, R] whose prefill Heads to return (`M.prefill`)."""
     n, length = body.shape[0], text.NODE_LEN
-    state, heads = M.prefill(params, cfg, instruction, s0, body, extra=length)
+    drafted = draft is not None and block > 1
+    if drafted and draft.shape != (n, length):
+        raise ValueError(f"draft has shape {draft.shape}; expected ({n}, {length})")
+    extra = length + block if drafted else length
+    state, heads, *at = M.prefill(params, cfg, instruction, s0, body, extra, read)
+    if drafted:
+        node, value, calls = _drafted(params, cfg, state, heads.logits, draft, block)
+    else:
+        node, value, calls = _one_token_a_call(params, cfg, state, heads.logits)
+    return NodeDecoding(node, value, heads.failure, at[0] if at else None, calls)
+
+
+def _one_token_a_call(params, cfg: M.Config, state: M.DecodeState, logits):
+    """Plain greedy decoding from a prefilled state: (node, value, calls)."""
+    n, length = logits.shape[0], text.NODE_LEN
 
     def step(carry):
         i, state, logits, out, grammar, value = carry
@@ -488,24 +515,21 @@ def decode_node(params, cfg: M.Config, instruction, s0, body, draft=None, block:
     init = (
         jnp.int32(0),
         state,
-        heads.logits,
+        logits,
         jnp.zeros((n, length), jnp.int32),  # <pad>
         node_grammar(n),
         jnp.zeros((n,), jnp.float32),
     )
     running = lambda c: (c[0] < length) & ~jnp.all(c[4].phase == _ENDED)
-    _, _, _, out, _, value = jax.lax.while_loop(running, step, init)
-    return out, value, heads.failure
+    calls, _, _, out, _, value = jax.lax.while_loop(running, step, init)
+    return out, value, calls
 
 
-def _decode_drafted(params, cfg: M.Config, instruction, s0, body, draft, block: int):
-    """decode_node with a draft: per row, `count` tokens are out and `nxt` is greedy's
-    next; a call feeds nxt and the draft's block - 1 tokens after it and keeps `kept`.
-    Returns decode_node's three and the number of calls."""
-    n, length = body.shape[0], text.NODE_LEN
-    if draft.shape != (n, length):
-        raise ValueError(f"draft has shape {draft.shape}; expected ({n}, {length})")
-    state, heads = M.prefill(params, cfg, instruction, s0, body, extra=length + block)
+def _drafted(params, cfg: M.Config, state: M.DecodeState, logits, draft, block: int):
+    """Speculative greedy decoding from a prefilled state (`block` free slots beyond the
+    node's): per row, `count` tokens are out and `nxt` is greedy's next; a call feeds nxt
+    and the draft's block - 1 tokens after it and keeps `kept`. (node, value, calls)."""
+    n, length = logits.shape[0], text.NODE_LEN
     state = M.per_row_ends(state)
     rows = jnp.arange(n)
     guess = jnp.pad(draft.astype(jnp.int32), ((0, 0), (0, block)))  # <pad> past the draft
@@ -543,7 +567,7 @@ def _decode_drafted(params, cfg: M.Config, instruction, s0, body, draft, block: 
     grammar = node_grammar(n)
     init = (
         state,
-        _greedy(heads.logits, grammar),
+        _greedy(logits, grammar),
         grammar,
         jnp.zeros((n, length), jnp.int32),  # <pad>
         jnp.zeros((n,), jnp.int32),
@@ -552,7 +576,7 @@ def _decode_drafted(params, cfg: M.Config, instruction, s0, body, draft, block: 
     )
     running = lambda c: jnp.any(active(c[4], c[2]))
     _, _, _, out, _, value, calls = jax.lax.while_loop(running, step, init)
-    return out, value, heads.failure, calls
+    return out, value, calls
 
 
 # ----------------------------------------------------------------------------- SearchModels
@@ -570,6 +594,25 @@ def path_body(path: Path, edge: jax.Array | None = None) -> jax.Array:
     b, n, _ = nodes.shape
     pairs = jnp.concatenate([nodes, edges[:, :n]], -1).reshape(b, -1)
     return pairs if edge is not None else pairs[:, : -edges.shape[-1]]
+
+
+def _edges_to(path: Path, edge: jax.Array) -> jax.Array:
+    """int[n, D, E]: the edges of each path extended by `edge` (zeros past them)."""
+    slot = jnp.arange(path.edges.shape[1])[None, :, None]
+    length = path.length[:, None, None]
+    return jnp.where(slot == length, edge[:, None], jnp.where(slot < length, path.edges, 0))
+
+
+def _leaf_worth(worth, fail, taken, overflow):
+    """A leaf's value: its worth (V at its last node, or P(<done>) for a `<done>` leaf)
+    times the chance that every edge on the way works.
+
+    The predicted nodes are the likeliest outcomes of their edges, successes where an
+    edge mostly works; V there assumes the edge worked. P(no failure) comes from the
+    failure logits `fail` float[n, D] at each edge's `</edge>`, over the `taken` ones
+    (without it a 30%-success push scored 1.0). A path past the context is worth 0."""
+    survival = jnp.exp(jnp.sum(jnp.where(taken, jax.nn.log_sigmoid(-fail), 0.0), 1))
+    return jnp.where(overflow, 0.0, survival * worth)
 
 
 def fit_context(cfg: M.Config, body: jax.Array):
@@ -609,7 +652,10 @@ def search_models(
     propose: constrained beam search of `proposals` edges, P(e | path) = exp(logp) (over
       valid edges), done = `<done>`, valid = the beam holds a valid edge;
     predict: greedy next node; failure = sigmoid(failure head at the edge's `</edge>`)
-      > 0.5; after `<done>`, the node itself and no failure;
+      > 0.5; after `<done>`, the node itself and no failure; and the extended path's
+      value as `value` gives it, read from the same prefill and decoding (V while
+      decoding the child's `</node>`; a child that never closes is worth 0), so the
+      search makes no value call for the children;
     value:   V at the `</node>` of the path's last node (for a `<done>` leaf, the LM's
       P(<done> | path), the chance that stopping there completes the task), times the
       chance that no edge of the path fails, prod_j (1 - sigmoid(failure at e_j)).
@@ -654,14 +700,34 @@ def search_models(
         return tokens, jnp.where(valid, prob, 0.0), done, valid
 
     def predict(params, root: SearchRoot, path: Path, edge):
-        instruction, s0 = rows(root, edge.shape[0])
-        body, _, overflow = fit_context(cfg, path_body(path, edge))
-        parent = path.nodes[jnp.arange(edge.shape[0]), path.length]
-        node, _, failure = decode_node(params, cfg, instruction, s0, body, parent, draft_block)
+        n, node_len = edge.shape[0], path.nodes.shape[-1]
+        instruction, s0 = rows(root, n)
+        fixed = path_body(path, edge)
+        body, where, overflow = fit_context(cfg, fixed)
+        # The prefill reads the heads `value` would read on the child's path, except V at
+        # the child's `</node>`, which its decoding reads: every edge's `</edge>` (the
+        # new edge's last) and the new edge's `<edge>` (P(<done>) after the last node).
+        edges = _edges_to(path, edge)
+        ends = jnp.clip(M.fixed_edge_ends(edges, node_len), 0, fixed.shape[1] - 1)
+        edge_open = path.length * (node_len + edge.shape[-1]) + node_len
+        read = jnp.concatenate([ends, edge_open[:, None]], 1)
+        read = jnp.maximum(jnp.take_along_axis(where, read, 1), 0)  # the same tokens in body
+        parent = path.nodes[jnp.arange(n), path.length]
+        out = decode_node(params, cfg, instruction, s0, body, parent, draft_block, read)
         # After `<done>` the scene stays as it is: D_sys2's (n_K, <done>, n_K).
         done = edge[:, 1] == text.DONE_TOKEN
+        node = jnp.where(done[:, None], parent, out.node)
         # a history past the context cannot be read: its child is pruned as a failure
-        return jnp.where(done[:, None], parent, node), ((failure > 0.0) | overflow) & ~done
+        failure = ((out.failure > 0.0) | overflow) & ~done
+        p_done = jax.nn.softmax(out.read.logits[:, -1])[:, text.DONE_TOKEN]
+        child_len = jnp.sum(fixed != text.PAD, 1) + jnp.where(done, 0, jnp.sum(node != text.PAD, 1))
+        worth = _leaf_worth(
+            jnp.where(done, p_done, out.value),
+            out.read.failure[:, :-1],
+            taken=jnp.arange(edges.shape[1])[None, :] < (path.length + 1 - done)[:, None],
+            overflow=child_len > cfg.max_len,
+        )
+        return node, failure, worth
 
     def value(params, root: SearchRoot, path: Path):
         n = path.length.shape[0]
@@ -687,16 +753,13 @@ def search_models(
         edge_open = jnp.argmax((body != text.PAD) & (t > node_end[:, None]), 1)
         rows_ = jnp.arange(n)
         p_done = jax.nn.softmax(heads.logits[rows_, edge_open])[:, text.DONE_TOKEN]
-        worth = jnp.where(done, p_done, heads.value[rows_, node_end])
-        # The predicted nodes are the likeliest outcomes of their edges, successes where
-        # an edge mostly works; V there assumes the edge worked. A leaf is worth V times
-        # the chance that every edge on the way works: P(no failure) from the failure
-        # head at each edge's `</edge>` (without it a 30%-success push scored 1.0).
         ends = jnp.clip(M.fixed_edge_ends(edges, path.nodes.shape[-1]), 0, fixed.shape[1] - 1)
         ends = jnp.maximum(jnp.take_along_axis(where, ends, 1), 0)  # the same tokens in body
-        fail = heads.failure[rows_[:, None], ends]
-        taken = jnp.arange(edges.shape[1])[None, :] < upto[:, None]  # edges followed by a node
-        survival = jnp.exp(jnp.sum(jnp.where(taken, jax.nn.log_sigmoid(-fail), 0.0), 1))
-        return jnp.where(overflow, 0.0, survival * worth)
+        return _leaf_worth(
+            jnp.where(done, p_done, heads.value[rows_, node_end]),
+            heads.failure[rows_[:, None], ends],
+            taken=jnp.arange(edges.shape[1])[None, :] < upto[:, None],  # edges a node follows
+            overflow=overflow,
+        )
 
     return SearchModels(propose, predict, value, params)

@@ -228,11 +228,12 @@ class DecodeState:
     position: jax.Array
 
 
-def prefill(params, cfg: Config, instruction, s0, body, extra: int) -> tuple[DecodeState, Heads]:
+def prefill(params, cfg: Config, instruction, s0, body, extra: int, read=None):
     """Runs rows into a KV cache with `extra` free slots for decoding.
 
     Returns (state, Heads at each row's last visible token [B]): the heads that choose
-    the first decoded token.
+    the first decoded token; with `read` int[B, R] (body positions), also the Heads
+    there [B, R], what a full forward pass would read at them.
     """
     b, t = body.shape
     # The rows attend to their own slots only; the free slots are added afterwards (an
@@ -245,7 +246,10 @@ def prefill(params, cfg: Config, instruction, s0, body, extra: int) -> tuple[Dec
     h_last = h[jnp.arange(b), last]
     keys = jnp.concatenate([visible, jnp.zeros((b, extra), bool)], 1)
     state = DecodeState(cache=cache, keys=keys, position=positions[jnp.arange(b), last] + 1)
-    return state, _heads(params, cfg, h_last)
+    if read is None:
+        return state, _heads(params, cfg, h_last)
+    h_read = h[jnp.arange(b)[:, None], cfg.prefix_len + read]
+    return state, _heads(params, cfg, h_last), _heads(params, cfg, h_read)
 
 
 def _feed(params, cfg: Config, state: DecodeState, tokens) -> tuple[DecodeState, jax.Array]:

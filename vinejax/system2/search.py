@@ -10,7 +10,7 @@ For one problem (`search_batch` vmaps over problems; jit the caller):
         S(leaf, e) = alpha Q(leaf) + (1 - alpha) P(e | leaf)            (all B * J candidates)
         keep the best B * K valid candidates by S                       (lax.top_k)
         n' <- world model(path, e), greedy, for every kept candidate    (one predict call, B * K)
-        V(n') <- value model(path to n')                                (one value call, B * K)
+        V(n') <- value model(path to n'), or predict's own              (one value call, B * K)
         back up N += 1, W += V(n') on n' and its ancestors              (one scatter-add)
     plan <- the root-to-node path of the highest-Q complete candidate (else any candidate)
 
@@ -231,9 +231,11 @@ def _round(models, root, key, tree: Tree, cfg: SearchConfig, order: str) -> Tree
     # Predict the children and evaluate them: one call each over the B * K candidates.
     parent_path = jax.tree.map(lambda x: x[leaf], path)
     edge = edges[leaf, j]
-    nodes, failure = _predict(models, root, parent_path, edge, cfg)
+    nodes, failure, value = _predict(models, root, parent_path, edge, cfg)
     ids = jnp.where(keep, child_slots(tree, keep), -1)
-    value = _evaluate(models, root, extend_paths(parent_path, edge, nodes, ids), prob[leaf, j], cfg)
+    if value is None or cfg.variant == "tree":
+        child = extend_paths(parent_path, edge, nodes, ids)
+        value = _evaluate(models, root, child, prob[leaf, j], cfg)
     value = jnp.where(failure, 0.0, value)
 
     return add_children(
@@ -291,11 +293,26 @@ def _propose(models: SearchModels, key, root, path: Path, cfg: SearchConfig):
 
 
 def _predict(models: SearchModels, root, path: Path, edge, cfg: SearchConfig):
-    nodes, failure = models.predict(models.params, root, path, edge)
+    """(nodes, failure, the children's values or None where predict gives none)."""
+    out = models.predict(models.params, root, path, edge)
+    if not isinstance(out, (tuple, list)) or len(out) not in (2, 3):
+        got = f"{len(out)} outputs" if isinstance(out, (tuple, list)) else type(out).__name__
+        raise ValueError(f"predict returned {got}; expected (node, failure[, value])")
+    nodes, failure = out[:2]
     n = edge.shape[0]
     _check_shape("predict", "node", nodes, (n, cfg.node_len), integer=True)
     _check_shape("predict", "failure", failure, (n,))
-    return nodes.astype(jnp.int32), failure.astype(bool)
+    value = None
+    if len(out) == 3:
+        _check_shape("predict", "value", out[2], (n,))
+        value = _in_contract(out[2])
+    return nodes.astype(jnp.int32), failure.astype(bool), value
+
+
+def _in_contract(value):
+    """Out of contract: clip to [0, 1]; NaN / inf means "no success" (see SearchModels)."""
+    value = value.astype(jnp.float32)
+    return jnp.where(jnp.isfinite(value), jnp.clip(value, 0.0, 1.0), 0.0)
 
 
 def _evaluate(models: SearchModels, root, path: Path, prior, cfg: SearchConfig):
@@ -304,9 +321,7 @@ def _evaluate(models: SearchModels, root, path: Path, prior, cfg: SearchConfig):
         return prior
     value = models.value(models.params, root, path)
     _check_shape("value", "value", value, prior.shape)
-    value = value.astype(jnp.float32)
-    # Out of contract: clip to [0, 1]; NaN / inf means "no success" (see SearchModels).
-    return jnp.where(jnp.isfinite(value), jnp.clip(value, 0.0, 1.0), 0.0)
+    return _in_contract(value)
 
 
 def _check_shape(fn: str, name: str, x, shape: tuple, integer: bool = False, boolean=False):
