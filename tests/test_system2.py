@@ -708,20 +708,20 @@ def test_greedy_node_decoding_over_the_cache_matches_full_forward_passes():
     for i in range(text.NODE_LEN):
         heads = forward(seq)
         last = int(np.nonzero(np.asarray(seq[0]))[0].max())
-        ok = D.node_allowed(grammar)
+        ok = _grammar_allowed(grammar)
         tok = int(jnp.argmax(jnp.where(ok, heads.logits[:, last], -jnp.inf)))
         seq = seq.at[0, t + i].set(tok)
         want.append(tok)
-        grammar = D.node_grammar_step(grammar, jnp.array([tok]))
-    np.testing.assert_array_equal(node[0], want)
-    end = t + want.index(text.END_NODE)
+        grammar = _grammar_step(grammar, jnp.array([tok]))
+        if tok == text.END_NODE:  # the grammar allows only <pad> after it
+            break
+    assert want[0] == text.NODE and want[-1] == text.END_NODE
+    np.testing.assert_array_equal(node[0, : len(want)], want)
+    assert not np.asarray(node[0, len(want) :]).any()  # <pad>
     heads = forward(seq)
-    np.testing.assert_allclose(value[0], heads.value[0, end], atol=1e-6)
+    np.testing.assert_allclose(value[0], heads.value[0, t + len(want) - 1], atol=1e-6)
     edge_end = int(np.nonzero(np.asarray(body[0]) == text.END_EDGE)[0].max())
     np.testing.assert_allclose(failure[0], heads.failure[0, edge_end], atol=1e-5)  # the edge's
-    assert want[0] == text.NODE and all(
-        w == text.PAD for w in want[want.index(text.END_NODE) + 1 :]
-    )
 
 
 def test_speculative_node_decoding_gives_the_greedy_node():
