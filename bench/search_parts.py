@@ -4,10 +4,11 @@ One round of `vinejax.system2.search` makes up to three model calls per problem:
 over its B selected leaves (a constrained beam search of EDGE_LEN steps), predict over
 the B K kept children (a prefill, then greedy node decoding of up to NODE_LEN steps) and
 value over the same children (one full forward pass), unless predict gives their values
-(the trained model's does: then round_ms leaves value out, timed here all the same). Each is jitted and vmapped over
-P problems on its own and timed at the first round's shapes (the roots' B = 2 leaves,
-K = 3 children each); the fixed-slot bodies give every round the same shapes, so a
-search of M rounds costs about M times the row's round_ms plus the root's value call.
+(the trained model's does: then round_ms leaves value out, timed here all the same).
+Each is jitted and vmapped over P problems on its own and timed at the first round's
+shapes (the roots' B = 2 leaves, K = 3 children each); the fixed-slot bodies give every
+round the same shapes, so a search of M rounds costs about M times the row's round_ms
+plus the root's value call.
 Rows with and without the cached calls' layer scan unrolled (`Config.unroll_cached`),
 and per speculative decoding block of predict (`search_models(draft_block=...)`; 1: one
 token a decoding call).
