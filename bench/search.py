@@ -127,6 +127,12 @@ def vinejax_search(models: SearchModels, cfg: SearchConfig):
     return run
 
 
+def without_context(models: SearchModels) -> SearchModels:
+    """The models with propose's context dropped: predict then reads each child's whole
+    history itself (the baseline of `--reuse-prefill off`)."""
+    return dataclasses.replace(models, propose=lambda *a: models.propose(*a)[:4])
+
+
 def mctx_search(models: SearchModels, cfg: SearchConfig):
     """(params, roots [P], key) -> PolicyOutput: gumbel MuZero with the same model calls.
 
@@ -154,10 +160,10 @@ def mctx_search(models: SearchModels, cfg: SearchConfig):
         -inf: a node with no valid proposal would make mctx's softmax NaN)."""
         keys = jax.random.split(key, roots.node.shape[0])
         out = jax.vmap(
-            lambda r, p, kk: jax.tree.map(lambda y: y[0], models.propose(params, kk, r, one(p)))
+            lambda r, p, kk: jax.tree.map(lambda y: y[0], models.propose(params, kk, r, one(p))[:4])
         )(roots, path, keys)
         edges, prob, done = out[:3]
-        valid = (out[3] if len(out) == 4 else True) & jnp.isfinite(prob)
+        valid = (out[3] if len(out) >= 4 else True) & jnp.isfinite(prob)
         logits = jnp.where(valid, jnp.log(jnp.clip(prob, 0.0, 1.0) + 1e-9), -1e9)
         return edges, logits, done, valid
 
@@ -293,6 +299,8 @@ def bench_row(impl: str, model: str, k: int, batch: int, args, shapes: Shapes) -
         if args.unroll_layers is not None:
             model_cfg = dataclasses.replace(model_cfg, unroll_cached=args.unroll_layers == "on")
         models = decode.search_models(model_cfg, task, k, stats, draft_block=args.draft_block)
+        if args.reuse_prefill == "off":
+            models = without_context(models)
         flops = None
         idx = jnp.arange(batch) % held_out.node.shape[0]
         roots = jax.tree.map(lambda a: a[idx], held_out)
@@ -331,6 +339,7 @@ def bench_row(impl: str, model: str, k: int, batch: int, args, shapes: Shapes) -
         "chunk": chunk,
         "unroll_cached": unroll_cached,
         "draft_block": args.draft_block if real else None,
+        "reuse_prefill": args.reuse_prefill == "on" if real else None,
         "timing": timing.to_json(),
     }
 
@@ -429,6 +438,13 @@ def main():
         help="with --checkpoint: predict decodes nodes speculatively with the parent as the "
         "draft, this many tokens a decoding call (1: one token a call)",
     )
+    ap.add_argument(
+        "--reuse-prefill",
+        default="on",
+        choices=("on", "off"),
+        help="with --checkpoint: predict feeds each child's edge after propose's prefill of "
+        "its leaf (on) or prefills the child's whole history itself (off)",
+    )
     args = ap.parse_args()
     if (args.checkpoint is None) != (args.data is None):
         ap.error("--checkpoint and --data go together")
@@ -459,6 +475,7 @@ def main():
             "data": args.data,
             "unroll_layers": args.unroll_layers or "the checkpoint's",
             "draft_block": args.draft_block,
+            "reuse_prefill": args.reuse_prefill,
         },
         "dtype": args.dtype,
         "max_rows": args.max_rows,

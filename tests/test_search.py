@@ -316,6 +316,37 @@ def test_values_that_predict_gives_replace_the_value_calls_for_children():
         run(with_params(dataclasses.replace(given, predict=bad), params), roots, keys, cfg)
 
 
+def test_the_context_propose_gives_comes_back_to_predict_with_each_childs_leaf():
+    """A propose that hands over its leaves' last nodes, and a predict that takes the node
+    it extends from that context alone (its path's nodes blanked to it): the plain
+    models' trees, so every child got its own leaf's context."""
+    cfg, hashed, dfs = HASH["full"]
+    plain = _JAX_MODELS["full"]
+
+    def propose(params, key, root, path):
+        out = plain.propose(params, key, root, path)
+        valid = out[3] if len(out) == 4 else jnp.ones_like(out[2])
+        return (*out[:3], valid, _last_node(jnp, path))
+
+    def predict(params, root, path, edge, last, leaf):
+        blank = dataclasses.replace(
+            path, nodes=jnp.broadcast_to(last[leaf][:, None], path.nodes.shape)
+        )
+        return plain.predict(params, root, blank, edge)
+
+    given = dataclasses.replace(plain, propose=propose, predict=predict)
+    rng = np.random.default_rng(4)
+    roots, params = hash_roots(rng), salts(rng)
+    keys = KEYS[:PROBLEMS]
+    want = run(with_params(plain, params), roots, keys, cfg, dfs=dfs)
+    got = run(with_params(given, params), roots, keys, cfg, dfs=dfs)
+    for a, b in zip(jax.tree.leaves(want), jax.tree.leaves(got), strict=True):
+        np.testing.assert_array_equal(a, b)
+    with pytest.raises(ValueError, match="propose returned 6 outputs"):
+        bad = lambda *a: (*propose(*a), None)
+        run(with_params(dataclasses.replace(given, propose=bad), params), roots, keys, cfg)
+
+
 # ----------------------------------------------------------------------------- invariants
 
 

@@ -595,7 +595,7 @@ def _teacher_forced(params, root, path, edges):
 
 def test_proposal_log_probabilities_match_teacher_forced_scoring():
     root, path = _problem(N0)
-    tokens, prob, done, valid = _propose["drawer"](model_params(), root, path)
+    tokens, prob, done, valid, _ = _propose["drawer"](model_params(), root, path)
     assert bool(valid[0].all())  # the root has more than J valid edges
     want = _teacher_forced(model_params(), root, path, tokens[0])
     np.testing.assert_allclose(np.log(prob[0]), want, atol=1e-4)
@@ -640,12 +640,12 @@ def test_a_path_is_read_through_the_model_context_and_one_past_it_is_flagged():
 
 def test_proposals_below_the_support_threshold_are_invalid_but_the_best():
     root, path = _problem(N0)
-    _, prob, _, _ = _propose["drawer"](model_params(), root, path)
+    prob = _propose["drawer"](model_params(), root, path)[1]
     prob = np.asarray(prob[0])
     between, above_all = (prob[1] + prob[2]) / 2, (1 + prob[0]) / 2
     for threshold, want in ((between, [1, 1, 0, 0]), (above_all, [1, 0, 0, 0])):
         m = D.search_models(CFG, DRAWER, J, min_edge_prob=float(threshold))
-        _, p, _, valid = jax.jit(lambda p, r, pa, m=m: m.propose(p, None, r, pa))(
+        _, p, _, valid, _ = jax.jit(lambda p, r, pa, m=m: m.propose(p, None, r, pa))(
             model_params(), root, path
         )
         np.testing.assert_array_equal(valid[0], np.array(want, bool))
@@ -680,7 +680,7 @@ def test_constrained_decoding_never_names_an_object_absent_from_the_node(case):
     task, words, held, seed = case
     params = _init(jax.random.key(seed), CFG)
     root, path = _problem(words)
-    tokens, prob, done, valid = _propose[task.name](params, root, path)
+    tokens, prob, done, valid, _ = _propose[task.name](params, root, path)
     graph = text.parse_node(root.node)
     n_valid = int(np.asarray(_candidates(task, root.node)[1]).sum())
     assert int(valid.sum()) == min(J, n_valid)  # a beam as wide as the grammar misses none
@@ -859,6 +859,36 @@ def test_predict_gives_the_value_that_value_gives_the_extended_path():
     given, want = jax.jit(both)(model_params())
     assert np.ptp(np.asarray(want)) > 1e-3  # four different leaves
     np.testing.assert_allclose(given, want, rtol=1e-5, atol=1e-6)
+
+
+def test_predict_after_proposes_prefill_gives_greedy_decoding_of_the_whole_history():
+    """Children of two leaves (the root, a pushed leaf) predicted from propose's prefill,
+    each child's edge fed after its leaf's cached path: the node that one-token greedy
+    decoding after a prefill of the whole history (path + edge) gives, and the node,
+    failure and value that predict gives on its own."""
+    root, path = _problem(N0)
+    push = jnp.asarray(_tokens("<edge> push box </edge>", text.EDGE_LEN))
+    pushed = extend_paths(path, push[None], path.nodes[:, 0], jnp.array([1]))
+    leaves = jax.tree.map(lambda *a: jnp.concatenate(a), path, pushed)
+    leaf, j = jnp.array([0, 0, 1, 1]), jnp.array([0, 1, 1, 0])
+    models = _MODELS["drawer"]
+
+    def run(params):
+        edges, _, _, _, prefilled = models.propose(params, None, root, leaves)
+        parents = jax.tree.map(lambda x: x[leaf], leaves)
+        edge = edges[leaf, j]
+        rows = lambda x: jnp.broadcast_to(x, (4, x.shape[-1]))
+        body = D.path_body(parents, edge)
+        greedy = D.decode_node(params, CFG, rows(root.instruction), rows(root.state), body)
+        shared = models.predict(params, root, parents, edge, prefilled, leaf)
+        return edge, greedy.node, shared, models.predict(params, root, parents, edge)
+
+    edge, greedy, shared, alone = jax.jit(run)(model_params())
+    assert (edge[0] != edge[1]).any() and (edge[2] != edge[3]).any()  # two edges a leaf
+    np.testing.assert_array_equal(shared[0], greedy)
+    np.testing.assert_array_equal(shared[0], alone[0])
+    np.testing.assert_array_equal(shared[1], alone[1])
+    np.testing.assert_allclose(shared[2], alone[2], rtol=1e-5, atol=1e-6)
 
 
 # ----------------------------------------------------------------------------- search

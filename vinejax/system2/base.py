@@ -143,19 +143,20 @@ class Plan:
 # `jax.vmap` over problems turns each into one call for the whole problem batch.
 #
 # propose(params, key, root, path[B])
-#     -> (edges int[B, J, E], prob float[B, J], done bool[B, J][, valid bool[B, J]])
+#     -> (edges int[B, J, E], prob float[B, J], done bool[B, J][, valid bool[B, J][, context]])
 #   J edge slots for the last node of each path, with P(edge | path) in [0, 1], whether
 #   the edge is terminal (`<done>`) and, optionally, whether the slot holds a proposal
 #   at all (constrained decoding may find fewer than J valid edges). The 3-tuple means
-#   every slot is valid.
-# predict(params, root, path[N], edge int[N, E])
+#   every slot is valid. context: anything propose computed about the B paths that
+#   predict can reuse (a model's KV cache of them, say); the search hands it back.
+# predict(params, root, path[N], edge int[N, E][, context, leaf int[N]])
 #     -> (node int[N, L], failure bool[N][, value float[N]])
 #   the next node after `edge` from the last node of each path (greedy world model),
 #   whether that node is predicted to be in the failure set F and, optionally, the value
 #   of the path extended by them, as `value` would give it (a model that reads the same
-#   history to predict the node can give it for less than another call).
-# value(params, root, path[N]) -> float[N] in [0, 1]
-#   V(last node | z, l, s0): the success probability of each path's last node.
+#   history to predict the node can give it for less than another call). Where propose
+#   gave a context, predict also gets it and, per child, the propose row (leaf) whose
+#   path it extends: path[i] is propose's path[leaf[i]].
 ProposeFn = Callable[[Any, jax.Array, SearchRoot, Path], tuple[jax.Array, ...]]
 PredictFn = Callable[[Any, SearchRoot, Path, jax.Array], tuple[jax.Array, ...]]
 ValueFn = Callable[[Any, SearchRoot, Path], jax.Array]

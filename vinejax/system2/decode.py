@@ -36,7 +36,7 @@ from vinejax.scene import graph as G
 from vinejax.scene import text
 from vinejax.system2 import model as M
 from vinejax.system2.base import Path, SearchModels, SearchRoot
-from vinejax.types import pytree_dataclass
+from vinejax.types import pytree_dataclass, static_field
 
 # ----------------------------------------------------------------------------- beam search
 
@@ -225,17 +225,23 @@ def prefix_allowed(candidates, valid):
 
 
 def decode_edges(
-    params, cfg: M.Config, task, instruction, s0, body, node, width: int, preconditions=False
+    params,
+    cfg: M.Config,
+    task,
+    state: M.DecodeState,
+    logits0,
+    node,
+    width: int,
+    preconditions=False,
 ):
-    """Beam search of `width` edges after each row's history.
+    """Beam search of `width` edges after each row's history, from its prefill.
 
-    instruction int[n, I], s0 float[n, D], body int[n, T] (ending with the node the edge
-    leaves), node int[n, L] (that node). Returns (tokens int[n, W, E], logp float[n, W],
-    valid bool[n, W]), best first.
+    state: the rows' history prefilled (`M.prefill`, EDGE_LEN free slots), ending with the
+    node the edge leaves; logits0 float[n, V] there; node int[n, L] (that node). Returns
+    (tokens int[n, W, E], logp float[n, W], valid bool[n, W]), best first.
     """
     e = text.EDGE_LEN
     cands, cvalid = jax.vmap(lambda x: edge_candidates(task, x, preconditions))(node)
-    state, heads = M.prefill(params, cfg, instruction, s0, body, extra=e)
     state = M.take_rows(state, jnp.repeat(jnp.arange(node.shape[0]), width))
 
     def step(carry, parents, tokens):
@@ -243,7 +249,7 @@ def decode_edges(
         return carry, h.logits
 
     allowed = prefix_allowed(jnp.repeat(cands, width, 0), jnp.repeat(cvalid, width, 0))
-    return beam_search(step, state, heads.logits, allowed, width, e)
+    return beam_search(step, state, logits0, allowed, width, e)
 
 
 # ----------------------------------------------------------------------------- node grammar
@@ -487,17 +493,27 @@ def decode_node(
     chosen, up to the first it would not. The node is greedy's either way, up to the
     float rounding of a `block`-token call against one-token calls.
     read: body positions int[n, R] whose prefill Heads to return (`M.prefill`)."""
-    n, length = body.shape[0], text.NODE_LEN
-    drafted = draft is not None and block > 1
-    if drafted and draft.shape != (n, length):
-        raise ValueError(f"draft has shape {draft.shape}; expected ({n}, {length})")
-    extra = length + block if drafted else length
+    extra = node_slots(block if draft is not None else 1)
     state, heads, *at = M.prefill(params, cfg, instruction, s0, body, extra, read)
-    if drafted:
-        node, value, calls = _drafted(params, cfg, state, heads.logits, draft, block)
-    else:
-        node, value, calls = _one_token_a_call(params, cfg, state, heads.logits)
+    node, value, calls = continue_node(params, cfg, state, heads.logits, draft, block)
     return NodeDecoding(node, value, heads.failure, at[0] if at else None, calls)
+
+
+def node_slots(block: int) -> int:
+    """The free cache slots `continue_node` needs to decode a node `block` tokens a call."""
+    return text.NODE_LEN + (block if block > 1 else 0)
+
+
+def continue_node(params, cfg: M.Config, state: M.DecodeState, logits, draft=None, block=4):
+    """`decode_node`'s decoding from rows already fed their history: state with
+    `node_slots(block)` free slots (`node_slots(1)` without a draft), logits float[n, V] at the last token.
+    Returns (node int[n, L], V at its `</node>` float[n], calls int32[])."""
+    n, length = logits.shape[0], text.NODE_LEN
+    if draft is None or block <= 1:
+        return _one_token_a_call(params, cfg, state, logits)
+    if draft.shape != (n, length):
+        raise ValueError(f"draft has shape {draft.shape}; expected ({n}, {length})")
+    return _drafted(params, cfg, state, logits, draft, block)
 
 
 def _one_token_a_call(params, cfg: M.Config, state: M.DecodeState, logits):
@@ -596,13 +612,6 @@ def path_body(path: Path, edge: jax.Array | None = None) -> jax.Array:
     return pairs if edge is not None else pairs[:, : -edges.shape[-1]]
 
 
-def _edges_to(path: Path, edge: jax.Array) -> jax.Array:
-    """int[n, D, E]: the edges of each path extended by `edge` (zeros past them)."""
-    slot = jnp.arange(path.edges.shape[1])[None, :, None]
-    length = path.length[:, None, None]
-    return jnp.where(slot == length, edge[:, None], jnp.where(slot < length, path.edges, 0))
-
-
 def _leaf_worth(worth, fail, taken, overflow):
     """A leaf's value: its worth (V at its last node, or P(<done>) for a `<done>` leaf)
     times the chance that every edge on the way works.
@@ -632,6 +641,33 @@ def fit_context(cfg: M.Config, body: jax.Array):
     return compacted, where, jnp.sum(body != text.PAD, 1) > cfg.max_len
 
 
+@pytree_dataclass
+class LeafPrefill:
+    """Paths run into the KV cache, as propose hands them to predict (its `context`).
+
+    state: the paths' decode state ([n] rows, `free` empty slots); fail float[n, D]: the
+    failure logits at each path edge's `</edge>` (slots past `length`: any number);
+    visible int[n]: the path's tokens (what the context must hold); overflow bool[n]: the
+    path is longer than the context (`fit_context`)."""
+
+    state: M.DecodeState
+    fail: jax.Array
+    visible: jax.Array
+    overflow: jax.Array
+    free: int = static_field()
+
+
+def prefill_paths(params, cfg: M.Config, instruction, s0, path: Path, extra: int):
+    """(LeafPrefill with `extra` free slots, Heads at each path's last token [n])."""
+    fixed = path_body(path)
+    body, where, overflow = fit_context(cfg, fixed)
+    ends = jnp.clip(M.fixed_edge_ends(path.edges, path.nodes.shape[-1]), 0, fixed.shape[1] - 1)
+    read = jnp.maximum(jnp.take_along_axis(where, ends, 1), 0)  # the same tokens in body
+    state, last, at = M.prefill(params, cfg, instruction, s0, body, extra, read)
+    visible = jnp.sum(fixed != text.PAD, 1)
+    return LeafPrefill(state, at.failure, visible, overflow, extra), last
+
+
 # min_edge_prob for planning: well below the share of any choice the demonstrations make
 # (balanced schedules of 2-6 paths a configuration), well above edges they never show
 PLAN_MIN_EDGE_PROB = 0.05
@@ -650,12 +686,14 @@ def search_models(
     """The three SearchModels calls served by the System 2 model of `cfg` for `task`.
 
     propose: constrained beam search of `proposals` edges, P(e | path) = exp(logp) (over
-      valid edges), done = `<done>`, valid = the beam holds a valid edge;
+      valid edges), done = `<done>`, valid = the beam holds a valid edge; and its prefill
+      of the paths as the context for predict (`LeafPrefill`);
     predict: greedy next node; failure = sigmoid(failure head at the edge's `</edge>`)
       > 0.5; after `<done>`, the node itself and no failure; and the extended path's
-      value as `value` gives it, read from the same prefill and decoding (V while
-      decoding the child's `</node>`; a child that never closes is worth 0), so the
-      search makes no value call for the children;
+      value as `value` gives it, read while feeding the edge and decoding the node (V at
+      the child's `</node>`; a child that never closes is worth 0), so the search makes
+      no value call for the children. Given propose's prefill it feeds each child's edge
+      after its leaf's cached path; called on its own, it prefills the paths first;
     value:   V at the `</node>` of the path's last node (for a `<done>` leaf, the LM's
       P(<done> | path), the chance that stopping there completes the task), times the
       chance that no edge of the path fails, prod_j (1 - sigmoid(failure at e_j)).
@@ -683,12 +721,11 @@ def search_models(
         del key  # beam search is deterministic
         n = path.length.shape[0]
         node = path.nodes[jnp.arange(n), path.length]
-        instruction, s0 = rows(root, n)
-        body, _, overflow = fit_context(cfg, path_body(path))
+        leaves, last = prefill_paths(params, cfg, *rows(root, n), path, text.EDGE_LEN)
         tokens, logp, valid = decode_edges(
-            params, cfg, task, instruction, s0, body, node, proposals, preconditions
+            params, cfg, task, leaves.state, last.logits, node, proposals, preconditions
         )
-        valid = valid & ~overflow[:, None]
+        valid = valid & ~leaves.overflow[:, None]
         done = tokens[..., 1] == text.DONE_TOKEN
         # An edge the demonstrators (almost) never take after this path has no data
         # behind the node the world model predicts for it nor behind V there, and both
@@ -697,35 +734,40 @@ def search_models(
         # RL remedy; the best beam always stays, so no leaf loses all its proposals.
         prob = jnp.exp(logp)
         valid = valid & ((prob >= min_edge_prob) | (jnp.arange(proposals) == 0))
-        return tokens, jnp.where(valid, prob, 0.0), done, valid
+        # the leaves' prefill goes on to predict, which feeds each child's edge after it
+        return tokens, jnp.where(valid, prob, 0.0), done, valid, leaves
 
-    def predict(params, root: SearchRoot, path: Path, edge):
-        n, node_len = edge.shape[0], path.nodes.shape[-1]
-        instruction, s0 = rows(root, n)
-        fixed = path_body(path, edge)
-        body, where, overflow = fit_context(cfg, fixed)
-        # The prefill reads the heads `value` would read on the child's path, except V at
-        # the child's `</node>`, which its decoding reads: every edge's `</edge>` (the
-        # new edge's last) and the new edge's `<edge>` (P(<done>) after the last node).
-        edges = _edges_to(path, edge)
-        ends = jnp.clip(M.fixed_edge_ends(edges, node_len), 0, fixed.shape[1] - 1)
-        edge_open = path.length * (node_len + edge.shape[-1]) + node_len
-        read = jnp.concatenate([ends, edge_open[:, None]], 1)
-        read = jnp.maximum(jnp.take_along_axis(where, read, 1), 0)  # the same tokens in body
-        parent = path.nodes[jnp.arange(n), path.length]
-        out = decode_node(params, cfg, instruction, s0, body, parent, draft_block, read)
+    def predict(params, root: SearchRoot, path: Path, edge, leaves=None, leaf=None):
+        n, e = edge.shape
+        slots = e + node_slots(draft_block)
+        if leaves is None:  # called on its own: prefill the paths here
+            leaves, _ = prefill_paths(params, cfg, *rows(root, n), path, slots)
+            leaf = jnp.arange(n)
+        state = M.add_free_slots(leaves.state, slots - leaves.free)
+        state, h = M.decode_block(params, cfg, M.take_rows(state, leaf), edge)
+        # The edge's heads are those `value` reads on the child's path besides V at the
+        # child's `</node>`, which the node's decoding reads: the failure logit at its
+        # `</edge>` (the last token, whose logits begin the node) and P(<done>) at `<edge>`.
+        rows_ = jnp.arange(n)
+        edge_end = jnp.argmax(edge == text.END_EDGE, 1)
+        fail_edge = h.failure[rows_, edge_end]
+        parent = path.nodes[rows_, path.length]
+        node, value, _ = continue_node(
+            params, cfg, state, h.logits[rows_, edge_end], parent, draft_block
+        )
         # After `<done>` the scene stays as it is: D_sys2's (n_K, <done>, n_K).
         done = edge[:, 1] == text.DONE_TOKEN
-        node = jnp.where(done[:, None], parent, out.node)
+        node = jnp.where(done[:, None], parent, node)
         # a history past the context cannot be read: its child is pruned as a failure
-        failure = ((out.failure > 0.0) | overflow) & ~done
-        p_done = jax.nn.softmax(out.read.logits[:, -1])[:, text.DONE_TOKEN]
-        child_len = jnp.sum(fixed != text.PAD, 1) + jnp.where(done, 0, jnp.sum(node != text.PAD, 1))
+        visible = leaves.visible[leaf] + jnp.sum(edge != text.PAD, 1)
+        failure = ((fail_edge > 0.0) | (visible > cfg.max_len)) & ~done
+        p_done = jax.nn.softmax(h.logits[:, 0])[:, text.DONE_TOKEN]
+        slot = jnp.arange(path.edges.shape[1])[None, :]
         worth = _leaf_worth(
-            jnp.where(done, p_done, out.value),
-            out.read.failure[:, :-1],
-            taken=jnp.arange(edges.shape[1])[None, :] < (path.length + 1 - done)[:, None],
-            overflow=child_len > cfg.max_len,
+            jnp.where(done, p_done, value),
+            jnp.where(slot == path.length[:, None], fail_edge[:, None], leaves.fail[leaf]),
+            taken=slot < (path.length + 1 - done)[:, None],
+            overflow=visible + jnp.where(done, 0, jnp.sum(node != text.PAD, 1)) > cfg.max_len,
         )
         return node, failure, worth
 

@@ -240,12 +240,10 @@ def prefill(params, cfg: Config, instruction, s0, body, extra: int, read=None):
     # S-slot cache would make every prefill query score `extra` empty slots too).
     cache = nn.init_stack_cache(cfg.lm, b, cfg.prefix_len + t, jnp.dtype(cfg.dtype))
     h, visible, positions, cache = _run(params, cfg, instruction, s0, body, cache)
-    free = lambda a: jnp.pad(a, [(0, 0)] * (a.ndim - 2) + [(0, extra), (0, 0)])
-    cache = {**cache, **jax.tree.map(free, {"k": cache["k"], "v": cache["v"]})}
     last = jnp.argmax(jnp.where(visible, jnp.arange(visible.shape[1]), -1), 1)
     h_last = h[jnp.arange(b), last]
-    keys = jnp.concatenate([visible, jnp.zeros((b, extra), bool)], 1)
-    state = DecodeState(cache=cache, keys=keys, position=positions[jnp.arange(b), last] + 1)
+    state = DecodeState(cache=cache, keys=visible, position=positions[jnp.arange(b), last] + 1)
+    state = add_free_slots(state, extra)
     if read is None:
         return state, _heads(params, cfg, h_last)
     h_read = h[jnp.arange(b)[:, None], cfg.prefix_len + read]
@@ -304,6 +302,14 @@ def keep_first(state: DecodeState, fed: int, kept) -> DecodeState:
         keys=state.keys & ~dropped,
         position=state.position - jnp.sum(dropped & state.keys, 1),
     )
+
+
+def add_free_slots(state: DecodeState, extra: int) -> DecodeState:
+    """The state with `extra` more (empty) cache slots after its last."""
+    free = lambda a: jnp.pad(a, [(0, 0)] * (a.ndim - 2) + [(0, extra), (0, 0)])
+    kv = jax.tree.map(free, {"k": state.cache["k"], "v": state.cache["v"]})
+    keys = jnp.pad(state.keys, ((0, 0), (0, extra)))
+    return DecodeState(cache={**state.cache, **kv}, keys=keys, position=state.position)
 
 
 def take_rows(state: DecodeState, rows) -> DecodeState:

@@ -43,6 +43,9 @@ loop above follows DESIGN.md's account of Algorithm 1):
   cumulative sum of the keep mask, so no ordering of scores can leave a hole.
   Finite probabilities are clipped to [0, 1], V to [0, 1] with non-finite V read as 0
   (see `SearchModels`), so Q stays in [0, 1] and finite.
+- Context: propose may return a fifth output, anything it learnt about the B paths
+  (the trained model's KV cache of them); predict then gets it with each child's leaf,
+  so the children's histories are not read twice.
 - Frontier: valid nodes that are not expanded, not terminal and above the depth limit
   D. Terminal: the edge into the node is `<done>` (propose's `done`) or the world model
   predicts a failure. A predicted failure is worth 0 whatever the value model says (the
@@ -213,7 +216,7 @@ def _round(models, root, key, tree: Tree, cfg: SearchConfig, order: str) -> Tree
     path = gather_paths(tree, leaves)
 
     # Propose and score every valid (leaf, proposal) candidate; keep the best B * K.
-    edges, prob, done, valid = _propose(models, key, root, path, cfg)
+    edges, prob, done, valid, context = _propose(models, key, root, path, cfg)
     valid = valid & selected[:, None]
     score = cfg.alpha * q[leaves][:, None] + (1.0 - cfg.alpha) * prob  # [B, J]
     if order == "dfs":
@@ -231,7 +234,7 @@ def _round(models, root, key, tree: Tree, cfg: SearchConfig, order: str) -> Tree
     # Predict the children and evaluate them: one call each over the B * K candidates.
     parent_path = jax.tree.map(lambda x: x[leaf], path)
     edge = edges[leaf, j]
-    nodes, failure, value = _predict(models, root, parent_path, edge, cfg)
+    nodes, failure, value = _predict(models, root, parent_path, edge, cfg, context, leaf)
     ids = jnp.where(keep, child_slots(tree, keep), -1)
     if value is None or cfg.variant == "tree":
         child = extend_paths(parent_path, edge, nodes, ids)
@@ -269,13 +272,13 @@ def _preorder_keys(tree: Tree, base: int) -> jax.Array:
 
 
 def _propose(models: SearchModels, key, root, path: Path, cfg: SearchConfig):
-    """(edges, prob, done, valid) with prob clipped to [0, 1] and 0 where invalid; a
-    non-finite prob marks its slot invalid."""
+    """(edges, prob, done, valid, context or None) with prob clipped to [0, 1] and 0 where
+    invalid; a non-finite prob marks its slot invalid."""
     out = models.propose(models.params, key, root, path)
-    if not isinstance(out, (tuple, list)) or len(out) not in (3, 4):
+    if not isinstance(out, (tuple, list)) or len(out) not in (3, 4, 5):
         got = f"{len(out)} outputs" if isinstance(out, (tuple, list)) else type(out).__name__
         raise ValueError(
-            f"propose returned {got}; expected (edges, prob, done) or (edges, prob, done, valid)"
+            f"propose returned {got}; expected (edges, prob, done[, valid[, context]])"
         )
     b, p = path.length.shape[0], cfg.num_proposals
     edges, prob, done = out[:3]
@@ -283,18 +286,21 @@ def _propose(models: SearchModels, key, root, path: Path, cfg: SearchConfig):
     _check_shape("propose", "prob", prob, (b, p))
     _check_shape("propose", "done", done, (b, p))
     valid = jnp.ones((b, p), bool)
-    if len(out) == 4:
+    if len(out) >= 4:
         _check_shape("propose", "valid", out[3], (b, p), boolean=True)
         valid = out[3]
     prob = prob.astype(jnp.float32)
     valid = valid & jnp.isfinite(prob)
     prob = jnp.where(valid, jnp.clip(prob, 0.0, 1.0), 0.0)
-    return edges.astype(jnp.int32), prob, done.astype(bool), valid
+    context = out[4] if len(out) == 5 else None
+    return edges.astype(jnp.int32), prob, done.astype(bool), valid, context
 
 
-def _predict(models: SearchModels, root, path: Path, edge, cfg: SearchConfig):
-    """(nodes, failure, the children's values or None where predict gives none)."""
-    out = models.predict(models.params, root, path, edge)
+def _predict(models: SearchModels, root, path: Path, edge, cfg: SearchConfig, context, leaf):
+    """(nodes, failure, the children's values or None where predict gives none); propose's
+    context, if any, goes back with the leaf (propose row) of each child."""
+    extra = () if context is None else (context, leaf)
+    out = models.predict(models.params, root, path, edge, *extra)
     if not isinstance(out, (tuple, list)) or len(out) not in (2, 3):
         got = f"{len(out)} outputs" if isinstance(out, (tuple, list)) else type(out).__name__
         raise ValueError(f"predict returned {got}; expected (node, failure[, value])")
