@@ -15,7 +15,8 @@ calls after a compiling and a warm-up call). Regret: `eval.planning` against lev
 ground truth; a plan that follows no path of its configuration is executed as it stands
 by the scripted operators (--n fresh episodes, --engine).
 
-The result file keeps one entry per family (a run replaces its family's entry).
+The result file keeps one entry per family (a run replaces its family's entry), each
+with the commit, date and device of the run that made it (`run_info`).
 """
 
 from __future__ import annotations
@@ -140,8 +141,11 @@ def main(argv=None) -> int:
     }
     out = Path(args.out)
     old = json.loads(out.read_text()) if out.exists() else {}
-    families = [f for f in old.get("families", []) if f["family"] != task.name] + [entry]
-    result = {**run_info(), "families": families}
+    info = run_info()
+    # each family's entry keeps the stamp of the run that made it
+    entry["run_info"] = {k: info.get(k) for k in ("git", "date", "device", "versions")}
+    kept = [f for f in old.get("families", []) if f["family"] != task.name]
+    result = {**info, "families": kept + [entry]}
     write_result(out, result, complete=True)
     print(
         f"{task.name}: one problem at K={args.k} {1e3 * timing.median_s:.0f} ms (median of "
