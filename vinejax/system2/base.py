@@ -157,8 +157,10 @@ class Plan:
 #   history to predict the node can give it for less than another call). Where propose
 #   gave a context, predict also gets it and, per child, the propose row (leaf) whose
 #   path it extends: path[i] is propose's path[leaf[i]].
-ProposeFn = Callable[[Any, jax.Array, SearchRoot, Path], tuple[jax.Array, ...]]
-PredictFn = Callable[[Any, SearchRoot, Path, jax.Array], tuple[jax.Array, ...]]
+# value(params, root, path[N]) -> float[N] in [0, 1]
+#   V(last node | z, l, s0): the success probability of each path's last node.
+ProposeFn = Callable[[Any, jax.Array, SearchRoot, Path], tuple[Any, ...]]
+PredictFn = Callable[..., tuple[jax.Array, ...]]  # (params, root, path, edge[, context, leaf])
 ValueFn = Callable[[Any, SearchRoot, Path], jax.Array]
 
 

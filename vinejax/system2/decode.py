@@ -506,8 +506,8 @@ def node_slots(block: int) -> int:
 
 def continue_node(params, cfg: M.Config, state: M.DecodeState, logits, draft=None, block=4):
     """`decode_node`'s decoding from rows already fed their history: state with
-    `node_slots(block)` free slots (`node_slots(1)` without a draft), logits float[n, V] at the last token.
-    Returns (node int[n, L], V at its `</node>` float[n], calls int32[])."""
+    `node_slots(block)` free slots (`node_slots(1)` without a draft), logits float[n, V]
+    at the last token. Returns (node int[n, L], V at its `</node>` float[n], calls int32[])."""
     n, length = logits.shape[0], text.NODE_LEN
     if draft is None or block <= 1:
         return _one_token_a_call(params, cfg, state, logits)
