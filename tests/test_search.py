@@ -289,6 +289,19 @@ def test_reference_comparison_exercises_branching_terminals_and_failures():
     assert np.any(childless)  # leaves expanded with every proposal out-scored or invalid
 
 
+def assert_same_search(plain, given, seed: int, cfg, dfs: bool):
+    """The plans and trees of two models on the same hashed problems are identical.
+    Returns the problems (roots, params, keys)."""
+    rng = np.random.default_rng(seed)
+    roots, params = hash_roots(rng), salts(rng)
+    keys = KEYS[:PROBLEMS]
+    want = run(with_params(plain, params), roots, keys, cfg, dfs=dfs)
+    got = run(with_params(given, params), roots, keys, cfg, dfs=dfs)
+    for a, b in zip(jax.tree.leaves(want), jax.tree.leaves(got), strict=True):
+        np.testing.assert_array_equal(a, b)
+    return roots, params, keys
+
+
 def test_values_that_predict_gives_replace_the_value_calls_for_children():
     """A predict that also returns V of the extended paths, with a value call that is
     wrong past the root: the same trees as the plain models, so V came from predict."""
@@ -304,13 +317,7 @@ def test_values_that_predict_gives_replace_the_value_calls_for_children():
         return jnp.where(path.length == 0, plain.value(params, root, path), jnp.nan)
 
     given = SearchModels(propose=plain.propose, predict=predict, value=value)
-    rng = np.random.default_rng(3)
-    roots, params = hash_roots(rng), salts(rng)
-    keys = KEYS[:PROBLEMS]
-    want = run(with_params(plain, params), roots, keys, cfg, dfs=dfs)
-    got = run(with_params(given, params), roots, keys, cfg, dfs=dfs)
-    for a, b in zip(jax.tree.leaves(want), jax.tree.leaves(got), strict=True):
-        np.testing.assert_array_equal(a, b)
+    roots, params, keys = assert_same_search(plain, given, 3, cfg, dfs)
     with pytest.raises(ValueError, match="predict returned 4 outputs"):
         bad = lambda params, root, path, edge: (*predict(params, root, path, edge), None)
         run(with_params(dataclasses.replace(given, predict=bad), params), roots, keys, cfg)
@@ -335,13 +342,7 @@ def test_the_context_propose_gives_comes_back_to_predict_with_each_childs_leaf()
         return plain.predict(params, root, blank, edge)
 
     given = dataclasses.replace(plain, propose=propose, predict=predict)
-    rng = np.random.default_rng(4)
-    roots, params = hash_roots(rng), salts(rng)
-    keys = KEYS[:PROBLEMS]
-    want = run(with_params(plain, params), roots, keys, cfg, dfs=dfs)
-    got = run(with_params(given, params), roots, keys, cfg, dfs=dfs)
-    for a, b in zip(jax.tree.leaves(want), jax.tree.leaves(got), strict=True):
-        np.testing.assert_array_equal(a, b)
+    roots, params, keys = assert_same_search(plain, given, 4, cfg, dfs)
     with pytest.raises(ValueError, match="propose returned 6 outputs"):
         bad = lambda *a: (*propose(*a), None)
         run(with_params(dataclasses.replace(given, propose=bad), params), roots, keys, cfg)

@@ -840,55 +840,40 @@ def test_a_leaf_is_worth_its_v_or_p_done_times_the_survival_of_its_edges():
     np.testing.assert_allclose(v, np.array(want), rtol=1e-5)
 
 
-def test_predict_gives_the_value_that_value_gives_the_extended_path():
-    """From the root and from a pushed leaf, after a push and after `<done>` (and through
-    the search's own `extend_paths`)."""
+def test_predict_gives_greedy_nodes_and_the_values_value_gives_after_proposes_prefill():
+    """Children of two leaves (the root, a pushed leaf) by a push and by `<done>`. Predict
+    after propose's prefill of the leaves (each child's edge fed after its leaf's cached
+    path) gives the node that one-token greedy decoding after a prefill of the whole
+    history gives (after `<done>`, the parent), the value that `value` gives the extended
+    path (through the search's own `extend_paths`), and what predict gives on its own."""
     root, path = _problem(N0)
     push = jnp.asarray(_tokens("<edge> push box </edge>", text.EDGE_LEN))
     done = jnp.asarray(_tokens("<edge> <done> </edge>", text.EDGE_LEN))
     pushed = extend_paths(path, push[None], path.nodes[:, 0], jnp.array([1]))
-    paths = jax.tree.map(lambda *a: jnp.concatenate(a), path, path, pushed, pushed)
+    leaves = jax.tree.map(lambda *a: jnp.concatenate(a), path, pushed)
+    leaf = jnp.array([0, 0, 1, 1])
+    parents = jax.tree.map(lambda x: x[leaf], leaves)
     edges = jnp.stack([push, done, push, done])
     models = _MODELS["drawer"]
 
-    def both(params):
-        node, _, value = models.predict(params, root, paths, edges)
-        child = extend_paths(paths, edges, node, jnp.arange(4) + 2)
-        return value, models.value(params, root, child)
-
-    given, want = jax.jit(both)(model_params())
-    assert np.ptp(np.asarray(want)) > 1e-3  # four different leaves
-    np.testing.assert_allclose(given, want, rtol=1e-5, atol=1e-6)
-
-
-def test_predict_after_proposes_prefill_gives_greedy_decoding_of_the_whole_history():
-    """Children of two leaves (the root, a pushed leaf) predicted from propose's prefill,
-    each child's edge fed after its leaf's cached path: the node that one-token greedy
-    decoding after a prefill of the whole history (path + edge) gives, and the node,
-    failure and value that predict gives on its own."""
-    root, path = _problem(N0)
-    push = jnp.asarray(_tokens("<edge> push box </edge>", text.EDGE_LEN))
-    pushed = extend_paths(path, push[None], path.nodes[:, 0], jnp.array([1]))
-    leaves = jax.tree.map(lambda *a: jnp.concatenate(a), path, pushed)
-    leaf, j = jnp.array([0, 0, 1, 1]), jnp.array([0, 1, 1, 0])
-    models = _MODELS["drawer"]
-
     def run(params):
-        edges, _, _, _, prefilled = models.propose(params, None, root, leaves)
-        parents = jax.tree.map(lambda x: x[leaf], leaves)
-        edge = edges[leaf, j]
+        prefilled = models.propose(params, None, root, leaves)[4]
+        shared = models.predict(params, root, parents, edges, prefilled, leaf)
+        child = extend_paths(parents, edges, shared[0], jnp.arange(4) + 2)
         rows = lambda x: jnp.broadcast_to(x, (4, x.shape[-1]))
-        body = D.path_body(parents, edge)
+        body = D.path_body(parents, edges)
         greedy = D.decode_node(params, CFG, rows(root.instruction), rows(root.state), body)
-        shared = models.predict(params, root, parents, edge, prefilled, leaf)
-        return edge, greedy.node, shared, models.predict(params, root, parents, edge)
+        alone = models.predict(params, root, parents, edges)
+        return shared, greedy.node, models.value(params, root, child), alone
 
-    edge, greedy, shared, alone = jax.jit(run)(model_params())
-    assert (edge[0] != edge[1]).any() and (edge[2] != edge[3]).any()  # two edges a leaf
-    np.testing.assert_array_equal(shared[0], greedy)
-    np.testing.assert_array_equal(shared[0], alone[0])
-    np.testing.assert_array_equal(shared[1], alone[1])
-    np.testing.assert_allclose(shared[2], alone[2], rtol=1e-5, atol=1e-6)
+    (node, failure, value), greedy, want, alone = jax.jit(run)(model_params())
+    np.testing.assert_array_equal(node[::2], greedy[::2])
+    np.testing.assert_array_equal(node[1::2], np.asarray(path.nodes[:, 0]).repeat(2, 0))
+    assert np.ptp(np.asarray(want)) > 1e-3  # four different leaves
+    np.testing.assert_allclose(value, want, rtol=1e-5, atol=1e-6)
+    np.testing.assert_array_equal(node, alone[0])
+    np.testing.assert_array_equal(failure, alone[1])
+    np.testing.assert_allclose(value, alone[2], rtol=1e-5, atol=1e-6)
 
 
 # ----------------------------------------------------------------------------- search
