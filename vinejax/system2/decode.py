@@ -641,6 +641,13 @@ def fit_context(cfg: M.Config, body: jax.Array):
     return compacted, where, jnp.sum(body != text.PAD, 1) > cfg.max_len
 
 
+def _edge_ends_in_body(edges, node_len: int, where):
+    """int[n, D]: where each edge's `</edge>` of a fixed-slot body went in its fitted body
+    (`fit_context`'s where [n, T]); 0 for edge slots past the path."""
+    ends = jnp.clip(M.fixed_edge_ends(edges, node_len), 0, where.shape[1] - 1)
+    return jnp.maximum(jnp.take_along_axis(where, ends, 1), 0)
+
+
 @pytree_dataclass
 class LeafPrefill:
     """Paths run into the KV cache, as propose hands them to predict (its `context`).
@@ -661,8 +668,7 @@ def prefill_paths(params, cfg: M.Config, instruction, s0, path: Path, extra: int
     """(LeafPrefill with `extra` free slots, Heads at each path's last token [n])."""
     fixed = path_body(path)
     body, where, overflow = fit_context(cfg, fixed)
-    ends = jnp.clip(M.fixed_edge_ends(path.edges, path.nodes.shape[-1]), 0, fixed.shape[1] - 1)
-    read = jnp.maximum(jnp.take_along_axis(where, ends, 1), 0)  # the same tokens in body
+    read = _edge_ends_in_body(path.edges, path.nodes.shape[-1], where)
     state, last, at = M.prefill(params, cfg, instruction, s0, body, extra, read)
     visible = jnp.sum(fixed != text.PAD, 1)
     return LeafPrefill(state, at.failure, visible, overflow, extra), last
@@ -740,11 +746,12 @@ def search_models(
     def predict(params, root: SearchRoot, path: Path, edge, leaves=None, leaf=None):
         n, e = edge.shape
         slots = e + node_slots(draft_block)
-        if leaves is None:  # called on its own: prefill the paths here
+        if leaves is None:  # called on its own: prefill the paths here, a row a child
             leaves, _ = prefill_paths(params, cfg, *rows(root, n), path, slots)
-            leaf = jnp.arange(n)
-        state = M.add_free_slots(leaves.state, slots - leaves.free)
-        state, h = M.decode_block(params, cfg, M.take_rows(state, leaf), edge)
+            leaf, state = jnp.arange(n), leaves.state
+        else:
+            state = M.take_rows(M.add_free_slots(leaves.state, slots - leaves.free), leaf)
+        state, h = M.decode_block(params, cfg, state, edge)
         # The edge's heads are those `value` reads on the child's path besides V at the
         # child's `</node>`, which the node's decoding reads: the failure logit at its
         # `</edge>` (the last token, whose logits begin the node) and P(<done>) at `<edge>`.
@@ -795,8 +802,7 @@ def search_models(
         edge_open = jnp.argmax((body != text.PAD) & (t > node_end[:, None]), 1)
         rows_ = jnp.arange(n)
         p_done = jax.nn.softmax(heads.logits[rows_, edge_open])[:, text.DONE_TOKEN]
-        ends = jnp.clip(M.fixed_edge_ends(edges, path.nodes.shape[-1]), 0, fixed.shape[1] - 1)
-        ends = jnp.maximum(jnp.take_along_axis(where, ends, 1), 0)  # the same tokens in body
+        ends = _edge_ends_in_body(edges, path.nodes.shape[-1], where)
         return _leaf_worth(
             jnp.where(done, p_done, heads.value[rows_, node_end]),
             heads.failure[rows_[:, None], ends],
