@@ -163,7 +163,7 @@ def mctx_search(models: SearchModels, cfg: SearchConfig):
             lambda r, p, kk: jax.tree.map(lambda y: y[0], models.propose(params, kk, r, one(p))[:4])
         )(roots, path, keys)
         edges, prob, done = out[:3]
-        valid = (out[3] if len(out) >= 4 else True) & jnp.isfinite(prob)
+        valid = (out[3] if len(out) == 4 else True) & jnp.isfinite(prob)
         logits = jnp.where(valid, jnp.log(jnp.clip(prob, 0.0, 1.0) + 1e-9), -1e9)
         return edges, logits, done, valid
 

@@ -3,9 +3,9 @@
 One round of `vinejax.system2.search` makes up to three model calls per problem: propose
 over its B selected leaves (a prefill, then a constrained beam search of EDGE_LEN steps),
 predict over the B K kept children (each edge fed after its leaf's prefill, then greedy
-node decoding of up to NODE_LEN steps) and
-value over the same children (one full forward pass), unless predict gives their values
-(the trained model's does: then round_ms leaves value out, timed here all the same).
+node decoding of up to NODE_LEN steps) and value over the same children (one full
+forward pass), unless predict gives their values (the trained model's does: then
+round_ms leaves value out, timed here all the same).
 Each is jitted and vmapped over P problems on its own and timed at the first round's
 shapes (the roots' B = 2 leaves, K = 3 children each); the fixed-slot bodies give every
 round the same shapes, so a search of M rounds costs about M times the row's round_ms
@@ -58,8 +58,9 @@ def time_round(models, params, held_out, problems: int, budget_s: float) -> dict
     parents = jax.tree.map(lambda x: x[:, leaf], paths)
     edge = proposed[0][:, leaf, rank]
     # as the search calls it: with propose's context where it gives one
-    context = tuple(proposed[4:]) + ((leaf,) if len(proposed) == 5 else ())
-    predict = jax.jit(jax.vmap(models.predict, (None, 0, 0, 0) + (0, None)[: len(context)]))
+    context = (proposed[4], leaf) if len(proposed) == 5 else ()
+    axes = (None, 0, 0, 0) + ((0, None) if context else ())
+    predict = jax.jit(jax.vmap(models.predict, axes))
     predict_args = (params, roots, parents, edge, *context)
     predicted = predict(*predict_args)
     ids = jnp.arange(FRONTIER * WIDTH) + 1
