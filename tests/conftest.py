@@ -1,10 +1,12 @@
-"""Test-wide setup: one CPU core for XLA (MJX deadlock guard) and the persistent
-compilation cache, via vinejax.runtime (set VINEJAX_PIN=0 to opt out of pinning); the
-order in which pytest-xdist hands out the test files."""
+"""Test-wide setup: one CPU core for XLA (MJX deadlock guard), the persistent
+compilation cache and XLA:CPU settings that compile fast (`runtime.QUICK_COMPILE_FLAGS`:
+most of a cold run is compiling; MJX programs take `runtime.MJX_COMPILER_OPTIONS`),
+via vinejax.runtime (set VINEJAX_PIN=0 to opt out of pinning); the order in which
+pytest-xdist hands out the test files."""
 
 from vinejax import runtime
 
-runtime.configure()
+runtime.configure(quick_compile=True)
 
 # The longest files first (cold compile cache, this 2-core machine, 2026-12-17: seconds
 # per file), so that the short ones even out the workers' ends. pytest-xdist hands out

@@ -11,6 +11,7 @@ import dataclasses
 import jax
 import numpy as np
 
+from vinejax import runtime
 from vinejax.data import collect, datasets, segment
 
 
@@ -29,9 +30,10 @@ class Pair:
     c: Run
 
 
-def run(task, params, schedule: collect.Schedule, key) -> Run:
+def run(task, params, schedule: collect.Schedule, key, compiler_options=None) -> Run:
     args = schedule.rollout_inputs(key)
-    outcome, traj = collect.rollout(task, params, *args, n_steps=params.max_steps, record=True)
+    lowered = collect.rollout.lower(task, params, *args, n_steps=params.max_steps, record=True)
+    outcome, traj = lowered.compile(compiler_options)(params, *args)
     record = datasets.episodes_from_rollout(task, traj, outcome, schedule.meta())
     seg = segment.segment_batch(task, traj.obs, traj.action, traj.done, outcome.success)
     return Run(jax.tree.map(np.asarray, outcome), jax.tree.map(np.asarray, traj), record, seg)
@@ -41,7 +43,8 @@ def pair(task, n: int, configs, key=jax.random.key(0), hidden=None) -> Pair:
     """hidden: fixed hidden variation (make_params' hidden) for both engines."""
     schedule = collect.balanced_schedule(task, n, configs)
     c = run(task, task.make_params(engine="c", threads=1, hidden=hidden), schedule, key)
-    mjx = run(task, task.make_params(engine="mjx", hidden=hidden), schedule, key)
+    mjx_params = task.make_params(engine="mjx", hidden=hidden)
+    mjx = run(task, mjx_params, schedule, key, runtime.MJX_COMPILER_OPTIONS)
     return Pair(schedule, mjx, c)
 
 

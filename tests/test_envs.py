@@ -10,6 +10,7 @@ import mujoco
 import numpy as np
 import pytest
 
+from vinejax import runtime
 from vinejax.envs import base, camera, plug, robot
 from vinejax.types import replace
 
@@ -132,7 +133,8 @@ def batch(params):
     ids = base.config_ids(params, plug.CONFIG_NAMES)
     keys = jax.random.split(jax.random.key(0), N_CONFIGS)
     step_auto = jax.jit(
-        jax.vmap(base.auto_reset(plug.reset, plug.step), in_axes=(None, 0, 0, 0, 0))
+        jax.vmap(base.auto_reset(plug.reset, plug.step), in_axes=(None, 0, 0, 0, 0)),
+        compiler_options=runtime.MJX_COMPILER_OPTIONS,
     )
     shapes = jax.eval_shape(jax.vmap(plug.reset, in_axes=(None, 0, 0)), params, keys, ids)
     blank = jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), shapes)

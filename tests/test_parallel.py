@@ -318,7 +318,7 @@ def test_sharded_search_passes_each_problem_its_own_key(search_check):
 
 @pytest.fixture(scope="module")
 def rollout_check():
-    # Two MJX compiles (8 episodes, and 1 per device): minutes on this CPU.
+    # Two rollout compiles (8 episodes, and 1 per device) in a fresh process.
     return run_check("rollout", timeout=880)
 
 

@@ -17,17 +17,36 @@ import sys
 
 _MJX_NOISE = ("Failed to import warp:", "Failed to import mujoco_warp:")
 
+# XLA:CPU settings for programs that are compiled far more often than they run (tests).
+# LLVM at O0, measured with jaxlib 0.10.2 on a 2-core machine and a cold compile cache:
+# tests/test_nn.py and test_search.py in 103 s against 133 s at XLA's default (O3); the C
+# engine's 3-episode drawer rollout compiles in 7.5 s against 10.0 s and runs in 0.8 s
+# against 0.7 s. MJX's physics runs many times slower at O0 (the same rollout under MJX,
+# compiled and run for 20 control steps, had not finished after 4 minutes, against 107 s
+# and 4 s at O3), so in such a process MJX programs compile at XLA's own level
+# (MJX_COMPILER_OPTIONS). Faster settings were rejected: the MLIR fusion
+# emitters off as well (59 s) makes two programs round one observation differently, which
+# a stored episode's bit-exact replay catches; the emitters off at O1 or O3 compiles some
+# transformer programs for minutes.
+QUICK_COMPILE_FLAGS = ("--xla_backend_optimization_level=0",)
+MJX_COMPILER_OPTIONS = {"xla_backend_optimization_level": 3}  # XLA's default
+
 
 def _has_gpu() -> bool:
     return os.path.exists("/dev/nvidia0") or os.environ.get("JAX_PLATFORMS", "") not in ("", "cpu")
 
 
-def configure(pin_cpu: bool | None = None, cache_dir: str | None = None) -> None:
+def configure(
+    pin_cpu: bool | None = None, cache_dir: str | None = None, quick_compile: bool = False
+) -> None:
     """Pins to one core on CPU-only machines (VINEJAX_PIN=0 disables) and enables the cache.
 
     Under `pytest -n N` each worker pins to its own core, so test files run in parallel
     without any process using two XLA threads. Entry points that step no physics
-    (training, inspection, System 2's evaluation without level 2) pass pin_cpu=False and keep every core."""
+    (training, inspection, System 2's evaluation without level 2) pass pin_cpu=False and keep every core.
+
+    quick_compile: adds QUICK_COMPILE_FLAGS to XLA_FLAGS (this process and its children)
+    where XLA_FLAGS does not set those flags already."""
     if pin_cpu is None:
         pin_cpu = os.environ.get("VINEJAX_PIN", "1") != "0" and not _has_gpu()
     if pin_cpu and hasattr(os, "sched_setaffinity"):
@@ -40,6 +59,11 @@ def configure(pin_cpu: bool | None = None, cache_dir: str | None = None) -> None
         worker = os.environ.get("PYTEST_XDIST_WORKER", "")
         index = int(worker[2:]) if worker[2:].isdigit() else 0
         os.sched_setaffinity(0, {cores[index % len(cores)]})
+    if quick_compile:
+        flags = os.environ.get("XLA_FLAGS", "").split()
+        given = {f.split("=")[0] for f in flags}
+        flags += [f for f in QUICK_COMPILE_FLAGS if f.split("=")[0] not in given]
+        os.environ["XLA_FLAGS"] = " ".join(flags)
     import jax  # after pinning: XLA sizes its thread pool from the affinity mask
 
     cache = cache_dir or os.environ.get(
