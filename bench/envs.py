@@ -17,7 +17,8 @@ Side by side in one run:
   the same states (`mujoco.rollout`, the same substeps with the control held: what the
   C engine could at best reach; timed in alternation with the C engine, one run of each
   per repeat, and `fraction_of_raw` is the median of the per-repeat ratios), and MJX on
-  the same CPU at `--mjx-batches` with the same protocol. Writes bench/results/env_c.json.
+  the same CPU at `--mjx-batches` with the same protocol, compiled with XLA's defaults and
+  without XLA:CPU's fusion emitters (`--mjx-xla`). Writes bench/results/env_c.json.
 - `--engine mjx` (accelerators): MJX at `--batches`, and a C-engine reference row on the
   host's cores in the same run. With `--physics`, each row also times MJX's physics alone
   on the same states (the control held, no operator or task code), in alternation with
@@ -49,6 +50,17 @@ from vinejax.data import collect
 from vinejax.envs import base, drawer, engine, plug, robot
 
 TASKS = {"plug": plug, "drawer": drawer}
+# MJX-on-CPU compiler options: XLA's defaults, and XLA:CPU's MLIR fusion emitters off at
+# LLVM O1, which runs MJX's physics about 12x faster on these CPUs (a 3-episode drawer
+# rollout: 1.0 s against 12.5 s for 60 control steps) but not alike: that rollout's Leave
+# episode, stalled against the box at the close, diverges there and not at the defaults.
+MJX_XLA = {
+    "default": None,
+    "no-fusion-emitters": {
+        "xla_cpu_use_fusion_emitters": False,
+        "xla_backend_optimization_level": 1,
+    },
+}
 
 
 # collect.simulate's loop returning the states (its outcome alone drops them); n_steps is
@@ -56,33 +68,43 @@ TASKS = {"plug": plug, "drawer": drawer}
 simulate = jax.jit(collect.run_episodes, static_argnums=0)
 
 
-def start_batch(task, params, batch: int, warmup_steps: int, seed: int = 0):
-    """(state [B], operator [B]) of a balanced batch, `warmup_steps` into its episodes."""
+def start_batch(task, params, batch: int, seed: int = 0, compiler_options=None):
+    """(state [B], operator [B]) of a balanced batch at its episodes' start."""
     sched = collect.balanced_schedule(task, batch)
     idx = np.arange(batch) % len(sched)
-    start = jax.jit(jax.vmap(lambda *a: collect._start(task, params, *a)))
-    state, op = start(
+    start = jax.jit(
+        jax.vmap(lambda *a: collect._start(task, params, *a)), compiler_options=compiler_options
+    )
+    return start(
         jax.random.split(jax.random.key(seed), batch),
         jnp.asarray(sched.config_ids[idx]),
         collect.ops.profile_batch(jnp.asarray(sched.profile_ids[idx])),
         jnp.asarray(sched.plans[idx]),
         jnp.asarray(sched.plan_lens[idx]),
     )
-    return simulate(task, params, state, op, jnp.int32(warmup_steps))
 
 
 def time_engine(
-    task, params, batch: int, steps: int, warmup_steps: int, repeats: int, partner=None
+    task,
+    params,
+    batch: int,
+    steps: int,
+    warmup_steps: int,
+    repeats: int,
+    partner=None,
+    compiler_options=None,
 ) -> tuple[dict, tuple, tuple | None]:
     """One row: the operator-in-the-loop continuation of a mid-episode batch.
 
     partner(state, op) -> a zero-argument callable: another workload on the same episodes,
-    timed in alternation with this one (`measure`'s between). Returns (row, (state, op),
-    (the partner's callable, its timed runs) or None)."""
-    state, op = start_batch(task, params, batch, warmup_steps)
+    timed in alternation with this one (`measure`'s between). compiler_options: XLA's, for
+    the batch's programs. Returns (row, (state, op), (the partner's callable, its timed
+    runs) or None)."""
+    state, op = start_batch(task, params, batch, compiler_options=compiler_options)
     t = time.perf_counter()
-    compiled = simulate.lower(task, params, state, op, jnp.int32(steps)).compile()
+    compiled = simulate.lower(task, params, state, op, jnp.int32(steps)).compile(compiler_options)
     compile_s = time.perf_counter() - t
+    state, op = compiled(params, state, op, jnp.int32(warmup_steps))  # n_steps is traced
     fn = lambda s, o: compiled(params, s, o, jnp.int32(steps))
     other = None if partner is None else partner(state, op)
     timing = measure(fn, state, op, repeats=repeats, budget_s=120.0, between=other)
@@ -109,6 +131,7 @@ def time_engine(
             ),
             **timing.to_json(),
             "compile_s": compile_s,  # lower + compile of the timed program (warm-up reused it)
+            "compiler_options": compiler_options,
         },
         (state, op),
         None if other is None else (other, list(timing.between_s)),
@@ -240,11 +263,14 @@ def bench_c(args, tasks) -> None:
     for name in tasks:
         task = TASKS[name]
         mjx_rows = []
-        for b in args.mjx_batches:
+        for b, xla in [(b, x) for b in args.mjx_batches for x in args.mjx_xla]:
             params = task.make_params(engine="mjx")
-            row, _, _ = time_engine(task, params, b, args.mjx_steps, args.warmup_steps, 3)
-            mjx_rows.append({"task": name, "engine": "mjx", "threads": 1, **row})
-            print_row(f"{name} mjx-on-cpu", mjx_rows[-1])
+            options = MJX_XLA[xla]
+            row, _, _ = time_engine(
+                task, params, b, args.mjx_steps, args.warmup_steps, 3, compiler_options=options
+            )
+            mjx_rows.append({"task": name, "engine": "mjx", "threads": 1, "xla": xla, **row})
+            print_row(f"{name} mjx-on-cpu ({xla})", mjx_rows[-1])
             result["rows"].append(mjx_rows[-1])
             write_result(out, result)
         best_mjx = max(mjx_rows, key=lambda r: r["ctrl_steps_per_s"]) if mjx_rows else None
@@ -273,11 +299,12 @@ def bench_c(args, tasks) -> None:
                 "fraction_of_raw_per_repeat": fractions,
             }
             same = [r for r in mjx_rows if r["batch"] == batch]
-            if same:  # MJX on this CPU at the same batch, same protocol
-                row["vs_mjx_cpu_same_batch"] = row["ctrl_steps_per_s"] / same[0]["ctrl_steps_per_s"]
+            if same:  # MJX on this CPU at the same batch, same protocol, its best XLA options
+                best_same = max(r["ctrl_steps_per_s"] for r in same)
+                row["vs_mjx_cpu_same_batch"] = row["ctrl_steps_per_s"] / best_same
             if best_mjx:
                 row["mjx_cpu_best"] = {
-                    k: best_mjx[k] for k in ("batch", "ctrl_steps_per_s", "compile_s")
+                    k: best_mjx[k] for k in ("batch", "xla", "ctrl_steps_per_s", "compile_s")
                 }
                 row["vs_mjx_cpu_best"] = row["ctrl_steps_per_s"] / best_mjx["ctrl_steps_per_s"]
             print_row(f"{name} c x{threads}", row)
@@ -356,6 +383,11 @@ def main():
         help="--engine mjx: also time MJX's physics alone on the same episodes",
     )
     ap.add_argument("--mjx-batches", default="16,64", help="MJX-on-CPU batches (--engine c)")
+    ap.add_argument(
+        "--mjx-xla",
+        default="default,no-fusion-emitters",
+        help="MJX-on-CPU compiler options (--engine c): MJX_XLA's names",
+    )
     ap.add_argument("--steps", type=int, default=40, help="timed control steps per call")
     ap.add_argument("--mjx-steps", type=int, default=5, help="timed steps of MJX on a CPU")
     ap.add_argument("--warmup-steps", type=int, default=100, help="steps into the episodes")
@@ -367,6 +399,9 @@ def main():
     parse = lambda s: [int(b) for b in s.split(",") if b]
     args.batches, args.mjx_batches = parse(args.batches), parse(args.mjx_batches)
     args.c_batches = parse(args.c_batches)
+    args.mjx_xla = [x for x in args.mjx_xla.split(",") if x]
+    if unknown := set(args.mjx_xla) - set(MJX_XLA):
+        ap.error(f"unknown --mjx-xla {sorted(unknown)}; valid: {', '.join(MJX_XLA)}")
     if args.quick:
         args.batches, args.c_batches, args.c_batch = [4], [8], 8
         args.mjx_batches, args.steps, args.warmup_steps, args.repeats = [], 5, 5, 3
