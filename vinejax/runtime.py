@@ -60,10 +60,9 @@ def configure(
         index = int(worker[2:]) if worker[2:].isdigit() else 0
         os.sched_setaffinity(0, {cores[index % len(cores)]})
     if quick_compile:
-        flags = os.environ.get("XLA_FLAGS", "").split()
-        given = {f.split("=")[0] for f in flags}
-        flags += [f for f in QUICK_COMPILE_FLAGS if f.split("=")[0] not in given]
-        os.environ["XLA_FLAGS"] = " ".join(flags)
+        os.environ["XLA_FLAGS"] = with_xla_flags(
+            os.environ.get("XLA_FLAGS", ""), QUICK_COMPILE_FLAGS
+        )
     import jax  # after pinning: XLA sizes its thread pool from the affinity mask
 
     cache = cache_dir or os.environ.get(
@@ -73,6 +72,13 @@ def configure(
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
     jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
     quiet_mjx_import()
+
+
+def with_xla_flags(xla_flags: str, defaults) -> str:
+    """XLA_FLAGS `xla_flags` with each of `defaults` ("--name=value") it does not set."""
+    flags = xla_flags.split()
+    given = {f.split("=")[0] for f in flags}
+    return " ".join(flags + [f for f in defaults if f.split("=")[0] not in given])
 
 
 def quiet_mjx_import() -> None:
