@@ -11,4 +11,3 @@ def test_quick_compile_flags_fill_in_only_what_xla_flags_leaves_unset():
         "--xla_force_host_platform_device_count=8 --xla_backend_optimization_level=2"
         " --xla_cpu_enable_fast_math=false"
     )
-
