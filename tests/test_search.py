@@ -348,6 +348,48 @@ def test_the_context_propose_gives_comes_back_to_predict_with_each_childs_leaf()
         run(with_params(dataclasses.replace(given, propose=bad), params), roots, keys, cfg)
 
 
+def test_unrolled_rounds_bound_their_paths_and_grow_the_fori_loop_trees():
+    """SearchConfig.unroll: the fori loop's trees, and every model call of a round gets a
+    bound on its paths (`Path.max_length`: the round, at most the depth limit; one more
+    for the children) that holds, with `<pad>` in every slot past it. The models break
+    (NaN probabilities, failures, NaN values) where a bound does not hold, so a wrong
+    bound would change the trees."""
+    cfg, _, dfs = HASH["full"]
+    plain = _JAX_MODELS["full"]
+    bounds = {"propose": [], "predict": [], "value": []}
+
+    def holds(call, path):
+        bounds[call].append(path.max_length)  # at trace time: one entry a call site
+        within = path.length <= path.max_length
+        blank = jnp.all(path.nodes[:, path.max_length + 1 :] == 0, (1, 2))
+        return within & blank & jnp.all(path.edges[:, path.max_length :] == 0, (1, 2))
+
+    def propose(params, key, root, path):
+        edges, prob, done, valid = plain.propose(params, key, root, path)
+        return edges, jnp.where(holds("propose", path)[:, None], prob, jnp.nan), done, valid
+
+    def predict(params, root, path, edge):
+        node, failure = plain.predict(params, root, path, edge)
+        return node, failure | ~holds("predict", path)
+
+    def value(params, root, path):
+        return jnp.where(holds("value", path), plain.value(params, root, path), jnp.nan)
+
+    rng = np.random.default_rng(5)
+    roots, params = hash_roots(rng), salts(rng)
+    want = run(with_params(plain, params), roots, KEYS[:PROBLEMS], cfg)
+    given = SearchModels(propose, predict, value, params)
+    got = run(given, roots, KEYS[:PROBLEMS], dataclasses.replace(cfg, unroll=True))
+    for a, b in zip(jax.tree.leaves(want), jax.tree.leaves(got), strict=True):
+        np.testing.assert_array_equal(a, b)
+    assert cfg.iterations == 5 and cfg.depth == 3
+    assert bounds == {
+        "propose": [0, 1, 2, 2, 2],
+        "predict": [0, 1, 2, 2, 2],
+        "value": [0, 1, 2, 3, 3, 3],
+    }
+
+
 # ----------------------------------------------------------------------------- invariants
 
 

@@ -876,6 +876,40 @@ def test_predict_gives_greedy_nodes_and_the_values_value_gives_after_proposes_pr
     np.testing.assert_allclose(value, alone[2], rtol=1e-5, atol=1e-6)
 
 
+def test_a_path_bound_changes_what_the_models_read_not_what_they_give():
+    """Leaves whose bound (`Path.max_length`, as an unrolled search's rounds set it) drops
+    their empty slots: propose, predict after its prefill, and value of the children give
+    what they give on the whole slots, which the context compacts (330 > CFG.max_len),
+    from a shorter prefill."""
+    root, path = _problem(N0)
+    push = jnp.asarray(_tokens("<edge> push box </edge>", text.EDGE_LEN))
+    done = jnp.asarray(_tokens("<edge> <done> </edge>", text.EDGE_LEN))
+    pushed = extend_paths(path, push[None], path.nodes[:, 0], jnp.array([1]))
+    leaves = jax.tree.map(lambda *a: jnp.concatenate(a), path, pushed)
+    leaf = jnp.array([0, 0, 1, 1])
+    edges = jnp.stack([push, done, push, done])
+    models = _MODELS["drawer"]
+
+    @jax.jit
+    def run(params, leaves):
+        proposed = models.propose(params, None, root, leaves)
+        parents = jax.tree.map(lambda x: x[leaf], leaves)
+        node, failure, value = models.predict(params, root, parents, edges, proposed[4], leaf)
+        child = extend_paths(parents, edges, node, jnp.arange(4) + 2)
+        assert child.max_length == (None if leaves.max_length is None else 2)
+        return proposed, (node, failure, value), models.value(params, root, child)
+
+    whole = run(model_params(), leaves)
+    bounded = run(model_params(), dataclasses.replace(leaves, max_length=1))
+    slots = lambda out: out[0][4].state.keys.shape[1]
+    assert slots(bounded) < slots(whole)
+    for want, got in zip(jax.tree.leaves(whole[1:]), jax.tree.leaves(bounded[1:])):
+        np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-6)
+    for want, got in zip(whole[0][:4], bounded[0][:4]):
+        np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-6)
+    assert np.ptp(np.asarray(whole[2])) > 1e-3  # four different children
+
+
 # ----------------------------------------------------------------------------- search
 
 

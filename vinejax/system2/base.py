@@ -35,7 +35,8 @@ class SearchConfig:
     variant: "full" (V from the value model), "tree" (V replaced by the LM confidence
       P(edge | parent) of the edge into a node), "chain" (frontier 1, width 1: one
       greedy edge per round, no branching).
-    unroll: unroll the M rounds (fewer device round trips at small batch, longer compile).
+    unroll: unroll the M rounds (fewer device round trips at small batch, longer compile);
+      each round then tells the models how deep its paths can be (`Path.max_length`).
     """
 
     iterations: int
@@ -113,12 +114,16 @@ class Path:
       `length` on are zeros.
     length: int[n], edges on the path (the depth of its last node).
     node_ids: int[n, D + 1], tree indices of n_0 .. n_length, -1 after.
+    max_length: a bound on `length` known when the search is traced (the rounds of an
+      unrolled search know how deep the tree can be), or None (D). A model may read only
+      the slots up to it: every slot after is `<pad>`.
     """
 
     nodes: jax.Array
     edges: jax.Array
     length: jax.Array
     node_ids: jax.Array
+    max_length: int | None = static_field(default=None)
 
 
 @pytree_dataclass

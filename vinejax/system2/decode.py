@@ -599,16 +599,17 @@ def _drafted(params, cfg: M.Config, state: M.DecodeState, logits, draft, block: 
 
 
 def path_body(path: Path, edge: jax.Array | None = None) -> jax.Array:
-    """int[n, T] fixed-slot body n_0 e_0 ... n_d of each path (and `edge` after n_d).
+    """int[n, T] fixed-slot body n_0 e_0 ... n_d of each path (and `edge` after n_d), up to
+    the node slot of `path.max_length` (D without one).
 
     Path slots past `length` hold zeros = `<pad>`, which the model does not see."""
     edges = jnp.concatenate([path.edges, jnp.zeros_like(path.edges[:, :1])], 1)
     if edge is not None:
         at = jnp.arange(edges.shape[1])[None, :, None] == path.length[:, None, None]
         edges = jnp.where(at, edge[:, None, :], edges)
-    nodes = path.nodes
-    b, n, _ = nodes.shape
-    pairs = jnp.concatenate([nodes, edges[:, :n]], -1).reshape(b, -1)
+    deepest = path.nodes.shape[1] - 1 if path.max_length is None else path.max_length
+    nodes, edges = path.nodes[:, : deepest + 1], edges[:, : deepest + 1]
+    pairs = jnp.concatenate([nodes, edges], -1).reshape(nodes.shape[0], -1)
     return pairs if edge is not None else pairs[:, : -edges.shape[-1]]
 
 
@@ -794,7 +795,8 @@ def search_models(
         edges = jnp.where(
             (jnp.arange(path.edges.shape[1]) < path.length[:, None])[..., None], path.edges, 0
         )
-        fixed = path_body(Path(nodes, edges, upto, path.node_ids))  # ... n_upto [<done>]
+        # ... n_upto [<done>]
+        fixed = path_body(Path(nodes, edges, upto, path.node_ids, path.max_length))
         body, where, overflow = fit_context(cfg, fixed)
         heads = M.apply_model(params, cfg, instruction, s0, body)
         t = jnp.arange(body.shape[1])

@@ -17,8 +17,9 @@ For one problem (`search_batch` vmaps over problems; jit the caller):
     run = jax.jit(search_batch, static_argnames="cfg")
     plans, trees = run(models, roots, jax.random.split(key, num_problems), cfg)
 
-The loop over rounds is a `lax.fori_loop`; nothing loops over nodes in Python. Every
-array has a static shape: the tree holds 1 + M * B * K nodes (`tree.py`).
+The loop over rounds is a `lax.fori_loop` (unrolled, `SearchConfig.unroll`, a Python
+loop whose rounds shape their model calls to the tree's depth so far); nothing loops over
+nodes in Python. Every array has a static shape: the tree holds 1 + M * B * K nodes (`tree.py`).
 
 Decisions where the paper's description leaves room (the stored copy of arXiv
 2512.03913 available while writing this held the abstract and introduction only, so the
@@ -191,17 +192,24 @@ def _search(models, root, key, cfg, order):
     _check_root(root, cfg)
     tree = init_tree(root.node, cfg.capacity, cfg.depth, cfg.edge_len)
     ids = jnp.zeros((1,), jnp.int32)
-    value = _evaluate(models, root, gather_paths(tree, ids), tree.prior[ids], cfg)
+    value = _evaluate(models, root, gather_paths(tree, ids, 0), tree.prior[ids], cfg)
     tree = backup(replace(tree, value=tree.value.at[0].set(value[0])), ids, value)
 
     keys = jax.random.split(key, cfg.iterations)
-    body = lambda m, tree: _round(models, root, keys[m], tree, cfg, order)
-    tree = lax.fori_loop(0, cfg.iterations, body, tree, unroll=cfg.iterations if cfg.unroll else 1)
+    if cfg.unroll:
+        # Round m's leaves are at depth <= m: each round's model calls read only the path
+        # slots that can hold tokens (shorter prefills and caches in the early rounds).
+        for m in range(cfg.iterations):
+            tree = _round(models, root, keys[m], tree, cfg, order, min(m, cfg.depth - 1))
+    else:
+        body = lambda m, tree: _round(models, root, keys[m], tree, cfg, order)
+        tree = lax.fori_loop(0, cfg.iterations, body, tree)
 
     return trace_plan(tree, plan_end(tree)), tree
 
 
-def _round(models, root, key, tree: Tree, cfg: SearchConfig, order: str) -> Tree:
+def _round(models, root, key, tree: Tree, cfg: SearchConfig, order: str, max_length=None) -> Tree:
+    """One round; max_length: a bound on the selected leaves' depth (`Path.max_length`)."""
     b, p, k = cfg.frontier, cfg.num_proposals, cfg.width  # B, J, K
     q = q_values(tree)
 
@@ -213,7 +221,7 @@ def _round(models, root, key, tree: Tree, cfg: SearchConfig, order: str) -> Tree
     selected = frontier[leaves]  # [B], False where fewer than B leaves are open
     expanded = tree.expanded.at[jnp.where(selected, leaves, tree.capacity)].set(True, mode="drop")
     tree = replace(tree, expanded=expanded)
-    path = gather_paths(tree, leaves)
+    path = gather_paths(tree, leaves, max_length)
 
     # Propose and score every valid (leaf, proposal) candidate; keep the best B * K.
     edges, prob, done, valid, context = _propose(models, key, root, path, cfg)

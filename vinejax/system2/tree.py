@@ -93,13 +93,14 @@ def backup(tree: Tree, ids: jax.Array, values: jax.Array) -> Tree:
     )
 
 
-def gather_paths(tree: Tree, ids: jax.Array) -> Path:
-    """The root-to-node paths of nodes ids: int[n] (one gather of the ancestor rows)."""
+def gather_paths(tree: Tree, ids: jax.Array, max_length: int | None = None) -> Path:
+    """The root-to-node paths of nodes ids: int[n] (one gather of the ancestor rows), none
+    longer than max_length (`Path.max_length`, when the caller knows one)."""
     rows = tree.ancestors[ids]  # [n, D + 1]
     nodes = jnp.where((rows >= 0)[..., None], tree.node_tokens[jnp.maximum(rows, 0)], 0)
     into = rows[:, 1:]  # the edge into the node at depth d + 1 is e_d
     edges = jnp.where((into >= 0)[..., None], tree.edge_tokens[jnp.maximum(into, 0)], 0)
-    return Path(nodes=nodes, edges=edges, length=tree.depth[ids], node_ids=rows)
+    return Path(nodes, edges, tree.depth[ids], rows, max_length)
 
 
 def extend_paths(path: Path, edges: jax.Array, nodes: jax.Array, ids: jax.Array) -> Path:
@@ -107,11 +108,13 @@ def extend_paths(path: Path, edges: jax.Array, nodes: jax.Array, ids: jax.Array)
     d = path.length[:, None]
     node_slot = jnp.arange(path.nodes.shape[1])[None, :] == d + 1  # [n, D + 1]
     edge_slot = jnp.arange(path.edges.shape[1])[None, :] == d  # [n, D]
+    bound = path.max_length
     return Path(
         nodes=jnp.where(node_slot[..., None], nodes[:, None, :], path.nodes),
         edges=jnp.where(edge_slot[..., None], edges[:, None, :], path.edges),
         length=path.length + 1,
         node_ids=jnp.where(node_slot, ids[:, None], path.node_ids),
+        max_length=None if bound is None else min(bound + 1, path.edges.shape[1]),
     )
 
 
