@@ -10,8 +10,10 @@ episode. The search is `vinejax.system2.search` with the model adapters of
 `system2/decode.py` (constrained beam proposals with the gripper preconditions unless
 --no-preconditions, greedy world model under the node grammar, learned V; the variant of
 the run), M rounds of B leaves x K children, max depth = the longest plan
-plus `<done>`. Latency: one problem, jitted, `common.measure` (median of the timed
-calls after a compiling and a warm-up call). Regret: `eval.planning` against level-1
+plus `<done>`, the rounds unrolled (--loop; each round's model calls shaped to the tree's
+depth). Latency: one problem, jitted, `common.measure` (median of the timed calls after a
+compiling and a warm-up call); --compare-loops times the other loop between them and
+compares the two loops' trees. Regret: `eval.planning` against level-1
 ground truth; a plan that follows no path of its configuration is executed as it stands
 by the scripted operators (--n fresh episodes, --engine).
 
@@ -72,6 +74,18 @@ def main(argv=None) -> int:
         default=decode.PLAN_MIN_EDGE_PROB,
         help="proposals below this P(e | path) are dropped, all but the best (decode.search_models)",
     )
+    ap.add_argument(
+        "--loop",
+        choices=("fori", "unrolled"),
+        default="unrolled",
+        help="the M rounds in a lax.fori_loop, or unrolled with each round's model calls "
+        "shaped to the tree's depth (SearchConfig.unroll: faster, longer compile)",
+    )
+    ap.add_argument(
+        "--compare-loops",
+        action="store_true",
+        help="also time the other loop, in alternation, and compare the two loops' trees",
+    )
     ap.add_argument("--repeats", type=int, default=10)
     ap.add_argument("--n", type=int, default=48, help="episodes per simulated off-path plan")
     ap.add_argument("--engine", choices=("mjx", "c"), default="c", help="for off-path plans")
@@ -94,6 +108,7 @@ def main(argv=None) -> int:
             edge_len=text.EDGE_LEN,
             alpha=args.alpha,
             max_depth=depth,
+            unroll=args.loop == "unrolled",
         ),
     )
     preconditions = not args.no_preconditions
@@ -108,10 +123,32 @@ def main(argv=None) -> int:
     )
     rts = planning.roots(ds, episodes)
     one = jax.tree.map(lambda a: a[0], rts)
-    single = jax.jit(lambda m, r, k: search(m, r, k, search_cfg)[0])
-    timing = measure(single, models, one, jax.random.key(0), repeats=args.repeats)
-    batch = jax.jit(lambda m, r, k: search_batch(m, r, k, search_cfg)[0])
-    plans = batch(models, rts, jax.random.split(jax.random.key(1), len(episodes)))
+    key, keys = jax.random.key(0), jax.random.split(jax.random.key(1), len(episodes))
+    single = lambda c: jax.jit(lambda m, r, k: search(m, r, k, c)[0])
+    other_cfg = dataclasses.replace(search_cfg, unroll=not search_cfg.unroll)
+    other = single(other_cfg)
+    between = (
+        (lambda: jax.block_until_ready(other(models, one, key))) if args.compare_loops else None
+    )
+    timing = measure(single(search_cfg), models, one, key, repeats=args.repeats, between=between)
+    batch = lambda c: jax.jit(lambda m, r, k: search_batch(m, r, k, c))
+    plans, tree = batch(search_cfg)(models, rts, keys)
+    loops = None
+    if args.compare_loops:
+        other_plans, other_tree = batch(other_cfg)(models, rts, keys)
+        same = lambda a, b: all(map(np.array_equal, jax.tree.leaves(a), jax.tree.leaves(b)))
+        loops = {
+            "other_unroll": other_cfg.unroll,
+            "other_median_s": float(np.median(timing.between_s)),
+            "other_samples_s": list(timing.between_s),
+            "ratio_other_over_this": float(np.median(timing.between_s)) / timing.median_s,
+            "plans_identical": same(plans, other_plans),
+            "tree_tokens_identical": same(
+                (tree.node_tokens, tree.edge_tokens, tree.parent),
+                (other_tree.node_tokens, other_tree.edge_tokens, other_tree.parent),
+            ),
+            "tree_value_max_abs_diff": float(np.max(np.abs(tree.value - other_tree.value))),
+        }
     rows = planning.plan_rows(task, ds, episodes, plans, truth)
     env = task.make_params(engine=args.engine)
     rows = planning.simulate_off_path(task, env, rows, truth, args.n, jax.random.key(2))
@@ -130,6 +167,7 @@ def main(argv=None) -> int:
         "latency_one_problem_s": timing.median_s,
         "compile_s": timing.compile_s,
         "timing": timing.to_json(),
+        "loops": loops,
         "problems": len(rows),
         "mean_regret": float(np.mean([r["regret"] for r in rows])),
         "mean_success": float(np.mean([r["success"] for r in rows])),
@@ -154,6 +192,12 @@ def main(argv=None) -> int:
         f"regret {entry['mean_regret']:.3f}, incomplete {entry['incomplete_rate']:.2f}, "
         f"off-path {entry['off_path_rate']:.2f}"
     )
+    if loops is not None:
+        print(
+            f"unroll={loops['other_unroll']}: {1e3 * loops['other_median_s']:.0f} ms "
+            f"({loops['ratio_other_over_this']:.2f}x); plans identical {loops['plans_identical']}, "
+            f"tree values within {loops['tree_value_max_abs_diff']:.1e}"
+        )
     print(f"wrote {out}")
     return 0
 
