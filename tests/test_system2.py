@@ -840,20 +840,25 @@ def test_a_leaf_is_worth_its_v_or_p_done_times_the_survival_of_its_edges():
     np.testing.assert_allclose(v, np.array(want), rtol=1e-5)
 
 
+def _two_leaves_four_children():
+    """(root, the root's path, leaves [the root, a pushed leaf], leaf int[4], edges [4, E]):
+    each leaf's children by a push and by `<done>`."""
+    root, path = _problem(N0)
+    push = jnp.asarray(_tokens("<edge> push box </edge>", text.EDGE_LEN))
+    done = jnp.asarray(_tokens("<edge> <done> </edge>", text.EDGE_LEN))
+    pushed = extend_paths(path, push[None], path.nodes[:, 0], jnp.array([1]))
+    leaves = jax.tree.map(lambda *a: jnp.concatenate(a), path, pushed)
+    return root, path, leaves, jnp.array([0, 0, 1, 1]), jnp.stack([push, done, push, done])
+
+
 def test_predict_gives_greedy_nodes_and_the_values_value_gives_after_proposes_prefill():
     """Children of two leaves (the root, a pushed leaf) by a push and by `<done>`. Predict
     after propose's prefill of the leaves (each child's edge fed after its leaf's cached
     path) gives the node that one-token greedy decoding after a prefill of the whole
     history gives (after `<done>`, the parent), the value that `value` gives the extended
     path (through the search's own `extend_paths`), and what predict gives on its own."""
-    root, path = _problem(N0)
-    push = jnp.asarray(_tokens("<edge> push box </edge>", text.EDGE_LEN))
-    done = jnp.asarray(_tokens("<edge> <done> </edge>", text.EDGE_LEN))
-    pushed = extend_paths(path, push[None], path.nodes[:, 0], jnp.array([1]))
-    leaves = jax.tree.map(lambda *a: jnp.concatenate(a), path, pushed)
-    leaf = jnp.array([0, 0, 1, 1])
+    root, path, leaves, leaf, edges = _two_leaves_four_children()
     parents = jax.tree.map(lambda x: x[leaf], leaves)
-    edges = jnp.stack([push, done, push, done])
     models = _MODELS["drawer"]
 
     def run(params):
@@ -881,13 +886,7 @@ def test_a_path_bound_changes_what_the_models_read_not_what_they_give():
     their empty slots: propose, predict after its prefill, and value of the children give
     what they give on the whole slots, which the context compacts (330 > CFG.max_len),
     from a shorter prefill."""
-    root, path = _problem(N0)
-    push = jnp.asarray(_tokens("<edge> push box </edge>", text.EDGE_LEN))
-    done = jnp.asarray(_tokens("<edge> <done> </edge>", text.EDGE_LEN))
-    pushed = extend_paths(path, push[None], path.nodes[:, 0], jnp.array([1]))
-    leaves = jax.tree.map(lambda *a: jnp.concatenate(a), path, pushed)
-    leaf = jnp.array([0, 0, 1, 1])
-    edges = jnp.stack([push, done, push, done])
+    root, _, leaves, leaf, edges = _two_leaves_four_children()
     models = _MODELS["drawer"]
 
     @jax.jit
