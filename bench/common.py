@@ -117,10 +117,12 @@ def _run(*cmd: str, cwd=None) -> str | None:
 
 
 def _git() -> dict:
-    """Commit and dirty flag of the checkout; on a copy without .git (the GPU machine's),
-    $VINEJAX_COMMIT and $VINEJAX_DIRTY ("0" / "1") where the caller set them, else null."""
+    """Commit and dirty flag of the checkout. $VINEJAX_COMMIT and $VINEJAX_DIRTY ("0" /
+    "1"), where the caller sets them, come first: the tree a GPU machine is sent may come
+    with no .git, or with one that stood still at an earlier commit (whose `changed` would
+    list the commits since as dirt). Without either: null."""
     commit = _run("git", "rev-parse", "HEAD", cwd=REPO)
-    if commit is None:
+    if commit is None or os.environ.get("VINEJAX_COMMIT"):
         dirty = {"0": False, "1": True}.get(os.environ.get("VINEJAX_DIRTY", ""))
         return {"commit": os.environ.get("VINEJAX_COMMIT"), "dirty": dirty, "source": "env"}
     status = _run("git", "status", "--porcelain", cwd=REPO) or ""
