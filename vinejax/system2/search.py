@@ -18,8 +18,9 @@ For one problem (`search_batch` vmaps over problems; jit the caller):
     plans, trees = run(models, roots, jax.random.split(key, num_problems), cfg)
 
 The loop over rounds is a `lax.fori_loop` (unrolled, `SearchConfig.unroll`, a Python
-loop whose rounds shape their model calls to the tree's depth so far); nothing loops over
-nodes in Python. Every array has a static shape: the tree holds 1 + M * B * K nodes (`tree.py`).
+loop whose rounds shape their model calls to the tree's depth so far); nothing loops
+over nodes in Python. Every array has a static shape: the tree holds 1 + M * B * K
+nodes (`tree.py`).
 
 Decisions where the paper's description leaves room (the stored copy of arXiv
 2512.03913 available while writing this held the abstract and introduction only, so the
