@@ -840,38 +840,52 @@ def test_a_leaf_is_worth_its_v_or_p_done_times_the_survival_of_its_edges():
     np.testing.assert_allclose(v, np.array(want), rtol=1e-5)
 
 
-def _two_leaves_four_children():
-    """(root, the root's path, leaves [the root, a pushed leaf], leaf int[4], edges [4, E]):
-    each leaf's children by a push and by `<done>`."""
+@functools.cache
+def _four_children():
+    """Children of two leaves (the root, a pushed leaf) by a push and by `<done>`, in one
+    compile for the two tests below: propose on the leaves, predict after its prefill and
+    value on the children, with the leaves' whole path slots and with their bound
+    (`Path.max_length` = 1, as an unrolled search's round gives it); beside them one-token
+    greedy decoding after a prefill of each child's history, and predict on its own."""
     root, path = _problem(N0)
     push = jnp.asarray(_tokens("<edge> push box </edge>", text.EDGE_LEN))
     done = jnp.asarray(_tokens("<edge> <done> </edge>", text.EDGE_LEN))
     pushed = extend_paths(path, push[None], path.nodes[:, 0], jnp.array([1]))
     leaves = jax.tree.map(lambda *a: jnp.concatenate(a), path, pushed)
-    return root, path, leaves, jnp.array([0, 0, 1, 1]), jnp.stack([push, done, push, done])
-
-
-def test_predict_gives_greedy_nodes_and_the_values_value_gives_after_proposes_prefill():
-    """Children of two leaves (the root, a pushed leaf) by a push and by `<done>`. Predict
-    after propose's prefill of the leaves (each child's edge fed after its leaf's cached
-    path) gives the node that one-token greedy decoding after a prefill of the whole
-    history gives (after `<done>`, the parent), the value that `value` gives the extended
-    path (through the search's own `extend_paths`), and what predict gives on its own."""
-    root, path, leaves, leaf, edges = _two_leaves_four_children()
+    leaf = jnp.array([0, 0, 1, 1])
+    edges = jnp.stack([push, done, push, done])
     parents = jax.tree.map(lambda x: x[leaf], leaves)
     models = _MODELS["drawer"]
 
-    def run(params):
-        prefilled = models.propose(params, None, root, leaves)[4]
-        shared = models.predict(params, root, parents, edges, prefilled, leaf)
+    def children(params, leaves):
+        proposed = models.propose(params, None, root, leaves)
+        parents = jax.tree.map(lambda x: x[leaf], leaves)
+        shared = models.predict(params, root, parents, edges, proposed[4], leaf)
         child = extend_paths(parents, edges, shared[0], jnp.arange(4) + 2)
+        assert child.max_length == (None if leaves.max_length is None else 2)
+        return proposed, shared, models.value(params, root, child)
+
+    @jax.jit
+    def run(params):
         rows = lambda x: jnp.broadcast_to(x, (4, x.shape[-1]))
         body = D.path_body(parents, edges)
         greedy = D.decode_node(params, CFG, rows(root.instruction), rows(root.state), body)
-        alone = models.predict(params, root, parents, edges)
-        return shared, greedy.node, models.value(params, root, child), alone
+        return (
+            children(params, leaves),
+            children(params, dataclasses.replace(leaves, max_length=1)),
+            greedy.node,
+            models.predict(params, root, parents, edges),
+        )
 
-    (node, failure, value), greedy, want, alone = jax.jit(run)(model_params())
+    return path, run(model_params())
+
+
+def test_predict_gives_greedy_nodes_and_the_values_value_gives_after_proposes_prefill():
+    """Predict after propose's prefill of the leaves (each child's edge fed after its leaf's
+    cached path) gives the node that one-token greedy decoding after a prefill of the whole
+    history gives (after `<done>`, the parent), the value that `value` gives the extended
+    path (through the search's own `extend_paths`), and what predict gives on its own."""
+    path, ((_, (node, failure, value), want), _, greedy, alone) = _four_children()
     np.testing.assert_array_equal(node[::2], greedy[::2])
     np.testing.assert_array_equal(node[1::2], np.asarray(path.nodes[:, 0]).repeat(2, 0))
     assert np.ptp(np.asarray(want)) > 1e-3  # four different leaves
@@ -882,31 +896,16 @@ def test_predict_gives_greedy_nodes_and_the_values_value_gives_after_proposes_pr
 
 
 def test_a_path_bound_changes_what_the_models_read_not_what_they_give():
-    """Leaves whose bound (`Path.max_length`, as an unrolled search's rounds set it) drops
-    their empty slots: propose, predict after its prefill, and value of the children give
-    what they give on the whole slots, which the context compacts (330 > CFG.max_len),
-    from a shorter prefill."""
-    root, _, leaves, leaf, edges = _two_leaves_four_children()
-    models = _MODELS["drawer"]
-
-    @jax.jit
-    def run(params, leaves):
-        proposed = models.propose(params, None, root, leaves)
-        parents = jax.tree.map(lambda x: x[leaf], leaves)
-        node, failure, value = models.predict(params, root, parents, edges, proposed[4], leaf)
-        child = extend_paths(parents, edges, node, jnp.arange(4) + 2)
-        assert child.max_length == (None if leaves.max_length is None else 2)
-        return proposed, (node, failure, value), models.value(params, root, child)
-
-    whole = run(model_params(), leaves)
-    bounded = run(model_params(), dataclasses.replace(leaves, max_length=1))
+    """Leaves whose bound drops their empty slots: propose, predict after its prefill and
+    value of the children give what they give on the whole slots, which the context
+    compacts (330 > CFG.max_len), from a shorter prefill."""
+    _, (whole, bounded, _, _) = _four_children()
     slots = lambda out: out[0][4].state.keys.shape[1]
     assert slots(bounded) < slots(whole)
     for want, got in zip(jax.tree.leaves(whole[1:]), jax.tree.leaves(bounded[1:])):
         np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-6)
     for want, got in zip(whole[0][:4], bounded[0][:4]):
         np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-6)
-    assert np.ptp(np.asarray(whole[2])) > 1e-3  # four different children
 
 
 # ----------------------------------------------------------------------------- search
