@@ -126,10 +126,10 @@ def main(argv=None) -> int:
     key, keys = jax.random.key(0), jax.random.split(jax.random.key(1), len(episodes))
     single = lambda c: jax.jit(lambda m, r, k: search(m, r, k, c)[0])
     other_cfg = dataclasses.replace(search_cfg, unroll=not search_cfg.unroll)
-    other = single(other_cfg)
-    between = (
-        (lambda: jax.block_until_ready(other(models, one, key))) if args.compare_loops else None
-    )
+    between = None
+    if args.compare_loops:
+        other = single(other_cfg)
+        between = lambda: jax.block_until_ready(other(models, one, key))
     timing = measure(single(search_cfg), models, one, key, repeats=args.repeats, between=between)
     batch = lambda c: jax.jit(lambda m, r, k: search_batch(m, r, k, c))
     plans, tree = batch(search_cfg)(models, rts, keys)
