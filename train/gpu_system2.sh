@@ -13,7 +13,8 @@
 # runs of an earlier call on a machine still warm), TAG (appended to every run's name, so
 # calls with other knobs can train side by side on collections made once; give such calls
 # XLA_PYTHON_CLIENT_PREALLOCATE=false, or each takes its whole share of the GPU's memory at
-# start). A run whose checkpoint exists (from such a call) is resumed: a second call with the
+# start), SEEDS (0; training seeds: each spec trains once per seed, a run of seed N != 0 is
+# named ...-sN). A run whose checkpoint exists (from such a call) is resumed: a second call with the
 # same STEPS finishes its schedule. The wheels are installed once per machine. Small
 # models leave a GPU mostly idle, so the runs train in parallel processes, each given a
 # share of its memory. The collections are the README's commands with the same seeds: the
@@ -26,7 +27,7 @@ families=$1
 specs=${2:-"full:0.5"}
 episodes=${EPISODES:-2000} unseen=${UNSEEN:-600} model=${MODEL:-small} steps=${STEPS:-1500}
 batch=${BATCH:-32} lr=${LR:-1e-3} ema=${EMA:-0.99} td_lambda=${TD_LAMBDA:-0}
-train_s=${TRAIN_S:-420} keep=${KEEP:-${specs%% *}}
+train_s=${TRAIN_S:-420} keep=${KEEP:-${specs%% *}} seeds=${SEEDS:-0}
 out=${OUT:-/tmp/gpu_system2}
 mkdir -p "$out" runs/eval runs/sys2
 export PYTHONPATH="$PWD${PYTHONPATH:+:$PYTHONPATH}" PYTHONUNBUFFERED=1
@@ -46,11 +47,14 @@ collect() {  # family, split, episodes, seed, threads, extra args
     echo "collect $data failed"; tail -c 2000 "$data.log"; return 1; }
 }
 n_families=$(echo $families | wc -w)
-n_runs=$((n_families * $(echo $specs | wc -w)))
+n_runs=$((n_families * $(echo $specs | wc -w) * $(echo $seeds | wc -w)))
 cores=$(($(nproc) / n_families))  # per family
 [ "$cores" -ge 4 ] || cores=4
 share=$(python3 -c "print(round(0.85 / $n_runs, 3))")
-run_name() { echo "$1-${2%%:*}-t$(echo "${2##*:}" | tr -d .)${TAG:-}"; }  # family, spec
+run_name() {  # family, spec, seed
+  local suffix=; [ "${3:-0}" = 0 ] || suffix=-s$3
+  echo "$1-${2%%:*}-t$(echo "${2##*:}" | tr -d .)${TAG:-}$suffix"
+}
 family() {  # collects one family, then trains its variants (each family starts on its own)
   local f=$1 pids=() names=() name variant tau resume limit=$train_s
   # the seen set is 3x the unseen one: 3/4 and 1/4 of a family's share of the cores
@@ -64,18 +68,18 @@ family() {  # collects one family, then trains its variants (each family starts 
   local lengths="--max-len 800 --length-buckets 320,448,640,800"
   [ "$f" = drawer ] && lengths="--max-len 448 --length-buckets 192,256,336,448"
   pids=()
-  for spec in $specs; do
-    variant=${spec%%:*} tau=${spec##*:} name=$(run_name "$f" "$spec") resume=
+  for spec in $specs; do for seed in $seeds; do
+    variant=${spec%%:*} tau=${spec##*:} name=$(run_name "$f" "$spec" "$seed") resume=
     names+=("$name")
     [ -f "runs/sys2/$name/checkpoint.safetensors" ] && resume=--resume
     # shellcheck disable=SC2086
     XLA_PYTHON_CLIENT_MEM_FRACTION=$share timeout -k 10 "$limit" python3 -m vinejax.cli \
       train-system2 --data "runs/eval/${f}_seen" --out "runs/sys2/$name" --variant "$variant" \
       --tau "$tau" --model "$model" --steps "$steps" --batch "$batch" --lr "$lr" --ema "$ema" \
-      --td-lambda "$td_lambda" $lengths --eval-every 250 --save-every 250 --log-every 50 $resume \
-      >>"runs/sys2/$name.log" 2>&1 &
+      --td-lambda "$td_lambda" --seed "$seed" $lengths --eval-every 250 --save-every 250 \
+      --log-every 50 $resume >>"runs/sys2/$name.log" 2>&1 &
     pids+=($!)
-  done
+  done; done
   for i in "${!pids[@]}"; do wait "${pids[$i]}"; echo "=== ${names[$i]} exited $? at $(($(date +%s) - t0)) s"; done
 }
 t0=$(date +%s)
@@ -87,7 +91,7 @@ for f in runs/eval/*/manifest.json; do
 done
 names=()
 for f in $families; do
-  for spec in $specs; do names+=("$(run_name "$f" "$spec")"); done
+  for spec in $specs; do for seed in $seeds; do names+=("$(run_name "$f" "$spec" "$seed")"); done; done
 done
 echo "=== trained in $(($(date +%s) - t0)) s"
 
@@ -96,11 +100,11 @@ for name in "${names[@]}"; do
 done
 tar czf "$out/metrics.tgz" runs/sys2/*.log runs/sys2/*/metrics.json 2>/dev/null
 for f in $families; do
-  for spec in $keep; do
-    name=$(run_name "$f" "$spec")
+  for spec in $keep; do for seed in $seeds; do
+    name=$(run_name "$f" "$spec" "$seed")
     ck=runs/sys2/$name/checkpoint.safetensors
     [ -f "$ck" ] && cp "$ck" "$out/checkpoint-$name.safetensors"
-  done
+  done; done
 done
 
 if [ "${EVAL:-0}" = 1 ]; then
