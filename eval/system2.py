@@ -53,7 +53,8 @@ the same model (the same episodes and losses, `system2/variants.py`; they differ
 the search), so a run of either gives both rows.
 
 The result JSON (`eval/results/system2.json`) keeps one row per (family, split, variant,
-tau_e); a run replaces its own rows and keeps the others, written atomically with the
+tau_e, seed), seed being the run's training seed (which also draws its held-out
+episodes; rows written before it was recorded count as seed 0); a run replaces its own rows and keeps the others, written atomically with the
 provenance of every run that contributed (commit, date, hardware, versions, command,
 training time and hardware of each checkpoint, the digest of the data it trained on) and,
 in each row, of the evaluation that made it and of the dataset it was measured on
@@ -631,6 +632,7 @@ def main(argv=None) -> int:
                     "split": split,
                     "variant": variant,
                     "tau_e": None if variant != "Full" else cfg.loss.tau,
+                    "seed": cfg.seed,
                     **m,
                     "td_lambda": facts["td_lambda"],
                     "train_time_s": facts["train_time_s"],
@@ -656,7 +658,7 @@ def main(argv=None) -> int:
 
 
 def _row_id(row: dict) -> tuple:
-    return tuple(row[f] for f in ("family", "split", "variant", "tau_e"))
+    return tuple(row[f] for f in ("family", "split", "variant", "tau_e")) + (row.get("seed", 0),)
 
 
 def _merged(out: Path, info: dict, rows: list, runs: list) -> dict:

@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
-# Collects demonstrations (C engine, host threads), trains System 2 variants side by side
-# on one GPU, optionally evaluates them there; copies results to $OUT.
+# Collects demonstrations (C engine, host threads), trains System 2 variants one after
+# another on one GPU, optionally evaluates them there; copies results to $OUT.
 #
 #   OUT=/tmp/out train/gpu_system2.sh "plug drawer" "full:0.5 full:0.3 tree:0.5"
 #
@@ -15,9 +15,9 @@
 # XLA_PYTHON_CLIENT_PREALLOCATE=false, or each takes its whole share of the GPU's memory at
 # start), SEEDS (0; training seeds: each spec trains once per seed, a run of seed N != 0 is
 # named ...-sN). A run whose checkpoint exists (from such a call) is resumed: a second call with the
-# same STEPS finishes its schedule. The wheels are installed once per machine. Small
-# models leave a GPU mostly idle, so the runs train in parallel processes, each given a
-# share of its memory. The collections are the README's commands with the same seeds: the
+# same STEPS finishes its schedule. The wheels are installed once per machine. The runs
+# train one at a time: on an H100, six plug runs side by side made 250 steps each in 420 s,
+# while one alone makes 600 in 84 s, or 47 s once the compile cache holds its programs. The collections are the README's commands with the same seeds: the
 # held-out episodes of a run are the same indices in a collection made elsewhere. Back in
 # $OUT: metrics.tgz (every run's metrics.json and log), the kept checkpoints,
 # system2-FAMILY.json (with EVAL=1; the families are evaluated in parallel).
@@ -47,45 +47,46 @@ collect() {  # family, split, episodes, seed, threads, extra args
     echo "collect $data failed"; tail -c 2000 "$data.log"; return 1; }
 }
 n_families=$(echo $families | wc -w)
-n_runs=$((n_families * $(echo $specs | wc -w) * $(echo $seeds | wc -w)))
 cores=$(($(nproc) / n_families))  # per family
 [ "$cores" -ge 4 ] || cores=4
-share=$(python3 -c "print(round(0.85 / $n_runs, 3))")
 run_name() {  # family, spec, seed
   local suffix=; [ "${3:-0}" = 0 ] || suffix=-s$3
   echo "$1-${2%%:*}-t$(echo "${2##*:}" | tr -d .)${TAG:-}$suffix"
 }
-family() {  # collects one family, then trains its variants (each family starts on its own)
-  local f=$1 pids=() names=() name variant tau resume limit=$train_s
+collect_family() {  # both splits of one family side by side
+  local f=$1 pids=()
   # the seen set is 3x the unseen one: 3/4 and 1/4 of a family's share of the cores
   collect "$f" seen "$episodes" 0 $((cores * 3 / 4)) & pids+=($!)
   [ "$unseen" -gt 0 ] && { collect "$f" unseen "$unseen" 1 $((cores / 4)) --configs unseen & pids+=($!); }
   for p in "${pids[@]}"; do wait "$p" || return 1; done
   echo "=== $f collected at $(($(date +%s) - t0)) s"
-  [ "${TRAIN:-1}" = 1 ] || return 0
-  [ -n "${TRAIN_UNTIL:-}" ] && limit=$((TRAIN_UNTIL - $(date +%s) + t0))
-  [ "$limit" -ge 1 ] || limit=1  # timeout 0 would mean no limit
+}
+train_run() {  # family, spec, seed, seconds left
+  local f=$1 variant=${2%%:*} tau=${2##*:} name resume=
+  name=$(run_name "$f" "$2" "$3")
   local lengths="--max-len 800 --length-buckets 320,448,640,800"
   [ "$f" = drawer ] && lengths="--max-len 448 --length-buckets 192,256,336,448"
-  pids=()
-  for spec in $specs; do for seed in $seeds; do
-    variant=${spec%%:*} tau=${spec##*:} name=$(run_name "$f" "$spec" "$seed") resume=
-    names+=("$name")
-    [ -f "runs/sys2/$name/checkpoint.safetensors" ] && resume=--resume
-    # shellcheck disable=SC2086
-    XLA_PYTHON_CLIENT_MEM_FRACTION=$share timeout -k 10 "$limit" python3 -m vinejax.cli \
-      train-system2 --data "runs/eval/${f}_seen" --out "runs/sys2/$name" --variant "$variant" \
-      --tau "$tau" --model "$model" --steps "$steps" --batch "$batch" --lr "$lr" --ema "$ema" \
-      --td-lambda "$td_lambda" --seed "$seed" $lengths --eval-every 250 --save-every 250 \
-      --log-every 50 $resume >>"runs/sys2/$name.log" 2>&1 &
-    pids+=($!)
-  done; done
-  for i in "${!pids[@]}"; do wait "${pids[$i]}"; echo "=== ${names[$i]} exited $? at $(($(date +%s) - t0)) s"; done
+  [ -f "runs/sys2/$name/checkpoint.safetensors" ] && resume=--resume
+  # shellcheck disable=SC2086
+  timeout -k 10 "$4" python3 -m vinejax.cli train-system2 --data "runs/eval/${f}_seen" \
+    --out "runs/sys2/$name" --variant "$variant" --tau "$tau" --model "$model" --steps "$steps" \
+    --batch "$batch" --lr "$lr" --ema "$ema" --td-lambda "$td_lambda" --seed "$3" $lengths \
+    --eval-every 250 --save-every 250 --log-every 50 $resume >>"runs/sys2/$name.log" 2>&1
+  echo "=== $name exited $? at $(($(date +%s) - t0)) s"
 }
 t0=$(date +%s)
 pids=()
-for f in $families; do family "$f" & pids+=($!); done
+for f in $families; do collect_family "$f" & pids+=($!); done
 for p in "${pids[@]}"; do wait "$p" || exit 1; done
+if [ "${TRAIN:-1}" = 1 ]; then
+  deadline=$(($(date +%s) + train_s))
+  [ -n "${TRAIN_UNTIL:-}" ] && deadline=$((t0 + TRAIN_UNTIL))
+  for f in $families; do for spec in $specs; do for seed in $seeds; do
+    left=$((deadline - $(date +%s)))
+    [ "$left" -ge 1 ] || { echo "=== no time left for $(run_name "$f" "$spec" "$seed")"; continue; }
+    train_run "$f" "$spec" "$seed" "$left"
+  done; done; done
+fi
 for f in runs/eval/*/manifest.json; do
   python3 -c "import json, sys; m = json.load(open(sys.argv[1])); print(sys.argv[1], [s['sha256'][:12] for s in m['shards']])" "$f"
 done
