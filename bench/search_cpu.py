@@ -15,10 +15,13 @@ depth). Latency: one problem, jitted, `common.measure` (median of the timed call
 compiling and a warm-up call); --compare-loops times the other loop between them and
 compares the two loops' trees. Regret: `eval.planning` against level-1
 ground truth; a plan that follows no path of its configuration is executed as it stands
-by the scripted operators (--n fresh episodes, --engine).
+by the scripted operators (--n fresh episodes, --engine); `regret_floor` is what the
+table's own noise makes of a planner that always takes its best path
+(`planning.regret_floor`).
 
-The result file keeps one entry per family (a run replaces its family's entry), each
-with the commit, date and device of the run that made it (`run_info`).
+The result file keeps one entry per family (a run replaces its family's entry; with
+--keep-runs, only its own: several training seeds of one family in one file), each with
+the commit, date and device of the run that made it (`run_info`).
 """
 
 from __future__ import annotations
@@ -90,6 +93,11 @@ def main(argv=None) -> int:
     ap.add_argument("--n", type=int, default=48, help="episodes per simulated off-path plan")
     ap.add_argument("--engine", choices=("mjx", "c"), default="c", help="for off-path plans")
     ap.add_argument("--out", default=str(REPO / "bench/results/search_cpu.json"))
+    ap.add_argument(
+        "--keep-runs",
+        action="store_true",
+        help="keep the family's entries of other runs (replace only this run's)",
+    )
     args = ap.parse_args(argv)
 
     task = registry.get(args.task)
@@ -160,6 +168,7 @@ def main(argv=None) -> int:
         "variant": variants.variant(cfg.variant).name.title(),
         "tau_e": cfg.loss.tau,
         "run": args.run,
+        "train_seed": cfg.seed,
         "train_time_s": metrics.get("train_time_s"),
         "search": dataclasses.asdict(search_cfg),
         "preconditions": preconditions,
@@ -175,6 +184,10 @@ def main(argv=None) -> int:
         "incomplete_rate": float(np.mean([not r["complete"] for r in rows])),
         "off_path_rate": float(np.mean([r["path"] is None for r in rows])),
         "regret_per_config": {c: float(np.mean(v)) for c, v in per_config.items()},
+        # what the truth table's noise alone makes of a planner that always picks the best
+        "regret_floor": float(np.mean([planning.regret_floor(truth[r["config"]]) for r in rows])),
+        "truth": args.truth,
+        "truth_n": sorted({r["n"] for c in truth.values() for r in c.values()}),
         "plans": rows,
     }
     out = Path(args.out)
@@ -182,14 +195,15 @@ def main(argv=None) -> int:
     info = run_info()
     # each family's entry keeps the stamp of the run that made it
     entry["run_info"] = {k: info.get(k) for k in ("git", "date", "device", "versions")}
-    kept = [f for f in old.get("families", []) if f["family"] != task.name]
+    mine = lambda f: f["family"] == task.name and (not args.keep_runs or f["run"] == args.run)
+    kept = [f for f in old.get("families", []) if not mine(f)]
     result = {**info, "families": kept + [entry]}
     write_result(out, result, complete=True)
     print(
         f"{task.name}: one problem at K={args.k} {1e3 * timing.median_s:.0f} ms (median of "
         f"{len(timing.samples_s)}, compile {timing.compile_s:.1f} s); {len(rows)} problems: "
         f"plan success {entry['mean_success']:.3f}, best {entry['mean_best_success']:.3f}, "
-        f"regret {entry['mean_regret']:.3f}, incomplete {entry['incomplete_rate']:.2f}, "
+        f"regret {entry['mean_regret']:.3f} (floor {entry['regret_floor']:.3f}), incomplete {entry['incomplete_rate']:.2f}, "
         f"off-path {entry['off_path_rate']:.2f}"
     )
     if loops is not None:

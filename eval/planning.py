@@ -83,6 +83,19 @@ def regret(paths: dict, followed: str | None, success: float | None = None) -> d
     }
 
 
+def regret_floor(paths: dict, draws: int = 4000, seed: int = 0) -> float:
+    """The mean regret of always taking the table's best path, scored against tables drawn
+    again with the same n (each path's successes ~ Binomial(n, its rate)).
+
+    The best of several noisy rates is biased up, so even the truly best choice scores a
+    regret against the table; this is how much of a measured regret the table's own
+    noise can explain (it shrinks as 1 / sqrt(n))."""
+    n = np.array([r["n"] for r in paths.values()])
+    p = np.array([path_success(r) for r in paths.values()])
+    again = np.random.default_rng(seed).binomial(n, p, size=(draws, len(p))) / n
+    return float(np.mean(again.max(1) - again[:, int(np.argmax(p))]))
+
+
 def simulate_off_path(task, params, rows: list[dict], truth: dict, n: int, key) -> list[dict]:
     """rows (`plan_rows`) with the true success of every parsed plan that follows no path
     measured by executing it (n episodes per distinct plan and configuration, `<done>`

@@ -10,6 +10,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from eval import planning as P
 from eval import system2 as E
 from eval import truth as T
 from vinejax.data import datasets
@@ -375,3 +376,33 @@ def test_an_evaluation_keeps_the_rows_another_wrote_since_it_started(tmp_path):
         (0, 0.6),
         (1, 0.5),
     ]
+
+
+# ----------------------------------------------------------------------------- planning regret
+
+
+def _paths(*counts):
+    return {f"p{i}": {"successes": k, "n": n} for i, (k, n) in enumerate(counts)}
+
+
+def test_regret_is_the_best_paths_rate_minus_the_followed_ones():
+    paths = _paths((30, 48), (45, 48))
+    r = P.regret(paths, "p0")
+    assert (r["best_path"], r["best_success"], r["success"]) == ("p1", 45 / 48, 30 / 48)
+    assert r["regret"] == pytest.approx(15 / 48)
+    assert P.regret(paths, None)["regret"] == pytest.approx(45 / 48)  # off-path, no success given
+    assert P.regret(paths, None, success=0.5)["regret"] == pytest.approx(45 / 48 - 0.5)
+
+
+def test_regret_floor_of_two_equal_paths_is_the_mean_of_a_positive_part():
+    # max(X, Y) - X for X, Y ~ N(p, p(1 - p) / n) independent: E = sd(Y - X) / sqrt(2 pi)
+    n, p = 400, 0.5
+    expected = np.sqrt(2 * p * (1 - p) / n) / np.sqrt(2 * np.pi)
+    floor = P.regret_floor(_paths((200, n), (200, n)), draws=40_000)
+    assert floor == pytest.approx(expected, rel=0.05)
+    # a quarter of the noise with 16x the episodes; a lone or a far better path: none
+    assert P.regret_floor(_paths((3200, 16 * n), (3200, 16 * n)), draws=40_000) == pytest.approx(
+        expected / 4, rel=0.05
+    )
+    assert P.regret_floor(_paths((24, 48))) == 0.0
+    assert P.regret_floor(_paths((46, 48), (5, 48))) < 1e-3
