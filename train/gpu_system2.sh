@@ -14,12 +14,13 @@
 # calls with other knobs can train side by side on collections made once; give such calls
 # XLA_PYTHON_CLIENT_PREALLOCATE=false, or each takes its whole share of the GPU's memory at
 # start), SEEDS (0; training seeds: each spec trains once per seed, a run of seed N != 0 is
-# named ...-sN). A run whose checkpoint exists (from such a call) is resumed: a second call with the
-# same STEPS finishes its schedule. The wheels are installed once per machine. The runs
-# train one at a time: on an H100, six plug runs side by side made 250 steps each in 420 s,
-# while one alone makes 600 in 84 s, or 47 s once the compile cache holds its programs. The collections are the README's commands with the same seeds: the
-# held-out episodes of a run are the same indices in a collection made elsewhere. Back in
-# $OUT: metrics.tgz (every run's metrics.json and log), the kept checkpoints,
+# named ...-sN; the seed also draws its held-out episodes). A run whose checkpoint exists
+# (from such a call) is resumed: a second call with the same STEPS finishes its schedule.
+# The wheels are installed once per machine. The runs train one at a time: on an H100, six
+# plug runs side by side made 250 steps each in 420 s, while one alone makes 600 in 84 s,
+# or 47 s once the compile cache holds its programs. The collections are the README's
+# commands with the same seeds: the held-out episodes of a run are the same indices in a
+# collection made elsewhere. Back in $OUT: metrics.tgz (every run's metrics.json and log), the kept checkpoints,
 # system2-FAMILY.json (with EVAL=1; the families are evaluated in parallel).
 set -uo pipefail
 cd "$(dirname "$0")/.."
