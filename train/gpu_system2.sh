@@ -20,8 +20,9 @@
 # plug runs side by side made 250 steps each in 420 s, while one alone makes 600 in 84 s,
 # or 47 s once the compile cache holds its programs. The collections are the README's
 # commands with the same seeds: the held-out episodes of a run are the same indices in a
-# collection made elsewhere. Back in $OUT: metrics.tgz (every run's metrics.json and log), the kept checkpoints,
-# system2-FAMILY.json (with EVAL=1; the families are evaluated in parallel).
+# collection made elsewhere. Back in $OUT: metrics.tgz (every run's metrics.json and log),
+# the kept checkpoints, system2-FAMILY.json (with EVAL=1; the families are evaluated in
+# parallel).
 set -uo pipefail
 cd "$(dirname "$0")/.."
 families=$1
