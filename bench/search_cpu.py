@@ -203,8 +203,8 @@ def main(argv=None) -> int:
         f"{task.name}: one problem at K={args.k} {1e3 * timing.median_s:.0f} ms (median of "
         f"{len(timing.samples_s)}, compile {timing.compile_s:.1f} s); {len(rows)} problems: "
         f"plan success {entry['mean_success']:.3f}, best {entry['mean_best_success']:.3f}, "
-        f"regret {entry['mean_regret']:.3f} (floor {entry['regret_floor']:.3f}), incomplete {entry['incomplete_rate']:.2f}, "
-        f"off-path {entry['off_path_rate']:.2f}"
+        f"regret {entry['mean_regret']:.3f} (floor {entry['regret_floor']:.3f}), "
+        f"incomplete {entry['incomplete_rate']:.2f}, off-path {entry['off_path_rate']:.2f}"
     )
     if loops is not None:
         print(
