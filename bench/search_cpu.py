@@ -163,6 +163,7 @@ def main(argv=None) -> int:
     per_config = {}
     for r in rows:
         per_config.setdefault(r["config"], []).append(r["regret"])
+    floors = {c: planning.regret_floor(truth[c]) for c in per_config}
     entry = {
         "family": task.name,
         "variant": variants.variant(cfg.variant).name.title(),
@@ -185,7 +186,7 @@ def main(argv=None) -> int:
         "off_path_rate": float(np.mean([r["path"] is None for r in rows])),
         "regret_per_config": {c: float(np.mean(v)) for c, v in per_config.items()},
         # what the truth table's noise alone makes of a planner that always picks the best
-        "regret_floor": float(np.mean([planning.regret_floor(truth[r["config"]]) for r in rows])),
+        "regret_floor": float(np.mean([floors[r["config"]] for r in rows])),
         "truth": args.truth,
         "truth_n": sorted({r["n"] for c in truth.values() for r in c.values()}),
         "plans": rows,

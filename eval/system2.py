@@ -54,12 +54,13 @@ the search), so a run of either gives both rows.
 
 The result JSON (`eval/results/system2.json`) keeps one row per (family, split, variant,
 tau_e, seed), seed being the run's training seed (which also draws its held-out
-episodes; rows written before it was recorded count as seed 0); a run replaces its own rows and keeps the others, written atomically with the
-provenance of every run that contributed (commit, date, hardware, versions, command,
-training time and hardware of each checkpoint, the digest of the data it trained on) and,
-in each row, of the evaluation that made it and of the dataset it was measured on
-(`dataset_sha256`: collections made with one seed on other hosts can differ in a few
-episodes). Each write re-reads the file, so evaluations of other rows may share it.
+episodes; rows written before it was recorded count as seed 0); a run replaces its own
+rows and keeps the others, written atomically with the provenance of every run that
+contributed (commit, date, hardware, versions, command, training time and hardware of
+each checkpoint, the digest of the data it trained on) and, in each row, of the
+evaluation that made it and of the dataset it was measured on (`dataset_sha256`:
+collections made with one seed on other hosts can differ in a few episodes). Each write
+re-reads the file, so evaluations of other rows may share it.
 """
 
 from __future__ import annotations

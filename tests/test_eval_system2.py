@@ -371,8 +371,12 @@ def test_an_evaluation_keeps_the_rows_another_wrote_since_it_started(tmp_path):
     assert again["evaluated_on"] == "x" and again["date"] == "later"
     assert again["runs"] == [{"run": "d"}]
     # another training seed of one (variant, tau_e) is a row of its own; no seed means 0
-    seeded = E._merged(out, {}, [row("plug", 0.5) | {"seed": 1}, row("plug", 0.6) | {"seed": 0}], [])
-    assert sorted((r.get("seed"), r["value_ece"]) for r in seeded["rows"] if r["family"] == "plug") == [
+    seeded = E._merged(
+        out, {}, [row("plug", 0.5) | {"seed": 1}, row("plug", 0.6) | {"seed": 0}], []
+    )
+    assert sorted(
+        (r.get("seed"), r["value_ece"]) for r in seeded["rows"] if r["family"] == "plug"
+    ) == [
         (0, 0.6),
         (1, 0.5),
     ]
