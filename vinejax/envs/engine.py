@@ -234,17 +234,20 @@ class CEngine:
         m, d, warnings = scratch.model, scratch.data, scratch.warnings
         model_views = [(getattr(m, name), value) for name, value in fields.items()]
         gave_up = warnings[_UNSTABLE]
+        counted = gave_up.tobytes()
         for i in envs:
             for view, value in model_views:
                 view[:] = value[i]
             mujoco.mj_setState(m, d, x[i], _STATE_SPEC)
-            warnings[:] = 0
             if substeps == 0:
                 mujoco.mj_forward(m, d)
             else:
                 mujoco.mj_step(m, d, substeps)
-            # an unstable state is reset by MuJoCo and stepped on; its result is discarded
-            unstable[i] = gave_up.any()
+            # MuJoCo resets an unstable state, steps on and counts a warning: a count that
+            # moved is this environment's (read as bytes: a few times cheaper per
+            # environment than zeroing and summing the counts), and its result is discarded
+            now = gave_up.tobytes()
+            unstable[i], counted = now != counted, now
             mujoco.mj_getState(m, d, x_out[i], _STATE_SPEC)
             poses[i] = scratch.poses
 
