@@ -38,19 +38,6 @@ def test_forward_kinematics_matches_mujoco(arm_model):
         np.testing.assert_allclose(rot, data.site_xmat[lay.tool_site].reshape(3, 3), atol=2e-6)
 
 
-def test_solve_spd_matches_numpy_on_random_spd_systems():
-    # conditioned like the IK's damped normal equations: J J^T + lambda^2 I, lambda = 0.02
-    rng = np.random.default_rng(0)
-    jac = rng.normal(size=(500, 6, 6)) * rng.uniform(0.01, 1.0, size=(500, 1, 6))
-    a = jac @ np.swapaxes(jac, 1, 2) + 0.02**2 * np.eye(6)
-    b = rng.normal(size=(500, 6))
-    x = jax.jit(jax.vmap(robot.solve_spd))(jnp.asarray(a, jnp.float32), jnp.asarray(b, jnp.float32))
-    want = np.linalg.solve(a, b[..., None])[..., 0]
-    residual = np.einsum("nij,nj->ni", a, np.asarray(x, np.float64)) - b
-    assert np.abs(residual).max() < 1e-3 * np.abs(b).max(), np.abs(residual).max()
-    np.testing.assert_allclose(np.asarray(x)[:5], want[:5], rtol=1e-2, atol=1e-3)
-
-
 def test_ik_reaches_200_random_reachable_poses_within_3mm_and_3deg():
     # reachable poses: forward kinematics of random elbow-up configurations
     lo = jnp.array([-2.4, -0.3, -1.2, -1.5, -0.2, -2.8])

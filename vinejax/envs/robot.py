@@ -357,30 +357,6 @@ class IKConfig:
     max_step: float = 0.3  # rad per iteration, keeps DLS steps inside its linear region
 
 
-def solve_spd(a: jax.Array, b: jax.Array) -> jax.Array:
-    """x [n] with a x = b for a small symmetric positive-definite a [n, n] (n static).
-
-    Cholesky unrolled into scalar arithmetic: batched over environments, it is
-    elementwise work that XLA fuses, where `jnp.linalg.solve` (LAPACK on a CPU) and a
-    batched [6, 6] matmul run as calls of their own each IK iteration. On this 2-core
-    CPU the operator's 12-iteration IK took 22 us an environment with those and 7 us
-    with this and `jw @ jw.T` as a broadcast sum (batch 1024).
-    """
-    n = a.shape[-1]
-    low = [[None] * n for _ in range(n)]  # the Cholesky factor, entry by entry
-    for j in range(n):
-        low[j][j] = jnp.sqrt(a[j, j] - sum(low[j][k] ** 2 for k in range(j)))
-        for i in range(j + 1, n):
-            low[i][j] = (a[i, j] - sum(low[i][k] * low[j][k] for k in range(j))) / low[j][j]
-    y = []  # low y = b
-    for i in range(n):
-        y.append((b[i] - sum(low[i][k] * y[k] for k in range(i))) / low[i][i])
-    x = [None] * n  # low^T x = y
-    for i in reversed(range(n)):
-        x[i] = (y[i] - sum(low[k][i] * x[k] for k in range(i + 1, n))) / low[i][i]
-    return jnp.stack(x)
-
-
 def inverse_kinematics(
     target_pos: jax.Array, target_rot: jax.Array, q0: jax.Array, cfg: IKConfig = IKConfig()
 ) -> tuple[jax.Array, jax.Array]:
@@ -401,8 +377,7 @@ def inverse_kinematics(
     def body(_, q):
         e, jac = error(q)
         jw = jac * w[:, None]
-        gram = (jw[:, None, :] * jw[None, :, :]).sum(-1)  # jw @ jw.T, see solve_spd
-        dq = jw.T @ solve_spd(gram + cfg.damping**2 * jnp.eye(6), e * w)
+        dq = jw.T @ jnp.linalg.solve(jw @ jw.T + cfg.damping**2 * jnp.eye(6), e * w)
         dq = jnp.clip(dq, -cfg.max_step, cfg.max_step)
         return jnp.clip(q + dq, lo, hi)
 
