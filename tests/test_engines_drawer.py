@@ -11,7 +11,8 @@ within 5 mm between engines, and the drawer within 3 mm (measured: 0.7 mm). A pu
 slides under stick-slip friction, which parts the engines more than a grasp does: while
 it slides one engine's box runs up to 16 mm ahead, and where it comes to rest the boxes
 lie 4.3 mm apart and the drawers (which the push shoves in) 3.1 mm (measured). Where the
-push leaves them is held to 10 mm.
+push leaves them is held to 10 mm. Those millimetres depend on the CPU's code generation
+for float32 MJX: 5.3 mm and 3.0 mm with XLA:CPU held to SSE4.2 (`--xla_cpu_max_isa`).
 """
 
 from __future__ import annotations

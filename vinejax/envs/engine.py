@@ -23,10 +23,12 @@ as the substituted `mjx.Model` does.
 
 Why mj_step per environment rather than `mujoco.rollout`: the task code needs the
 poses and the solver's warm start after each control period, which rollout does not
-return. `mj_step` releases the GIL, so threads scale; what holds it is the Python
-around each environment's step, kept to a few calls (the state in and out as one
-vector with mj_setState / mj_getState, the poses as one block of MjData), ~20 us
-against the ~250 us of a control period's physics. MuJoCo C's poses after `mj_step`
+return. `mj_step` releases the GIL; what holds it is the Python around each
+environment's step, kept to a few calls (the model fields, the state in and out as one
+vector with mj_setState / mj_getState, the poses as one block of MjData): about 6 us
+on a 2-core EPYC against the ~250 us of a control period's physics. That bounds many
+threads: on 16 cores the engine steps a plug batch of 1,024 at 0.55 of raw MuJoCo C
+(`bench/results/env_c_16core.json`). MuJoCo C's poses after `mj_step`
 are those its last substep's forward pass computed, the same convention as
 `mjx.step`.
 
