@@ -233,9 +233,8 @@ class CEngine:
 
     def _run_block(self, k, envs, x, fields, substeps, x_out, poses, unstable) -> None:
         scratch = self._scratch[k]
-        m, d, warnings = scratch.model, scratch.data, scratch.warnings
+        m, d, gave_up = scratch.model, scratch.data, scratch.gave_up
         model_views = [(getattr(m, name), value) for name, value in fields.items()]
-        gave_up = warnings[_UNSTABLE]
         counted = gave_up.tobytes()
         for i in envs:
             for view, value in model_views:
@@ -315,7 +314,7 @@ class _Scratch:
 
     model: mujoco.MjModel
     data: mujoco.MjData
-    warnings: np.ndarray
+    gave_up: np.ndarray  # a view of MjData's counts of the _UNSTABLE warnings
     poses: np.ndarray
     pose_columns: dict
     state_columns: dict
@@ -344,7 +343,7 @@ def _scratch(m: mujoco.MjModel) -> _Scratch:
         state_columns[name] = slice(first, first + width)
         first += width
     assert first == mujoco.mj_stateSize(m, _STATE_SPEC)
-    return _Scratch(m, d, d.warning.number, poses, pose_columns, state_columns)
+    return _Scratch(m, d, d.warning.number[_UNSTABLE], poses, pose_columns, state_columns)
 
 
 def _cores() -> list[int]:
