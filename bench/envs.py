@@ -13,12 +13,13 @@ diverged by the end of the window are reported. Memory is the compiled program's
 (`memory_analysis`: arguments + outputs + temporaries), not a process high-water mark.
 
 Side by side in one run:
-- `--engine c` (CPUs): the C engine at 1 thread and at every core, raw MuJoCo C physics on
-  the same states (`mujoco.rollout`, the same substeps with the control held: what the
-  C engine could at best reach; timed in alternation with the C engine, one run of each
-  per repeat, and `fraction_of_raw` is the median of the per-repeat ratios), and MJX on
-  the same CPU at `--mjx-batches` with the same protocol, compiled with XLA's defaults and
-  without XLA:CPU's fusion emitters (`--mjx-xla`). Writes bench/results/env_c.json.
+- `--engine c` (CPUs): the C engine at 1 thread and at every core (`--threads`), raw
+  MuJoCo C physics on the same states (`mujoco.rollout`, the same substeps with the
+  control held: what the C engine could at best reach; timed in alternation with the C
+  engine, one run of each per repeat, and `fraction_of_raw` is the median of the
+  per-repeat ratios), and MJX on the same CPU at `--mjx-batches` with the same protocol,
+  compiled with XLA's defaults and without XLA:CPU's fusion emitters (`--mjx-xla`).
+  Writes bench/results/env_c.json.
 - `--engine mjx` (accelerators): MJX at `--batches`, and a C-engine reference row on the
   host's cores in the same run. With `--physics`, each row also times MJX's physics alone
   on the same states (the control held, no operator or task code), in alternation with
@@ -248,11 +249,13 @@ def print_row(label: str, row: dict) -> None:
 def bench_c(args, tasks) -> None:
     out = args.out or f"bench/results/env_c{'_quick' if args.quick else ''}.json"
     cores = engine._cores()
-    threads_list = sorted({1, len(cores)})
+    threads_list = sorted({len(cores) if t == "all" else int(t) for t in args.threads})
     result = {
         **run_info("mujoco", "mujoco-mjx", seeds={"schedule": 0}),
         "engine": "c",
         "cores": len(cores),
+        # cores XLA's threads may use (vinejax.runtime pins them to one on CPU-only machines)
+        "xla_cores": len(os.sched_getaffinity(0)),
         "protocol": __doc__.split("\n\n")[1].replace("\n", " "),
         "goal": {"per_core_ctrl_steps_per_s": 1500, "fraction_of_raw": 0.75, "vs_mjx_cpu": 75},
         "rows": [],
@@ -382,6 +385,9 @@ def main():
         action="store_true",
         help="--engine mjx: also time MJX's physics alone on the same episodes",
     )
+    ap.add_argument(
+        "--threads", default="1,all", help="C engine thread counts (--engine c; all: every core)"
+    )
     ap.add_argument("--mjx-batches", default="16,64", help="MJX-on-CPU batches (--engine c)")
     ap.add_argument(
         "--mjx-xla",
@@ -399,6 +405,9 @@ def main():
     parse = lambda s: [int(b) for b in s.split(",") if b]
     args.batches, args.mjx_batches = parse(args.batches), parse(args.mjx_batches)
     args.c_batches = parse(args.c_batches)
+    args.threads = [t for t in args.threads.split(",") if t]
+    if bad := [t for t in args.threads if t != "all" and not (t.isdigit() and int(t) > 0)]:
+        ap.error(f"bad --threads {bad}: positive integers or 'all'")
     args.mjx_xla = [x for x in args.mjx_xla.split(",") if x]
     if unknown := set(args.mjx_xla) - set(MJX_XLA):
         ap.error(f"unknown --mjx-xla {sorted(unknown)}; valid: {', '.join(MJX_XLA)}")
