@@ -26,9 +26,11 @@ poses and the solver's warm start after each control period, which rollout does 
 return. `mj_step` releases the GIL; what holds it is the Python around each
 environment's step, kept to a few calls (the model fields, the state in and out as one
 vector with mj_setState / mj_getState, the poses as one block of MjData): about 6 us
-on a 2-core EPYC against the ~250 us of a control period's physics. That bounds many
-threads: on 16 cores the engine steps a plug batch of 1,024 at 0.55 of raw MuJoCo C
-(`bench/results/env_c_16core.json`). MuJoCo C's poses after `mj_step`
+on a 2-core EPYC against the ~250 us of a control period's physics. That, and the
+jitted task program running on one core between physics calls (about 40% of a plug
+control step at batch 1,024 on 16 Xeon cores), bounds many threads: on 16 cores the
+engine steps a plug batch of 1,024 at 0.32-0.55 of raw MuJoCo C, by host
+(`bench/results/env_c_16core*.json`). MuJoCo C's poses after `mj_step`
 are those its last substep's forward pass computed, the same convention as
 `mjx.step`.
 
