@@ -161,6 +161,13 @@ def mjx_physics(params, steps: int):
     return partner
 
 
+def recorded_ctrl(task, params, state, op, steps: int) -> np.ndarray:
+    """float32[B, steps, nu]: the controls the operator gives these episodes over their
+    next `steps` control steps (a finished episode's are its last)."""
+    _, traj = collect.simulate(task, params, state, op, steps, record=True)
+    return np.asarray(jax.vmap(jax.vmap(robot.action_to_ctrl))(traj.action))
+
+
 def raw_c_physics(task, params, state, op, steps: int, threads: int):
     """MuJoCo C alone on the same episodes: `mujoco.rollout` from the same states with the
     controls the operator gave in the timed window (recorded once), one MjModel per
@@ -183,9 +190,7 @@ def raw_c_physics(task, params, state, op, steps: int, threads: int):
     for j, i in enumerate(live):
         d.qpos[:], d.qvel[:], d.time = data.qpos[i], data.qvel[i], float(data.time[i])
         mujoco.mj_getState(mj, d, x0[j], spec)
-    _, traj = collect.simulate(task, params, state, op, steps, record=True)
-    actions = np.asarray(traj.action)[live]  # [n, steps, 7]
-    ctrl = np.asarray(jax.vmap(jax.vmap(robot.action_to_ctrl))(jnp.asarray(actions)))
+    ctrl = recorded_ctrl(task, params, state, op, steps)[live]
     ctrl = np.repeat(ctrl, params.sim.substeps, axis=1).astype(np.float64)
     datas = [mujoco.MjData(mj) for _ in range(threads)]
     warm = data.qacc_warmstart[live].astype(np.float64)

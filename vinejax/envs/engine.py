@@ -34,6 +34,12 @@ engine steps a plug batch of 1,024 at 0.32-0.55 of raw MuJoCo C, by host
 are those its last substep's forward pass computed, the same convention as
 `mjx.step`.
 
+Against MuJoCo C's own rollout of the same controls (`bench/engine_parts.py`), a control
+step costs more for three reasons besides the task code: the state goes through float32
+each period (from rounded positions and velocities the solver iterates about 25% more on
+the plug), environments take turns in one MjData instead of running their periods in a
+row, and the per-environment Python above.
+
 Divergence: MuJoCo C resets a state whose accelerations blow up (warning
 mjWARN_BADQACC) instead of returning NaN; the engine reports such an environment as
 unstable and `base.advance` treats it as diverged (failed, last good state kept),
