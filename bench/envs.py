@@ -163,7 +163,7 @@ def mjx_physics(params, steps: int):
 
 def recorded_ctrl(task, params, state, op, steps: int) -> np.ndarray:
     """float32[B, steps, nu]: the controls the operator gives these episodes over their
-    next `steps` control steps (a finished episode's are its last)."""
+    next `steps` control steps."""
     _, traj = collect.simulate(task, params, state, op, steps, record=True)
     return np.asarray(jax.vmap(jax.vmap(robot.action_to_ctrl))(traj.action))
 
