@@ -45,31 +45,27 @@ WORKLOADS = ("loop", "engine_f32", "engine_f64", "per_env_f64", "raw_c")
 
 
 class _Timers:
-    """Wraps CEngine.run and CEngine._run_block to add up the time spent in each."""
+    """Wraps CEngine.run and CEngine._run_block to add up the seconds spent in each
+    (`s["run"]`, `s["blocks"]`)."""
 
     def __init__(self):
-        self.run_s = self.blocks_s = 0.0
-        run, block = engine.CEngine.run, engine.CEngine._run_block
+        self.s = {"run": 0.0, "blocks": 0.0}
+        self._saved = engine.CEngine.run, engine.CEngine._run_block
+        engine.CEngine.run = self._timed(engine.CEngine.run, "run")
+        engine.CEngine._run_block = self._timed(engine.CEngine._run_block, "blocks")
 
-        def timed_run(eng, *a, **k):
+    def _timed(self, method, name: str):
+        def timed(eng, *args, **kwargs):
             t = time.perf_counter()
             try:
-                return run(eng, *a, **k)
+                return method(eng, *args, **kwargs)
             finally:
-                self.run_s += time.perf_counter() - t
+                self.s[name] += time.perf_counter() - t
 
-        def timed_block(eng, *a, **k):
-            t = time.perf_counter()
-            try:
-                return block(eng, *a, **k)
-            finally:
-                self.blocks_s += time.perf_counter() - t
-
-        self._saved = run, block
-        engine.CEngine.run, engine.CEngine._run_block = timed_run, timed_block
+        return timed
 
     def reset(self) -> None:
-        self.run_s = self.blocks_s = 0.0
+        self.s = dict.fromkeys(self.s, 0.0)
 
     def close(self) -> None:
         engine.CEngine.run, engine.CEngine._run_block = self._saved
@@ -82,7 +78,8 @@ def physics_alone(params, state, ctrl: np.ndarray, live: np.ndarray):
     fields = {k: np.asarray(v)[live] for k, v in base.model_fields(state.info).items()}
     start = {k: np.asarray(getattr(state.data, k))[live] for k in engine.STATE_FIELDS}
     ctrl = ctrl[live]
-    # the engine's own scratch model and data, and the layout of its state vector
+    # the engine's private scratch model and data and its state layout: a profiler may
+    # step exactly what CEngine.run steps, minus its float32 conversions
     scratch = eng._scratch[0]
     m, d = scratch.model, scratch.data
     x0 = np.concatenate(
@@ -175,9 +172,10 @@ def bench_row(task, batch: int, steps: int, warmup_steps: int, repeats: int) -> 
                 work[w]()
                 samples[w].append(time.perf_counter() - t)
                 if w == "loop":
-                    parts["outside_run"].append(samples[w][-1] - timers.run_s)
-                    parts["run_bookkeeping"].append(timers.run_s - timers.blocks_s)
-                    parts["blocks"].append(timers.blocks_s)
+                    run_s, blocks_s = timers.s["run"], timers.s["blocks"]
+                    parts["outside_run"].append(samples[w][-1] - run_s)
+                    parts["run_bookkeeping"].append(run_s - blocks_s)
+                    parts["blocks"].append(blocks_s)
     finally:
         timers.close()
     per_step = lambda w, s: 1e6 * s / env_steps[w]
