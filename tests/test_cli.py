@@ -122,6 +122,9 @@ def test_a_directory_holding_a_dataset_is_refused_without_overwrite(dataset):
         (["--steps", "5000"], ["--steps 5000", f"episode limit {LIMIT}", f"1 to {LIMIT}"]),
         (["--episodes", "two"], ["--episodes", "'two'", "integer"]),
         (["--task", "cup"], ["--task", "'cup'", "plug", "drawer"]),
+        (["--lanes", "0"], ["--lanes", "0", "1 or more"]),
+        (["--episodes", "4", "--lanes", "3"], ["--lanes 3", "divisor", "4 plug episodes"]),
+        (["--engine", "mjx", "--lanes", "2"], ["--lanes 2", "--engine c", "mjx"]),
     ],
 )
 def test_bad_arguments_are_one_line_naming_the_value_and_the_valid_ones(tmp_path, args, names):

@@ -10,6 +10,7 @@ from __future__ import annotations
 import dataclasses
 import functools
 import json
+from io import StringIO
 from pathlib import Path
 
 import jax
@@ -367,6 +368,60 @@ def test_an_interrupted_collection_leaves_only_whole_shards(collected, tmp_path,
         datasets.load(root)
     part = datasets.load(root, allow_incomplete=True)
     assert len(part) == 1
+
+
+def test_a_batch_run_as_lanes_gives_the_same_dataset(collected, tmp_path):
+    # one lane per episode: every episode its own program, all at once on the C engine
+    task, schedule, ds, _ = collected
+    n = len(schedule)
+    lines = StringIO()
+    pipeline.collect_dataset(
+        task,
+        schedule,
+        tmp_path / "lanes",
+        jax.random.key(0),
+        batch_size=n,
+        params=task.make_params(engine="c", threads=1, hidden=task.NOMINAL_HIDDEN),
+        progress=lines,
+        lanes=n,
+    )
+    again = datasets.load(tmp_path / "lanes")
+    assert again.shard_hashes == ds.shard_hashes
+    assert datasets.read_manifest(tmp_path / "lanes")["info"]["lanes"] == n
+    assert f"{n}/{n} episodes" in lines.getvalue()
+
+
+def test_each_lane_counts_its_own_episodes_into_the_batch_and_stops_with_it():
+    progress = pipeline.Progress(total=8, batches=1, batch_episodes=8)
+    counts = [0, 0]
+    a, b = (pipeline._Lane(progress, counts, k) for k in range(2))
+    a.batch_episodes = b.batch_episodes = 4
+    pipeline._report_done(a, np.array([True, True, False, True]))
+    pipeline._report_done(b, np.array([True, False, False, False]))
+    assert (a.batch_done, b.batch_done, progress.batch_done) == (3, 1, 4)
+    progress.stop = True
+    assert pipeline._report_done(b, np.zeros(4, bool)).all()  # asked to stop: all done
+
+
+def test_lanes_that_do_not_divide_the_batch_or_are_not_on_the_c_engine_are_refused(tmp_path):
+    schedule = collect.balanced_schedule(plug, 4, ("seen/A/2s",))
+    for lanes, engine, match in [
+        (3, "c", "divisor of the batch size 4"),
+        (0, "c", "lanes=0"),
+        (2, "mjx", "not the mjx engine"),
+    ]:
+        with pytest.raises(ValueError, match=match):
+            pipeline.collect_dataset(
+                plug,
+                schedule,
+                tmp_path / "x",
+                jax.random.key(0),
+                batch_size=4,
+                params=plug.make_params(engine=engine),
+                progress=None,
+                lanes=lanes,
+            )
+    assert not (tmp_path / "x").exists()  # refused before anything was written
 
 
 # ----------------------------------------------------------------------------- export and report

@@ -12,10 +12,17 @@ counts episodes within a batch and an interrupt stops the rollout at the next co
 period; on MJX progress counts whole batches and an interrupt abandons the running
 batch. Either way the shards already written stay, and the manifest says
 `complete: false`.
+
+On the C engine a batch may run as `lanes` sub-batches at once, each its own rollout
+program on its own thread: while one lane's physics runs on the engine's threads (one
+lane at a time), another's jitted task code runs, which is otherwise serial between
+physics calls. Every episode is the same whatever the lanes (its key, configuration
+and plan come from the whole batch's schedule), so the dataset is too.
 """
 
 from __future__ import annotations
 
+import concurrent.futures
 import dataclasses
 import math
 import sys
@@ -69,9 +76,32 @@ def _report_done(progress: Progress | None, done) -> np.ndarray:
 
 
 class _Listener:
-    """Where a counting task's callback reports: the Progress of the collection holding it."""
+    """Where a counting task's callback reports: the Progress of the collection holding it
+    (or a `_Lane` of it)."""
 
     progress: Progress | None = None
+
+
+class _Lane:
+    """One lane's view of the collection's Progress, for its counting task: the lane's own
+    real episodes and done count, which adds into the batch's; stop is the collection's."""
+
+    def __init__(self, progress: Progress, counts: list[int], k: int):
+        self._progress, self._counts, self._k = progress, counts, k
+        self.batch_episodes = 0
+
+    @property
+    def stop(self) -> bool:
+        return self._progress.stop
+
+    @property
+    def batch_done(self) -> int:
+        return self._counts[self._k]
+
+    @batch_done.setter
+    def batch_done(self, n: int) -> None:
+        self._counts[self._k] = n
+        self._progress.batch_done = sum(self._counts)
 
 
 def _counting(task: Task, listener: _Listener, slot: int) -> Task:
@@ -248,13 +278,16 @@ def collect_dataset(
     info: dict | None = None,
     overwrite: bool = False,
     append: bool = False,
+    lanes: int = 1,
 ) -> dict:
     """Runs a schedule batch by batch (rollout -> segment -> nodes/edges) into a dataset
     directory `out` (`datasets.DatasetWriter`, one shard per batch). Returns timings and the
     batch layout. params: default `task.make_params(engine=engine.default_engine())`.
     mesh: split each batch over its "data" axis (`collect.sharded_rollout`). progress: a
     stream for progress lines (None: quiet). overwrite / append: what to do where `out`
-    already holds a dataset (`datasets.check_target`; by default it is refused).
+    already holds a dataset (`datasets.check_target`; by default it is refused). lanes:
+    sub-batches of each batch simulated at once (C engine on one device; a divisor of
+    the batch size), the same dataset whatever the number.
 
     Every batch has the same shape (the last is padded with repeats that are not kept), so
     everything compiles once; on one device the rollout is compiled ahead of the first
@@ -281,35 +314,55 @@ def collect_dataset(
         batch_size=batch_size,
         engine=params.engine,
     )
+    if lanes < 1 or batch_size % lanes:
+        raise ValueError(f"lanes={lanes}: expected a divisor of the batch size {batch_size}")
+    if lanes > 1 and (mesh is not None or params.engine != engine.C):
+        where = "a device mesh" if mesh is not None else f"the {params.engine} engine"
+        raise ValueError(f"lanes={lanes}: only the C engine on one device has lanes, not {where}")
+    info["lanes"] = lanes
     n_batches = -(-n // batch_size)
     state = Progress(total=n, batches=n_batches)
     report = _Reporter(progress)
     counting = mesh is None and params.engine == engine.C
-    sim_task, listener = _take_counting(task, state) if counting else (task, None)
-    program = None
+    width = batch_size // lanes
+    lane_done = [0] * lanes
+    views = [_Lane(state, lane_done, k) for k in range(lanes)] if lanes > 1 else [state]
+    held = [_take_counting(task, v) for v in views] if counting else [(task, None)]
+    programs = []  # one compiled rollout per lane (each counts into its own view)
 
     def batch_args(b, lo):
         idx = np.arange(lo, lo + batch_size) % n  # pad the last batch with repeats
         return idx, schedule.rollout_inputs(batch_key(key, b), idx)
 
     def run_batch(b, lo, hi):
-        nonlocal program
         idx, args = batch_args(b, lo)
-        if mesh is None and program is None:
+        parts = [tuple(a[k * width : (k + 1) * width] for a in args) for k in range(lanes)]
+        if lanes > 1:
+            lane_done[:] = [0] * lanes
+            for k, view in enumerate(views):  # the lane's real (not padding) episodes
+                view.batch_episodes = min(max(hi - lo - k * width, 0), width)
+        if mesh is None and not programs:
             state.phase = "compiling the rollout"
             report(state, force=True)  # at once: a compile can take minutes (MJX)
             t0 = time.perf_counter()
-            program = collect.rollout.lower(
-                sim_task, params, *args, n_steps=n_steps, record=True
-            ).compile()
+            for sim_task, _ in held:
+                lowered = collect.rollout.lower(
+                    sim_task, params, *parts[0], n_steps=n_steps, record=True
+                )
+                programs.append(lowered.compile())
             state.compile_s = time.perf_counter() - t0
         state.phase = "simulating"
-        if mesh is None:
-            outcome, traj = program(params, *args)
-        else:
+        if mesh is not None:
             outcome, traj = collect.sharded_rollout(
                 task, params, *args, n_steps=n_steps, record=True, mesh=mesh
             )
+        elif lanes == 1:
+            outcome, traj = programs[0](params, *args)
+        else:
+            lane = lambda k: jax.block_until_ready(programs[k](params, *parts[k]))
+            with concurrent.futures.ThreadPoolExecutor(lanes, "vinejax-lane") as pool:
+                outs = list(pool.map(lane, range(lanes)))
+            outcome, traj = jax.tree.map(lambda *x: jnp.concatenate(x), *outs)
         jax.block_until_ready(traj)
         if state.stop:
             raise Interrupted(f"batch {b + 1} interrupted")
@@ -335,7 +388,8 @@ def collect_dataset(
             report(state, force=True)
         writer.close()
         if counting:
-            _return_counting(task, sim_task, listener)
+            for sim_task, listener in held:
+                _return_counting(task, sim_task, listener)
     except BaseException as e:
         report.end()
         writer.abandon()
