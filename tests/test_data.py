@@ -35,20 +35,26 @@ TINY = {
 }
 
 
+def collect_tiny(task, schedule, out, progress=None, lanes: int = 1) -> dict:
+    """The schedule in one batch on the C engine, one thread, nominal hidden variation."""
+    return pipeline.collect_dataset(
+        task,
+        schedule,
+        out,
+        jax.random.key(0),
+        batch_size=len(schedule),
+        params=task.make_params(engine="c", threads=1, hidden=task.NOMINAL_HIDDEN),
+        progress=progress,
+        lanes=lanes,
+    )
+
+
 @pytest.fixture(scope="module", params=[plug.NAME, drawer.NAME])
 def collected(request, tmp_path_factory):
     task, n, configs = TINY[request.param]
     schedule = collect.balanced_schedule(task, n, configs)
     root = tmp_path_factory.mktemp(task.NAME)
-    timing = pipeline.collect_dataset(
-        task,
-        schedule,
-        root / "data",
-        jax.random.key(0),
-        batch_size=n,
-        params=task.make_params(engine="c", threads=1, hidden=task.NOMINAL_HIDDEN),
-        progress=None,
-    )
+    timing = collect_tiny(task, schedule, root / "data")
     return task, schedule, datasets.load(root / "data"), timing
 
 
@@ -375,16 +381,7 @@ def test_a_batch_run_as_lanes_gives_the_same_dataset(collected, tmp_path):
     task, schedule, ds, _ = collected
     n = len(schedule)
     lines = StringIO()
-    pipeline.collect_dataset(
-        task,
-        schedule,
-        tmp_path / "lanes",
-        jax.random.key(0),
-        batch_size=n,
-        params=task.make_params(engine="c", threads=1, hidden=task.NOMINAL_HIDDEN),
-        progress=lines,
-        lanes=n,
-    )
+    collect_tiny(task, schedule, tmp_path / "lanes", progress=lines, lanes=n)
     again = datasets.load(tmp_path / "lanes")
     assert again.shard_hashes == ds.shard_hashes
     assert datasets.read_manifest(tmp_path / "lanes")["info"]["lanes"] == n
