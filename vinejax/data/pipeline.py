@@ -300,6 +300,11 @@ def collect_dataset(
     cfg = datasets.DatasetConfig() if cfg is None else cfg
     n = len(schedule)
     batch_size = min(batch_size, n) if mesh is None else batch_size
+    if lanes < 1 or batch_size % lanes:
+        raise ValueError(f"lanes={lanes}: expected a divisor of the batch size {batch_size}")
+    if lanes > 1 and (mesh is not None or params.engine != engine.C):
+        where = "a device mesh" if mesh is not None else f"the {params.engine} engine"
+        raise ValueError(f"lanes={lanes}: only the C engine on one device has lanes, not {where}")
     layout = None
     if mesh is not None:
         layout = parallel.batch_layout(mesh, global_batch=batch_size)
@@ -313,13 +318,8 @@ def collect_dataset(
         n_steps=n_steps,
         batch_size=batch_size,
         engine=params.engine,
+        lanes=lanes,
     )
-    if lanes < 1 or batch_size % lanes:
-        raise ValueError(f"lanes={lanes}: expected a divisor of the batch size {batch_size}")
-    if lanes > 1 and (mesh is not None or params.engine != engine.C):
-        where = "a device mesh" if mesh is not None else f"the {params.engine} engine"
-        raise ValueError(f"lanes={lanes}: only the C engine on one device has lanes, not {where}")
-    info["lanes"] = lanes
     n_batches = -(-n // batch_size)
     state = Progress(total=n, batches=n_batches)
     report = _Reporter(progress)
@@ -336,8 +336,9 @@ def collect_dataset(
 
     def run_batch(b, lo, hi):
         idx, args = batch_args(b, lo)
-        parts = [tuple(a[k * width : (k + 1) * width] for a in args) for k in range(lanes)]
+        parts = [args]
         if lanes > 1:
+            parts = [tuple(a[k * width : (k + 1) * width] for a in args) for k in range(lanes)]
             lane_done[:] = [0] * lanes
             for k, view in enumerate(views):  # the lane's real (not padding) episodes
                 view.batch_episodes = min(max(hi - lo - k * width, 0), width)
