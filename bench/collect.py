@@ -4,12 +4,13 @@ What is timed is `pipeline.collect_dataset` itself (rollout -> segment -> nodes/
 shards), the same schedule, key and batch for every lane count, each run into its own
 temporary directory. Runs alternate within a repeat, and the order flips from one repeat
 to the next (1 2, 2 1, ...), so the machine's drift falls on both sides alike. A run's
-rate is its steady rate (episodes after the first batch, which holds the compile), so
-`--episodes` must be at least two batches. `speedup` is the median over repeats of each
-repeat's rate against the first lane count's in the same repeat. Every run's shards are
-hashed: `same_dataset` says whether they equal the first lane count's, byte for byte.
+rate is its steady rate (`collect_dataset`'s episodes_per_s: the batches after the first
+`lanes`, which hold the compiles and warm-ups), so `--episodes` must be more batches
+than the most lanes. `speedup` is the median over repeats of each repeat's rate against
+the first lane count's in the same repeat. Every run's shards are hashed:
+`same_dataset` says whether they equal the first lane count's, byte for byte.
 
-    python bench/collect.py --task plug --episodes 2048 --batch 1024 --lanes 1,2
+    python bench/collect.py --task plug --episodes 4096 --batch 1024 --lanes 1,2
     python bench/collect.py --quick                    # a smoke test
 """
 
@@ -121,7 +122,7 @@ def bench(args) -> None:
 def main(argv=None) -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
     ap.add_argument("--task", default="all", choices=("plug", "drawer", "all"))
-    ap.add_argument("--episodes", type=int, default=2048)
+    ap.add_argument("--episodes", type=int, default=4096)
     ap.add_argument("--batch", type=int, default=1024)
     ap.add_argument("--lanes", default="1,2", help="lane counts; the first is the reference")
     ap.add_argument(
@@ -133,17 +134,17 @@ def main(argv=None) -> None:
     ap.add_argument("--out", default=None)
     args = ap.parse_args(argv)
     if args.quick:
-        args.episodes, args.batch, args.lanes, args.repeats = 16, 8, "1,2", 2
+        args.episodes, args.batch, args.lanes, args.repeats = 12, 4, "1,2", 2
     try:
         args.lanes = [int(x) for x in args.lanes.split(",") if x]
     except ValueError:
         ap.error(f"bad --lanes {args.lanes!r}: comma-separated positive integers")
-    if not args.lanes or min(args.lanes) < 1 or any(args.batch % n for n in args.lanes):
-        ap.error(f"bad --lanes {args.lanes}: positive divisors of --batch {args.batch}")
-    if args.episodes < 2 * args.batch:
+    if not args.lanes or min(args.lanes) < 1:
+        ap.error(f"bad --lanes {args.lanes}: positive integers")
+    if args.episodes <= max(args.lanes) * args.batch:
         ap.error(
-            f"--episodes {args.episodes}: expected at least two batches of {args.batch} "
-            "(the first holds the compile; the rate is the steady batches')"
+            f"--episodes {args.episodes}: expected more than {max(args.lanes)} batches of "
+            f"{args.batch} (the first `lanes` hold the compiles; the rate is the later ones')"
         )
     args.tasks = ("plug", "drawer") if args.task == "all" else (args.task,)
     args.out = args.out or f"bench/results/collect_lanes{'_quick' if args.quick else ''}.json"

@@ -123,7 +123,6 @@ def test_a_directory_holding_a_dataset_is_refused_without_overwrite(dataset):
         (["--episodes", "two"], ["--episodes", "'two'", "integer"]),
         (["--task", "cup"], ["--task", "'cup'", "plug", "drawer"]),
         (["--lanes", "0"], ["--lanes", "0", "1 or more"]),
-        (["--episodes", "4", "--lanes", "3"], ["--lanes 3", "divisor", "4 plug episodes"]),
         (["--engine", "mjx", "--lanes", "2"], ["--lanes 2", "--engine c", "mjx"]),
     ],
 )

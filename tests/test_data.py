@@ -35,14 +35,15 @@ TINY = {
 }
 
 
-def collect_tiny(task, schedule, out, progress=None, lanes: int = 1) -> dict:
-    """The schedule in one batch on the C engine, one thread, nominal hidden variation."""
+def collect_tiny(task, schedule, out, progress=None, lanes: int = 1, batch_size=None) -> dict:
+    """The schedule on the C engine (default: in one batch), one thread, nominal hidden
+    variation."""
     return pipeline.collect_dataset(
         task,
         schedule,
         out,
         jax.random.key(0),
-        batch_size=len(schedule),
+        batch_size=batch_size or len(schedule),
         params=task.make_params(engine="c", threads=1, hidden=task.NOMINAL_HIDDEN),
         progress=progress,
         lanes=lanes,
@@ -376,37 +377,38 @@ def test_an_interrupted_collection_leaves_only_whole_shards(collected, tmp_path,
     assert len(part) == 1
 
 
-def test_a_batch_run_as_lanes_gives_the_same_dataset(collected, tmp_path):
-    # one lane per episode: every episode its own program, all at once on the C engine
-    task, schedule, ds, _ = collected
+def test_batches_run_in_lanes_give_the_same_dataset(collected, tmp_path):
+    # batches of one episode in two lanes (the drawer's third batch waits for the first
+    # lane), against the same batches one after another
+    task, schedule, _, _ = collected
     n = len(schedule)
+    collect_tiny(task, schedule, tmp_path / "one", batch_size=1)
     lines = StringIO()
-    collect_tiny(task, schedule, tmp_path / "lanes", progress=lines, lanes=n)
-    again = datasets.load(tmp_path / "lanes")
-    assert again.shard_hashes == ds.shard_hashes
-    assert datasets.read_manifest(tmp_path / "lanes")["info"]["lanes"] == n
-    assert f"{n}/{n} episodes" in lines.getvalue()
+    timing = collect_tiny(task, schedule, tmp_path / "two", progress=lines, lanes=2, batch_size=1)
+    one, two = datasets.load(tmp_path / "one"), datasets.load(tmp_path / "two")
+    assert len(two.shard_hashes) == n and two.shard_hashes == one.shard_hashes
+    assert datasets.read_manifest(tmp_path / "two")["info"]["lanes"] == 2
+    assert timing["lanes"] == 2 and timing["batches"] == n
+    assert f"{n}/{n} episodes" in lines.getvalue() and f"batches 1-2/{n}" in lines.getvalue()
 
 
-def test_each_lane_counts_its_own_episodes_into_the_batch_and_stops_with_it():
-    progress = pipeline.Progress(total=8, batches=1, batch_episodes=8)
-    counts = [0, 0]
-    a, b = (pipeline._Lane(progress, counts, k) for k in range(2))
-    a.batch_episodes = b.batch_episodes = 4
+def test_each_lane_counts_its_own_batch_into_the_running_total_and_stops_with_it():
+    progress = pipeline.Progress(total=8, batches=2, running=2)
+    lanes = []
+    lanes.extend(pipeline._Lane(progress, lanes) for _ in range(2))
+    a, b = lanes
+    a.batch_episodes, b.batch_episodes = 4, 3
     pipeline._report_done(a, np.array([True, True, False, True]))
-    pipeline._report_done(b, np.array([True, False, False, False]))
+    pipeline._report_done(b, np.array([True, False, False, True]))  # the fourth is padding
     assert (a.batch_done, b.batch_done, progress.batch_done) == (3, 1, 4)
+    assert progress.batch_episodes == 7
     progress.stop = True
     assert pipeline._report_done(b, np.zeros(4, bool)).all()  # asked to stop: all done
 
 
-def test_lanes_that_do_not_divide_the_batch_or_are_not_on_the_c_engine_are_refused(tmp_path):
+def test_lanes_off_the_c_engine_or_below_one_are_refused(tmp_path):
     schedule = collect.balanced_schedule(plug, 4, ("seen/A/2s",))
-    for lanes, engine, match in [
-        (3, "c", "divisor of the batch size 4"),
-        (0, "c", "lanes=0"),
-        (2, "mjx", "not the mjx engine"),
-    ]:
+    for lanes, engine, match in [(0, "c", "lanes=0"), (2, "mjx", "not the mjx engine")]:
         with pytest.raises(ValueError, match=match):
             pipeline.collect_dataset(
                 plug,

@@ -140,13 +140,8 @@ def _jobs(args) -> list[dict]:
         except datasets.DatasetError as e:
             raise UsageError(f"--out {e}") from None
         params = task.make_params(engine=physics, threads=args.threads)
-        batch = min(args.batch, len(schedule))
         if args.lanes > 1 and physics != engine.C:
             raise UsageError(f"--lanes {args.lanes}: lanes are for --engine c, not {physics}")
-        if batch % args.lanes:
-            raise UsageError(
-                f"--lanes {args.lanes}: expected a divisor of the batch, {batch} {name} episodes"
-            )
         if args.steps is not None and args.steps > params.max_steps:
             raise UsageError(
                 f"--steps {args.steps}: more than the {name} episode limit {params.max_steps} "
@@ -298,8 +293,8 @@ def _add_collect_args(p, demo: bool = False) -> None:
         "--lanes",
         type=_positive,
         default=1,
-        help="C engine: simulate each batch as this many sub-batches at once, one's task code "
-        "beside another's physics (pays off on many cores; the same dataset either way)",
+        help="C engine: simulate this many batches at once, one's task code beside another's "
+        "physics (pays off on many cores; the same dataset either way)",
     )
     p.add_argument(
         "--png",

@@ -13,16 +13,17 @@ period; on MJX progress counts whole batches and an interrupt abandons the runni
 batch. Either way the shards already written stay, and the manifest says
 `complete: false`.
 
-On the C engine a batch may run as `lanes` sub-batches at once, each its own rollout
-program on its own thread: while one lane's physics runs on the engine's threads (one
-lane at a time), another's jitted task code runs, which is otherwise serial between
-physics calls. Every episode is the same whatever the lanes (its key, configuration
-and plan come from the whole batch's schedule), so the dataset is too.
+On the C engine `lanes` batches may run at once, each on its own thread with its own
+copy of the one rollout program: while one lane's physics runs on the engine's threads
+(one lane at a time), another's jitted task code runs, which is otherwise serial
+between physics calls. Every lane runs the batch's shape, so every episode is computed
+by the same program as with one lane, and the dataset is the same whatever the lanes.
+(Sub-batches would not be: XLA:CPU hands some reductions to YNNPACK by their size, which
+sums in another order, so a program of another batch size rounds differently.)
 """
 
 from __future__ import annotations
 
-import concurrent.futures
 import dataclasses
 import math
 import sys
@@ -49,9 +50,10 @@ class Progress:
 
     total: int  # episodes in the schedule
     batches: int
-    batch: int = 0  # 1-based index of the running batch
-    batch_episodes: int = 0  # real (not padding) episodes of the running batch
+    batch: int = 0  # 1-based index of the oldest running batch
+    batch_episodes: int = 0  # real (not padding) episodes of the running batches
     batch_done: int = 0  # of those, finished
+    running: int = 1  # batches running at once (lanes)
     done: int = 0  # episodes in shards written
     phase: str = "starting"
     start: float = dataclasses.field(default_factory=time.perf_counter)
@@ -83,25 +85,35 @@ class _Listener:
 
 
 class _Lane:
-    """One lane's view of the collection's Progress, for its counting task: the lane's own
-    real episodes and done count, which adds into the batch's; stop is the collection's."""
+    """One lane's view of the collection's Progress, for its counting task: the real
+    episodes of the batch the lane runs and how many are done, which add into the running
+    batches' totals; stop is the collection's. lanes: every lane's view, this one too."""
 
-    def __init__(self, progress: Progress, counts: list[int], k: int):
-        self._progress, self._counts, self._k = progress, counts, k
-        self.batch_episodes = 0
+    def __init__(self, progress: Progress, lanes: list[_Lane]):
+        self._progress, self._lanes = progress, lanes
+        self._episodes = self._done = 0
 
     @property
     def stop(self) -> bool:
         return self._progress.stop
 
     @property
+    def batch_episodes(self) -> int:
+        return self._episodes
+
+    @batch_episodes.setter
+    def batch_episodes(self, n: int) -> None:
+        self._episodes = n
+        self._progress.batch_episodes = sum(lane._episodes for lane in self._lanes)
+
+    @property
     def batch_done(self) -> int:
-        return self._counts[self._k]
+        return self._done
 
     @batch_done.setter
     def batch_done(self, n: int) -> None:
-        self._counts[self._k] = n
-        self._progress.batch_done = sum(self._counts)
+        self._done = n
+        self._progress.batch_done = sum(lane._done for lane in self._lanes)
 
 
 def _counting(task: Task, listener: _Listener, slot: int) -> Task:
@@ -186,7 +198,13 @@ def format_progress(p: Progress) -> str:
     elapsed = time.perf_counter() - p.start
     done = p.done + p.batch_done
     bar = "#" * int(20 * done / max(p.total, 1))
-    batch = f"batch {p.batch}/{p.batches} {p.phase}"
+    last = min(p.batch + p.running - 1, p.batches)
+    batch = (
+        f"batch {p.batch}/{p.batches}"
+        if last <= p.batch
+        else f"batches {p.batch}-{last}/{p.batches}"
+    )
+    batch += f" {p.phase}"
     if p.phase == "simulating" and p.batch_done:
         batch += f" ({p.batch_done}/{p.batch_episodes} done)"
     return (
@@ -223,32 +241,38 @@ class _Reporter:
             self.stream.flush()
 
 
-def _in_worker(fn, progress: Progress, report: _Reporter):
-    """fn() in a daemon thread; reports while it runs. On Ctrl-C asks it to stop, waits
-    STOP_WAIT_S at most and re-raises KeyboardInterrupt."""
-    box = {}
+class _Worker:
+    """fn() in a daemon thread, started at once; `result` waits for it."""
 
-    def work():
+    def __init__(self, fn, name: str = "vinejax-batch"):
+        self._box = {}
+
+        def work():
+            try:
+                self._box["out"] = fn()
+            except BaseException as e:  # handed to the waiting thread
+                self._box["err"] = e
+
+        self._thread = threading.Thread(target=work, name=name, daemon=True)
+        self._thread.start()
+
+    def result(self, progress: Progress, report: _Reporter):
+        """fn's result, reporting while it runs. On Ctrl-C asks every running batch to stop
+        (`progress.stop`), waits STOP_WAIT_S at most and re-raises KeyboardInterrupt."""
         try:
-            box["out"] = fn()
-        except BaseException as e:  # handed to the calling thread
-            box["err"] = e
-
-    thread = threading.Thread(target=work, name="vinejax-batch", daemon=True)
-    thread.start()
-    try:
-        while thread.is_alive():
-            thread.join(0.25)
-            report(progress)
-    except KeyboardInterrupt:
-        progress.stop = True
-        thread.join(STOP_WAIT_S)
-        raise
-    if isinstance(box.get("err"), Interrupted):  # stopped before the caller saw the signal
-        raise KeyboardInterrupt from box["err"]
-    if "err" in box:
-        raise box["err"]
-    return box["out"]
+            while self._thread.is_alive():
+                self._thread.join(0.25)
+                report(progress)
+        except KeyboardInterrupt:
+            progress.stop = True
+            self._thread.join(STOP_WAIT_S)
+            raise
+        err = self._box.get("err")
+        if isinstance(err, Interrupted):  # stopped before the caller saw the signal
+            raise KeyboardInterrupt from err
+        if err is not None:
+            raise err
+        return self._box["out"]
 
 
 def batch_key(key: jax.Array, b: int) -> jax.Array:
@@ -286,13 +310,17 @@ def collect_dataset(
     mesh: split each batch over its "data" axis (`collect.sharded_rollout`). progress: a
     stream for progress lines (None: quiet). overwrite / append: what to do where `out`
     already holds a dataset (`datasets.check_target`; by default it is refused). lanes:
-    sub-batches of each batch simulated at once (C engine on one device; a divisor of
-    the batch size), the same dataset whatever the number.
+    batches simulated at once (C engine on one device), the same dataset whatever the
+    number; each lane compiles its own copy of the rollout (its counting task is its own).
 
     Every batch has the same shape (the last is padded with repeats that are not kept), so
     everything compiles once; on one device the rollout is compiled ahead of the first
     batch and `compile_s` reports it apart. KeyboardInterrupt stops the collection within
     seconds and keeps the shards written (the manifest says `complete: false`).
+
+    The rate (`episodes_per_s`) is steady where it can be: over the batches written after
+    the first `lanes` (which hold the compiles and warm-ups), from the write before the
+    first of them to the last (with one lane, every batch after the first).
     """
     task = registry.get(task)
     params = task.make_params(engine=engine.default_engine()) if params is None else params
@@ -300,8 +328,8 @@ def collect_dataset(
     cfg = datasets.DatasetConfig() if cfg is None else cfg
     n = len(schedule)
     batch_size = min(batch_size, n) if mesh is None else batch_size
-    if lanes < 1 or batch_size % lanes:
-        raise ValueError(f"lanes={lanes}: expected a divisor of the batch size {batch_size}")
+    if lanes < 1:
+        raise ValueError(f"lanes={lanes}: expected 1 or more")
     if lanes > 1 and (mesh is not None or params.engine != engine.C):
         where = "a device mesh" if mesh is not None else f"the {params.engine} engine"
         raise ValueError(f"lanes={lanes}: only the C engine on one device has lanes, not {where}")
@@ -320,71 +348,76 @@ def collect_dataset(
         engine=params.engine,
         lanes=lanes,
     )
-    n_batches = -(-n // batch_size)
-    state = Progress(total=n, batches=n_batches)
+    bounds = [(lo, min(lo + batch_size, n)) for lo in range(0, n, batch_size)]
+    state = Progress(total=n, batches=len(bounds), running=min(lanes, len(bounds)))
     report = _Reporter(progress)
     counting = mesh is None and params.engine == engine.C
-    width = batch_size // lanes
-    lane_done = [0] * lanes
-    views = [_Lane(state, lane_done, k) for k in range(lanes)] if lanes > 1 else [state]
-    held = [_take_counting(task, v) for v in views] if counting else [(task, None)]
+    views = [state]
+    if lanes > 1:
+        views = []
+        views.extend(_Lane(state, views) for _ in range(lanes))
+    held = [_take_counting(task, v) for v in views] if counting else [(task, None)] * lanes
     programs = []  # one compiled rollout per lane (each counts into its own view)
 
-    def batch_args(b, lo):
-        idx = np.arange(lo, lo + batch_size) % n  # pad the last batch with repeats
+    def batch_args(b):
+        idx = np.arange(bounds[b][0], bounds[b][0] + batch_size) % n  # pad the last batch
         return idx, schedule.rollout_inputs(batch_key(key, b), idx)
 
-    def run_batch(b, lo, hi):
-        idx, args = batch_args(b, lo)
-        parts = [args]
-        if lanes > 1:
-            parts = [tuple(a[k * width : (k + 1) * width] for a in args) for k in range(lanes)]
-            lane_done[:] = [0] * lanes
-            for k, view in enumerate(views):  # the lane's real (not padding) episodes
-                view.batch_episodes = min(max(hi - lo - k * width, 0), width)
-        if mesh is None and not programs:
-            state.phase = "compiling the rollout"
-            report(state, force=True)  # at once: a compile can take minutes (MJX)
-            t0 = time.perf_counter()
-            for sim_task, _ in held:
-                lowered = collect.rollout.lower(
-                    sim_task, params, *parts[0], n_steps=n_steps, record=True
-                )
-                programs.append(lowered.compile())
-            state.compile_s = time.perf_counter() - t0
-        state.phase = "simulating"
+    def compile_rollouts():
+        _, args = batch_args(0)
+        for sim_task, _ in held:
+            lowered = collect.rollout.lower(sim_task, params, *args, n_steps=n_steps, record=True)
+            programs.append(lowered.compile())
+
+    def run_batch(b):
+        idx, args = batch_args(b)
+        oldest = lambda: b + 1 == state.batch  # whose phase the progress line shows
         if mesh is not None:
             outcome, traj = collect.sharded_rollout(
                 task, params, *args, n_steps=n_steps, record=True, mesh=mesh
             )
-        elif lanes == 1:
-            outcome, traj = programs[0](params, *args)
         else:
-            lane = lambda k: jax.block_until_ready(programs[k](params, *parts[k]))
-            with concurrent.futures.ThreadPoolExecutor(lanes, "vinejax-lane") as pool:
-                outs = list(pool.map(lane, range(lanes)))
-            outcome, traj = jax.tree.map(lambda *x: jnp.concatenate(x), *outs)
+            outcome, traj = programs[b % lanes](params, *args)
         jax.block_until_ready(traj)
         if state.stop:
             raise Interrupted(f"batch {b + 1} interrupted")
-        state.phase = "segmenting" + (" (compiles once)" if b == 0 else "")
-        state.batch_done = hi - lo
+        if oldest():
+            state.phase = "segmenting" + (" (compiles once)" if b == 0 else "")
+        lo, hi = bounds[b]
+        views[b % lanes].batch_done = hi - lo
         record = datasets.episodes_from_rollout(task, traj, outcome, schedule.meta(idx), cfg)
         return datasets.take_episodes(record, np.arange(hi - lo))
 
-    times = []
+    running = {}
+
+    def start(b):  # on the lane that ran batch b - lanes, written by now
+        lo, hi = bounds[b]
+        view = views[b % lanes]
+        view.batch_done, view.batch_episodes = 0, hi - lo
+        running[b] = _Worker(lambda: run_batch(b))
+
+    written = []  # seconds from the start (compile included) at which each batch was written
+    t0 = time.perf_counter()
     writer = datasets.DatasetWriter(out, task.name, info, overwrite=overwrite, append=append)
     try:
-        for b, lo in enumerate(range(0, n, batch_size)):
-            t0 = time.perf_counter()
-            hi = min(lo + batch_size, n)
-            state.batch, state.batch_episodes, state.batch_done = b + 1, hi - lo, 0
-            state.phase = "starting"
+        state.batch = 1
+        if mesh is None:
+            state.phase = "compiling the rollout"
+            report(state, force=True)  # at once: a compile can take minutes (MJX)
+            _Worker(compile_rollouts).result(state, report)
+            state.compile_s = time.perf_counter() - t0
+        for b in range(state.running):
+            start(b)
+        for b, (_, hi) in enumerate(bounds):
+            state.batch, state.phase = b + 1, "simulating"
             report(state, force=b == 0)  # at once for the first; then with the reporter's pace
-            record = _in_worker(lambda b=b, lo=lo, hi=hi: run_batch(b, lo, hi), state, report)
+            record = running.pop(b).result(state, report)
             writer.add(record)
-            state.done, state.batch_done = hi, 0
-            times.append(time.perf_counter() - t0)
+            views[b % lanes].batch_episodes = views[b % lanes].batch_done = 0
+            state.done = hi
+            written.append(time.perf_counter() - t0)
+            if b + lanes < len(bounds):
+                start(b + lanes)
             state.phase = "written"
             report(state, force=True)
         writer.close()
@@ -414,22 +447,27 @@ def collect_dataset(
         raise
     report.end()
     compile_s = state.compile_s
-    if len(times) > 1:  # batches after the first: compile and warm-up excluded
-        steady_s, steady_episodes, basis = sum(times[1:]), batch_size * (len(times) - 1), "steady"
+    first = state.running  # batches of the first wave: the compiles and warm-ups are theirs
+    if len(bounds) > first:
+        steady_s = written[-1] - written[first - 1]
+        steady_episodes, basis = n - bounds[first][0], "steady"
+    elif lanes == 1:
+        steady_s, steady_episodes, basis = written[0] - compile_s, n, "first batch"
     else:
-        steady_s, steady_episodes, basis = times[0] - compile_s, n, "first batch"
+        steady_s, steady_episodes, basis = written[-1] - compile_s, n, "first batches"
     return {
         "episodes": n,
         "engine": params.engine,
-        "batches": len(times),
+        "batches": len(bounds),
         "batch_size": batch_size,
         "per_device": layout.per_device if layout else batch_size,
         "devices": layout.n_devices if layout else 1,
-        "wall_s": float(sum(times)),
-        "first_batch_s": float(times[0]),
+        "wall_s": float(written[-1]),
+        "first_batch_s": float(written[0]),
         "compile_s": float(compile_s) if mesh is None else None,
         "episodes_per_s": float(steady_episodes / max(steady_s, 1e-9)),
-        # "steady": batches after the first; "first batch": its time less the rollout
-        # compile (with a mesh, the compile is not separated and is included)
+        # "steady": batches after the first `lanes`; "first batch(es)": their time less the
+        # rollout compile (with a mesh, the compile is not separated and is included)
         "rate_basis": basis,
+        "lanes": lanes,
     }
