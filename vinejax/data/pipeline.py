@@ -244,7 +244,7 @@ class _Reporter:
 class _Worker:
     """fn() in a daemon thread, started at once; `result` waits for it."""
 
-    def __init__(self, fn, name: str = "vinejax-batch"):
+    def __init__(self, fn):
         self._box = {}
 
         def work():
@@ -253,7 +253,7 @@ class _Worker:
             except BaseException as e:  # handed to the waiting thread
                 self._box["err"] = e
 
-        self._thread = threading.Thread(target=work, name=name, daemon=True)
+        self._thread = threading.Thread(target=work, name="vinejax-batch", daemon=True)
         self._thread.start()
 
     def result(self, progress: Progress, report: _Reporter):
@@ -371,7 +371,6 @@ def collect_dataset(
 
     def run_batch(b):
         idx, args = batch_args(b)
-        oldest = lambda: b + 1 == state.batch  # whose phase the progress line shows
         if mesh is not None:
             outcome, traj = collect.sharded_rollout(
                 task, params, *args, n_steps=n_steps, record=True, mesh=mesh
@@ -381,7 +380,7 @@ def collect_dataset(
         jax.block_until_ready(traj)
         if state.stop:
             raise Interrupted(f"batch {b + 1} interrupted")
-        if oldest():
+        if b + 1 == state.batch:  # the oldest running batch: the one the progress line shows
             state.phase = "segmenting" + (" (compiles once)" if b == 0 else "")
         lo, hi = bounds[b]
         views[b % lanes].batch_done = hi - lo
