@@ -475,11 +475,12 @@ def test_the_demo_shows_progress_within_ten_seconds_and_runs_drawer_alone(tmp_pa
     assert len(datasets.load(tmp_path / "drawer")) == 6
 
 
-def test_sigint_stops_a_collection_within_seconds_keeping_whole_shards(tmp_path):
+@pytest.mark.parametrize("lanes", [1, 2])
+def test_sigint_stops_a_collection_within_seconds_keeping_whole_shards(tmp_path, lanes):
     out = tmp_path / "d"
     proc = _process(
         ["collect", "--episodes", 80, "--batch", 8, "--configs", "seen/A/2s"]
-        + ["--engine", "c", "--threads", 1, "--out", out]
+        + ["--engine", "c", "--threads", 1, "--lanes", lanes, "--out", out]
     )
     deadline = time.monotonic() + 240
     while (
