@@ -7,8 +7,8 @@ to the next (1 2, 2 1, ...), so the machine's drift falls on both sides alike. A
 rate is its steady rate (`collect_dataset`'s episodes_per_s: the batches after the first
 `lanes`, which hold the compiles and warm-ups), so `--episodes` must be more batches
 than the most lanes. `speedup` is the median over repeats of each repeat's rate against
-the first lane count's in the same repeat. Every run's shards are hashed:
-`same_dataset` says whether they equal the first lane count's, byte for byte.
+the first lane count's in the same repeat. Every run's shards' sha256 are
+kept: `same_dataset` says whether they equal the first lane count's, byte for byte.
 
     python bench/collect.py --task plug --episodes 4096 --batch 1024 --lanes 1,2
     python bench/collect.py --quick                    # a smoke test
@@ -17,7 +17,6 @@ the first lane count's in the same repeat. Every run's shards are hashed:
 from __future__ import annotations
 
 import argparse
-import hashlib
 import os
 import tempfile
 from pathlib import Path
@@ -27,17 +26,8 @@ import numpy as np
 from common import run_info, write_result
 
 from vinejax import runtime
-from vinejax.data import collect, pipeline
+from vinejax.data import collect, datasets, pipeline
 from vinejax.envs import engine, registry
-
-
-def shard_digest(directory) -> str:
-    """sha256 over the dataset's shards in order (the manifest, which records the lanes
-    and the timings, is left out)."""
-    h = hashlib.sha256()
-    for shard in sorted(Path(directory).glob("shard-*.npz")):
-        h.update(shard.read_bytes())
-    return h.hexdigest()
 
 
 def collect_once(task, schedule, params, args, lanes: int) -> dict:
@@ -52,7 +42,8 @@ def collect_once(task, schedule, params, args, lanes: int) -> dict:
             progress=None,
             lanes=lanes,
         )
-        return {**timing, "lanes": lanes, "shards_sha256": shard_digest(Path(tmp) / "data")}
+        shards = datasets.read_manifest(Path(tmp) / "data")["shards"]  # sha256 as written
+        return {**timing, "shards_sha256": [shard["sha256"] for shard in shards]}
 
 
 def bench(args) -> None:
