@@ -140,7 +140,7 @@ def _jobs(args) -> list[dict]:
         except datasets.DatasetError as e:
             raise UsageError(f"--out {e}") from None
         params = task.make_params(engine=physics, threads=args.threads)
-        if args.lanes > 1 and physics != engine.C:
+        if args.lanes is not None and args.lanes > 1 and physics != engine.C:
             raise UsageError(f"--lanes {args.lanes}: lanes are for --engine c, not {physics}")
         if args.steps is not None and args.steps > params.max_steps:
             raise UsageError(
@@ -180,8 +180,11 @@ def _collect(args, job: dict) -> int:
     task, schedule, params = job["task"], job["schedule"], job["params"]
     physics = params.engine
     mesh = parallel.make_mesh() if jax.device_count() > 1 else None
+    batches = -(-len(schedule) // min(args.batch, len(schedule)))
+    lanes = args.lanes or pipeline.default_lanes(params, batches, mesh)
     where = (
         f"MuJoCo C on {params.c_engine.threads} threads"
+        + (f", {lanes} batches at once" if lanes > 1 else "")
         if physics == engine.C
         else f"MJX on {jax.device_count()} x {jax.devices()[0].device_kind}"
     )
@@ -208,7 +211,7 @@ def _collect(args, job: dict) -> int:
         progress=sys.stderr,
         overwrite=args.overwrite,
         append=args.append,
-        lanes=args.lanes,
+        lanes=lanes,
     )
     ds = datasets.load(job["out"])
     print(report.summary(ds))
@@ -292,9 +295,10 @@ def _add_collect_args(p, demo: bool = False) -> None:
     p.add_argument(
         "--lanes",
         type=_positive,
-        default=1,
+        default=None,
         help="C engine: simulate this many batches at once, one's task code beside another's "
-        "physics (pays off on many cores; the same dataset either way)",
+        "physics (the same dataset either way; default: 2 with 16 or more C threads and 2 "
+        "or more batches, else 1)",
     )
     p.add_argument(
         "--png",

@@ -42,6 +42,9 @@ from vinejax.envs.task import Task
 
 REPORT_EVERY_S = 5.0  # progress lines to a file or pipe; a terminal's line updates twice a second
 STOP_WAIT_S = 3.0  # how long an interrupt waits for the running batch to stop
+# C-engine threads from which two lanes are the default: on 16 cores two made collection
+# 1.22-1.47x faster, on 2 cores 0.94-1.14x (bench/results/collect_lanes*.json)
+LANES_FROM_THREADS = 16
 
 
 @dataclasses.dataclass
@@ -275,6 +278,13 @@ class _Worker:
         return self._box["out"]
 
 
+def default_lanes(params: base.EnvParams, n_batches: int, mesh=None) -> int:
+    """Two lanes for a C-engine collection of two batches or more on one device with
+    LANES_FROM_THREADS threads or more; one otherwise (the dataset is the same either way)."""
+    many = params.engine == engine.C and params.c_engine.threads >= LANES_FROM_THREADS
+    return 2 if many and mesh is None and n_batches > 1 else 1
+
+
 def batch_key(key: jax.Array, b: int) -> jax.Array:
     """The key of a collection's batch b; its episodes take split(batch_key, batch_size)."""
     return jax.random.fold_in(key, b)
@@ -302,7 +312,7 @@ def collect_dataset(
     info: dict | None = None,
     overwrite: bool = False,
     append: bool = False,
-    lanes: int = 1,
+    lanes: int | None = None,
 ) -> dict:
     """Runs a schedule batch by batch (rollout -> segment -> nodes/edges) into a dataset
     directory `out` (`datasets.DatasetWriter`, one shard per batch). Returns timings and the
@@ -310,8 +320,9 @@ def collect_dataset(
     mesh: split each batch over its "data" axis (`collect.sharded_rollout`). progress: a
     stream for progress lines (None: quiet). overwrite / append: what to do where `out`
     already holds a dataset (`datasets.check_target`; by default it is refused). lanes:
-    batches simulated at once (C engine on one device), the same dataset whatever the
-    number; each lane compiles its own copy of the rollout (its counting task is its own).
+    batches simulated at once (C engine on one device; default `default_lanes`), the same
+    dataset whatever the number; each lane compiles its own copy of the rollout (its
+    counting task is its own) and holds a batch.
 
     Every batch has the same shape (the last is padded with repeats that are not kept), so
     everything compiles once; on one device the rollout is compiled ahead of the first
@@ -328,6 +339,8 @@ def collect_dataset(
     cfg = datasets.DatasetConfig() if cfg is None else cfg
     n = len(schedule)
     batch_size = min(batch_size, n) if mesh is None else batch_size
+    if lanes is None:
+        lanes = default_lanes(params, -(-n // batch_size), mesh)
     if lanes < 1:
         raise ValueError(f"lanes={lanes}: expected 1 or more")
     if lanes > 1 and (mesh is not None or params.engine != engine.C):
