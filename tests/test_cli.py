@@ -340,6 +340,14 @@ def test_progress_counts_episodes_within_a_batch_with_meaningful_digits():
     ]
 
 
+def test_the_timing_line_names_the_batches_its_rate_is_over():
+    t = dict(rate_basis="steady", lanes=2, batches=5, compile_s=1.0, episodes_per_s=3.0)
+    t.update(first_batch_s=2.0, wall_s=9.0, batch_size=8, devices=1, per_device=8)
+    assert "3.00 episodes/s after the first 2 batches (5 batches)" in cli._timing_line(t)
+    t.update(rate_basis="first batches", batches=2)  # both ran at once: no steady batch
+    assert "in its 2 batches, compile excluded" in cli._timing_line(t)
+
+
 def test_the_step_callback_counts_real_episodes_and_ends_the_loop_on_request():
     p = pipeline.Progress(total=3, batches=1, batch=1, batch_episodes=2)
     counting, listener = pipeline._take_counting(plug.TASK, p)

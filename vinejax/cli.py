@@ -159,9 +159,11 @@ def _timing_line(t: dict) -> str:
     from vinejax.data import pipeline
 
     if t["rate_basis"] == "steady":
-        basis = f"after the first batch ({t['batches']} batches)"
+        first = "the first batch" if t["lanes"] == 1 else f"the first {t['lanes']} batches"
+        basis = f"after {first} ({t['batches']} batches)"
     else:
-        basis = "in its only batch" + (", compile excluded" if t["compile_s"] is not None else "")
+        basis = "in its only batch" if t["batches"] == 1 else f"in its {t['batches']} batches"
+        basis += ", compile excluded" if t["compile_s"] is not None else ""
     compiled = f"rollout compile {t['compile_s']:.1f} s, " if t["compile_s"] is not None else ""
     return (
         f"{pipeline.significant(t['episodes_per_s'])} episodes/s {basis}; {compiled}first batch "
