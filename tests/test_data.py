@@ -409,11 +409,11 @@ def test_each_lane_counts_its_own_batch_into_the_running_total_and_stops_with_it
 def test_two_lanes_are_the_default_only_for_many_c_threads_and_several_batches():
     many = plug.make_params(engine="c", threads=pipeline.LANES_FROM_THREADS)
     few = plug.make_params(engine="c", threads=pipeline.LANES_FROM_THREADS - 1)
-    assert pipeline.default_lanes(many, 2) == 2
-    assert pipeline.default_lanes(many, 1) == 1  # nothing to run beside the one batch
-    assert pipeline.default_lanes(few, 2) == 1
-    assert pipeline.default_lanes(plug.make_params(engine="mjx"), 2) == 1
-    assert pipeline.default_lanes(many, 2, mesh=object()) == 1
+    assert pipeline.default_lanes(many, 9, 8) == 2  # two batches
+    assert pipeline.default_lanes(many, 8, 8) == 1  # nothing to run beside the one batch
+    assert pipeline.default_lanes(few, 9, 8) == 1
+    assert pipeline.default_lanes(plug.make_params(engine="mjx"), 9, 8) == 1
+    assert pipeline.default_lanes(many, 9, 8, mesh=object()) == 1
 
 
 def test_lanes_off_the_c_engine_or_below_one_are_refused(tmp_path):

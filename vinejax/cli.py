@@ -182,8 +182,7 @@ def _collect(args, job: dict) -> int:
     task, schedule, params = job["task"], job["schedule"], job["params"]
     physics = params.engine
     mesh = parallel.make_mesh() if jax.device_count() > 1 else None
-    batches = -(-len(schedule) // min(args.batch, len(schedule)))
-    lanes = args.lanes or pipeline.default_lanes(params, batches, mesh)
+    lanes = args.lanes or pipeline.default_lanes(params, len(schedule), args.batch, mesh)
     where = (
         f"MuJoCo C on {params.c_engine.threads} threads"
         + (f", {lanes} batches at once" if lanes > 1 else "")

@@ -278,11 +278,11 @@ class _Worker:
         return self._box["out"]
 
 
-def default_lanes(params: base.EnvParams, n_batches: int, mesh=None) -> int:
+def default_lanes(params: base.EnvParams, episodes: int, batch_size: int, mesh=None) -> int:
     """Two lanes for a C-engine collection of two batches or more on one device with
     LANES_FROM_THREADS threads or more; one otherwise (the dataset is the same either way)."""
     many = params.engine == engine.C and params.c_engine.threads >= LANES_FROM_THREADS
-    return 2 if many and mesh is None and n_batches > 1 else 1
+    return 2 if many and mesh is None and episodes > batch_size else 1
 
 
 def batch_key(key: jax.Array, b: int) -> jax.Array:
@@ -340,7 +340,7 @@ def collect_dataset(
     n = len(schedule)
     batch_size = min(batch_size, n) if mesh is None else batch_size
     if lanes is None:
-        lanes = default_lanes(params, -(-n // batch_size), mesh)
+        lanes = default_lanes(params, n, batch_size, mesh)
     if lanes < 1:
         raise ValueError(f"lanes={lanes}: expected 1 or more")
     if lanes > 1 and (mesh is not None or params.engine != engine.C):
