@@ -132,6 +132,10 @@ def main(argv=None) -> None:
         ap.error(f"bad --lanes {args.lanes!r}: comma-separated positive integers")
     if not args.lanes or min(args.lanes) < 1:
         ap.error(f"bad --lanes {args.lanes}: positive integers")
+    for flag in ("episodes", "batch", "repeats", "threads"):
+        value = getattr(args, flag)
+        if value is not None and value < 1:
+            ap.error(f"bad --{flag} {value}: expected 1 or more")
     if args.episodes <= max(args.lanes) * args.batch:
         ap.error(
             f"--episodes {args.episodes}: expected more than {max(args.lanes)} batches of "

@@ -20,6 +20,7 @@ import subprocess
 import sys
 import time
 import tomllib
+import types
 from pathlib import Path
 
 import numpy as np
@@ -133,6 +134,15 @@ def test_bad_arguments_are_one_line_naming_the_value_and_the_valid_ones(tmp_path
     assert not out.exists()
 
 
+def test_lanes_on_a_host_of_several_devices_are_refused_before_anything_runs(tmp_path, monkeypatch):
+    import jax
+
+    monkeypatch.setattr(jax, "device_count", lambda *a: 2)  # each batch would be split
+    code, _, err = run(["collect", *TINY, "--engine", "c", "--lanes", 2, "--out", tmp_path / "x"])
+    assert_one_line_error(code, err, "--lanes 2", "one device", "has 2")
+    assert not (tmp_path / "x").exists()
+
+
 def test_out_naming_a_file_is_refused(tmp_path):
     target = tmp_path / "notes.txt"
     target.write_text("mine")
@@ -188,6 +198,79 @@ def test_an_unfinished_overwrite_leaves_the_old_dataset_loading(dataset):
     writer.close()
     assert len(datasets.load(root)) == 1
     assert sorted(p.name for p in root.parent.iterdir()) == ["plug"]
+
+
+def test_a_writer_stopped_early_says_what_is_on_disk(dataset, tmp_path):
+    root, before = dataset
+    old = datasets.load(root)
+    info, one = old.manifest["info"], datasets.take_episodes(old.record, [0])
+    writer = datasets.DatasetWriter(root, plug.NAME, info, overwrite=True)
+    writer.abandon()  # failed before its first shard: the staging directory goes
+    assert writer.on_disk() == f"{root} still holds the previous dataset, unchanged"
+    assert sorted(p.name for p in root.parent.iterdir()) == ["plug"]
+    writer = datasets.DatasetWriter(root, plug.NAME, info, overwrite=True)
+    writer.add(one)
+    writer.abandon()  # a shard written: kept
+    assert writer.on_disk() == (
+        f"{writer.staging} keeps 1 whole shard(s), 1 episodes (manifest complete: false); "
+        f"{root} still holds the previous dataset"
+    )
+    assert_unchanged(root, before)
+    new = datasets.DatasetWriter(tmp_path / "new", plug.NAME, info)
+    new.abandon()
+    assert new.on_disk() == f"no shard was written to {tmp_path / 'new'}"
+    assert not (tmp_path / "new").exists()
+
+
+def test_an_overwrite_stopped_while_removing_the_old_set_says_the_new_one_is_complete(
+    dataset, monkeypatch
+):
+    root, _ = dataset
+    old = datasets.load(root)
+    writer = datasets.DatasetWriter(root, plug.NAME, old.manifest["info"], overwrite=True)
+    writer.add(datasets.take_episodes(old.record, [0]))
+    swapped_out = writer.staging
+
+    def interrupted(path, *args, **kwargs):
+        raise KeyboardInterrupt
+
+    # only the writer's shutil: the module's own rmtree stays for everyone else
+    monkeypatch.setattr(datasets, "shutil", types.SimpleNamespace(rmtree=interrupted))
+    with pytest.raises(KeyboardInterrupt):
+        writer.close()
+    assert writer.on_disk() == (
+        f"{root} holds the complete new dataset (1 whole shard(s), 1 episodes); "
+        f"the previous one is left at {swapped_out}"
+    )
+    assert len(datasets.load(root)) == 1 and len(datasets.load(swapped_out)) == 2
+
+    def busy(path, *args, **kwargs):
+        raise OSError(16, "Device or resource busy")
+
+    shutil.rmtree(swapped_out)
+    monkeypatch.setattr(datasets, "shutil", types.SimpleNamespace(rmtree=busy))
+    writer = datasets.DatasetWriter(root, plug.NAME, old.manifest["info"], overwrite=True)
+    writer.add(datasets.take_episodes(old.record, [0, 1]))
+    with pytest.warns(UserWarning, match="previous dataset is left at"):
+        writer.close()  # the new set is in place: a leftover is not a failed collection
+    assert len(datasets.load(root)) == 2 and writer.leftover is not None
+
+
+def test_a_shard_counts_only_once_the_manifest_on_disk_lists_it(tmp_path, original, monkeypatch):
+    old = datasets.load(original[0])
+    writer = datasets.DatasetWriter(tmp_path / "new", plug.NAME, old.manifest["info"])
+    writer.add(datasets.take_episodes(old.record, [0]))
+
+    def interrupted(path, value):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(datasets.io, "atomic_write_json", interrupted)
+    with pytest.raises(KeyboardInterrupt):
+        writer.add(datasets.take_episodes(old.record, [1]))
+    assert writer.on_disk() == f"{tmp_path / 'new'} keeps 1 whole shard(s), 1 episodes " + (
+        "(manifest complete: false)"
+    )
+    assert datasets.read_manifest(tmp_path / "new")["shards"] == writer.manifest["shards"]
 
 
 def test_an_unfinished_append_leaves_the_old_dataset_complete(dataset):
@@ -331,13 +414,9 @@ def test_progress_counts_episodes_within_a_batch_with_meaningful_digits():
     assert "10 s" in line and "2.30 episodes/s" in line
     first = pipeline.Progress(total=40, batches=2, batch=1, batch_episodes=20)
     assert "0.0" not in pipeline.format_progress(first)
-    assert [pipeline.significant(x) for x in (3.0, 0.16649, 15.24, 1523.7, 0.0)] == [
-        "3.00",
-        "0.166",
-        "15.2",
-        "1524",
-        "0.00",
-    ]
+    assert [
+        pipeline.significant(x) for x in (3.0, 0.16649, 15.24, 1523.7, 0.0, 9.996, 0.09996)
+    ] == ["3.00", "0.166", "15.2", "1524", "0.00", "10.0", "0.100"]  # rounding up: 3 still
 
 
 def test_the_timing_line_names_the_batches_its_rate_is_over():

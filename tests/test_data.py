@@ -10,6 +10,7 @@ from __future__ import annotations
 import dataclasses
 import functools
 import json
+import threading
 from io import StringIO
 from pathlib import Path
 
@@ -394,8 +395,8 @@ def test_batches_run_in_lanes_give_the_same_dataset(collected, tmp_path):
 
 def test_each_lane_counts_its_own_batch_into_the_running_total_and_stops_with_it():
     progress = pipeline.Progress(total=8, batches=2, running=2)
-    lanes = []
-    lanes.extend(pipeline._Lane(progress, lanes) for _ in range(2))
+    lanes, lock = [], threading.Lock()
+    lanes.extend(pipeline._Lane(progress, lanes, lock) for _ in range(2))
     a, b = lanes
     a.batch_episodes, b.batch_episodes = 4, 3
     pipeline._report_done(a, np.array([True, True, False, True]))
@@ -406,31 +407,62 @@ def test_each_lane_counts_its_own_batch_into_the_running_total_and_stops_with_it
     assert pipeline._report_done(b, np.zeros(4, bool)).all()  # asked to stop: all done
 
 
-def test_two_lanes_are_the_default_only_for_many_c_threads_and_several_batches():
+def test_two_lanes_are_the_default_only_for_many_c_threads_and_never_more_than_batches():
     many = plug.make_params(engine="c", threads=pipeline.LANES_FROM_THREADS)
     few = plug.make_params(engine="c", threads=pipeline.LANES_FROM_THREADS - 1)
-    assert pipeline.default_lanes(many, 9, 8) == 2  # two batches
-    assert pipeline.default_lanes(many, 8, 8) == 1  # nothing to run beside the one batch
-    assert pipeline.default_lanes(few, 9, 8) == 1
-    assert pipeline.default_lanes(plug.make_params(engine="mjx"), 9, 8) == 1
-    assert pipeline.default_lanes(many, 9, 8, mesh=object()) == 1
+    assert pipeline.lanes_for(many, 9, 8) == 2  # two batches
+    assert pipeline.lanes_for(many, 8, 8) == 1  # nothing to run beside the one batch
+    assert pipeline.lanes_for(few, 9, 8) == 1
+    assert pipeline.lanes_for(plug.make_params(engine="mjx"), 9, 8) == 1
+    assert pipeline.lanes_for(many, 9, 8, mesh=object()) == 1
+    assert pipeline.lanes_for(few, 17, 8, lanes=4) == 3  # asked for 4: there are 3 batches
+    assert pipeline.lanes_for(few, 17, 8, lanes=2) == 2
 
 
-def test_lanes_off_the_c_engine_or_below_one_are_refused(tmp_path):
+def test_lanes_off_the_c_engine_or_below_one_and_empty_batches_are_refused(tmp_path):
     schedule = collect.balanced_schedule(plug, 4, ("seen/A/2s",))
-    for lanes, engine, match in [(0, "c", "lanes=0"), (2, "mjx", "not the mjx engine")]:
+    refused = [
+        (dict(lanes=0), "c", "lanes=0"),
+        (dict(lanes=2), "mjx", "not the mjx engine"),
+        (dict(batch_size=0), "c", "batch_size=0"),
+    ]
+    for kwargs, engine, match in refused:
         with pytest.raises(ValueError, match=match):
             pipeline.collect_dataset(
                 plug,
                 schedule,
                 tmp_path / "x",
                 jax.random.key(0),
-                batch_size=4,
+                **{"batch_size": 4, **kwargs},
                 params=plug.make_params(engine=engine),
                 progress=None,
-                lanes=lanes,
             )
     assert not (tmp_path / "x").exists()  # refused before anything was written
+
+
+def test_a_failed_write_stops_the_batch_running_in_the_other_lane(monkeypatch, tmp_path):
+    task, n, configs = TINY[plug.NAME]
+    schedule = collect.balanced_schedule(task, n, configs)
+    made, progress = [], pipeline.Progress
+
+    def recorded(**kwargs):
+        made.append(progress(**kwargs))
+        return made[-1]
+
+    monkeypatch.setattr(pipeline, "Progress", recorded)
+
+    def full_disk(self, record):
+        raise OSError(28, "No space left on device")
+
+    monkeypatch.setattr(datasets.DatasetWriter, "add", full_disk)
+    lines = StringIO()
+    with pytest.raises(OSError, match="No space left"):
+        collect_tiny(task, schedule, tmp_path / "x", progress=lines, lanes=2, batch_size=1)
+    # batch 2 ran beside batch 1: the failure asked it to stop and waited for it
+    assert made[0].stop
+    assert not [t for t in threading.enumerate() if t.name == "vinejax-batch" and t.is_alive()]
+    assert lines.getvalue().splitlines()[-1] == f"failed: no shard was written to {tmp_path / 'x'}"
+    assert not (tmp_path / "x").exists()  # the writer made it and wrote nothing there
 
 
 # ----------------------------------------------------------------------------- export and report

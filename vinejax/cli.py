@@ -105,6 +105,8 @@ def _per_task(path: str | None, name: str, several: bool) -> str | None:
 
 def _jobs(args) -> list[dict]:
     """The collections a demo/collect command will run, every argument checked."""
+    import jax
+
     from vinejax.data import collect, datasets
     from vinejax.envs import engine
 
@@ -142,6 +144,11 @@ def _jobs(args) -> list[dict]:
         params = task.make_params(engine=physics, threads=args.threads)
         if args.lanes is not None and args.lanes > 1 and physics != engine.C:
             raise UsageError(f"--lanes {args.lanes}: lanes are for --engine c, not {physics}")
+        if args.lanes is not None and args.lanes > 1 and jax.device_count() > 1:
+            raise UsageError(
+                f"--lanes {args.lanes}: lanes are for one device; this host has "
+                f"{jax.device_count()}, over which each batch is split"
+            )
         if args.steps is not None and args.steps > params.max_steps:
             raise UsageError(
                 f"--steps {args.steps}: more than the {name} episode limit {params.max_steps} "
@@ -182,7 +189,7 @@ def _collect(args, job: dict) -> int:
     task, schedule, params = job["task"], job["schedule"], job["params"]
     physics = params.engine
     mesh = parallel.make_mesh() if jax.device_count() > 1 else None
-    lanes = args.lanes or pipeline.default_lanes(params, len(schedule), args.batch, mesh)
+    lanes = pipeline.lanes_for(params, len(schedule), args.batch, mesh, args.lanes)
     where = (
         f"MuJoCo C on {params.c_engine.threads} threads"
         + (f", {lanes} batches at once" if lanes > 1 else "")
@@ -482,6 +489,16 @@ def _interrupt(signum, frame):
     raise KeyboardInterrupt
 
 
+def _exit(code: int) -> int:
+    """code, or the process's exit with it at once where a batch still runs (a rollout
+    that cannot be stopped, MJX's, must not hold the interpreter's exit)."""
+    sys.stdout.flush()
+    sys.stderr.flush()
+    if any(t.name == "vinejax-batch" and t.is_alive() for t in threading.enumerate()):
+        os._exit(code)
+    return code
+
+
 def main(argv=None) -> int:
     from vinejax import runtime
 
@@ -516,11 +533,7 @@ def main(argv=None) -> int:
         return 0
     except KeyboardInterrupt:
         print("vinejax: interrupted", file=sys.stderr)
-        sys.stdout.flush()
-        sys.stderr.flush()
-        if any(t.name == "vinejax-batch" and t.is_alive() for t in threading.enumerate()):
-            os._exit(EXIT_INTERRUPTED)  # a rollout that cannot be stopped (MJX) must not hold exit
-        return EXIT_INTERRUPTED
+        return _exit(EXIT_INTERRUPTED)
     except Exception as e:
         if args.debug:
             raise
@@ -528,7 +541,7 @@ def main(argv=None) -> int:
 
         kind = "" if isinstance(e, datasets.DatasetError) else f"{type(e).__name__}: "
         print(f"vinejax {args.command}: error: {kind}{e}".splitlines()[0], file=sys.stderr)
-        return EXIT_FAILED
+        return _exit(EXIT_FAILED)
     finally:
         for s, h in handlers.items():
             signal.signal(s, h)

@@ -25,6 +25,7 @@ loader error is a `DatasetError` naming the file and what differs.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import datetime
 import functools
@@ -32,6 +33,7 @@ import io as _io
 import json
 import os
 import shutil
+import warnings
 from pathlib import Path
 
 import jax
@@ -401,7 +403,9 @@ class DatasetWriter:
             self.staging = self.root.absolute().with_name(f"{self.root.name}.new-{stamp}")
             self.staging.mkdir()
         self.dir = self.staging or self.root
+        self._made_dir = not self.dir.exists()
         self.dir.mkdir(parents=True, exist_ok=True)
+        self.leftover = None  # the previous set, swapped out by close and not yet removed
         if old is not None:
             self.manifest = old
             self.manifest["complete"] = False
@@ -435,34 +439,65 @@ class DatasetWriter:
         data = _shard_bytes(record)
         io.atomic_write_bytes(self.dir / name, data)
         e, f = len(record.episodes.length), len(record.frames.obs)
-        self.manifest["shards"].append(
-            {
-                "file": name,
-                "episodes": e,
-                "frames": f,
-                "bytes": len(data),
-                "sha256": io.sha256(data),
-            }
-        )
-        self.manifest["episodes"] += e
-        self.manifest["frames"] += f
+        entry = {"file": name, "episodes": e, "frames": f, "bytes": len(data)}
+        manifest = {
+            **self.manifest,
+            "shards": [*self.manifest["shards"], {**entry, "sha256": io.sha256(data)}],
+            "episodes": self.manifest["episodes"] + e,
+            "frames": self.manifest["frames"] + f,
+        }
+        # the manifest in memory is the one on disk: a shard counts once it is listed there
+        io.atomic_write_json(self.dir / MANIFEST, manifest)
+        self.manifest = manifest
         self.added += 1
-        io.atomic_write_json(self.dir / MANIFEST, self.manifest)
 
     def close(self) -> None:
-        self.manifest["complete"] = True
-        io.atomic_write_json(self.dir / MANIFEST, self.manifest)
+        complete = {**self.manifest, "complete": True}
+        io.atomic_write_json(self.dir / MANIFEST, complete)
+        self.manifest = complete
         if self.staging is not None:
-            io.exchange(self.staging, self.root)  # the old set now sits at self.staging
-            shutil.rmtree(self.staging)
-            self.staging, self.dir = None, self.root
+            io.exchange(self.staging, self.root)  # the old set now sits at the staging path
+            self.leftover, self.staging, self.dir = self.staging, None, self.root
+            try:
+                shutil.rmtree(self.leftover)
+            except OSError as e:  # the new set is in place and complete: say so, do not fail
+                warnings.warn(f"the previous dataset is left at {self.leftover}: {e}", stacklevel=2)
+            else:
+                self.leftover = None
 
     def abandon(self) -> None:
-        """After a failure: removes a staging directory this writer added nothing to (a
-        new dataset's directory, or staging with shards in it, stays)."""
-        if self.staging is not None and self.added == 0:
+        """After a failure: removes what this writer made and added nothing to (a staging
+        directory, or a new dataset's empty directory); shards written stay."""
+        if self.added:
+            return
+        if self.staging is not None:
             shutil.rmtree(self.staging)
             self.staging = None
+        elif self._made_dir and not self.manifest["complete"]:
+            with contextlib.suppress(OSError):  # not empty: someone else wrote there
+                self.dir.rmdir()
+
+    def on_disk(self) -> str:
+        """Where the datasets stand, in a sentence (for a collection that stopped early)."""
+        m, root = self.manifest, self.root
+        shards = f"{len(m['shards'])} whole shard(s), {m['episodes']} episodes"
+        if m["complete"]:
+            where = f"{self.dir} holds the complete new dataset ({shards})"
+            if self.staging is not None:
+                return f"{where}; {root} still holds the previous one"
+            if self.leftover is not None:
+                return f"{where}; the previous one is left at {self.leftover}"
+            return where
+        if self.staging is not None:
+            return (
+                f"{self.staging} keeps {shards} (manifest complete: false); "
+                f"{root} still holds the previous dataset"
+            )
+        if self.dir != root:  # the staging directory was removed (abandon)
+            return f"{root} still holds the previous dataset, unchanged"
+        if not m["shards"]:
+            return f"no shard was written to {root}"
+        return f"{root} keeps {shards} (manifest complete: false)"
 
     def __enter__(self):
         return self

@@ -90,10 +90,11 @@ class _Listener:
 class _Lane:
     """One lane's view of the collection's Progress, for its counting task: the real
     episodes of the batch the lane runs and how many are done, which add into the running
-    batches' totals; stop is the collection's. lanes: every lane's view, this one too."""
+    batches' totals; stop is the collection's. lanes: every lane's view, this one too;
+    lock: theirs, so that a sum taken in one lane's thread never overwrites a newer one."""
 
-    def __init__(self, progress: Progress, lanes: list[_Lane]):
-        self._progress, self._lanes = progress, lanes
+    def __init__(self, progress: Progress, lanes: list[_Lane], lock: threading.Lock):
+        self._progress, self._lanes, self._lock = progress, lanes, lock
         self._episodes = self._done = 0
 
     @property
@@ -106,8 +107,9 @@ class _Lane:
 
     @batch_episodes.setter
     def batch_episodes(self, n: int) -> None:
-        self._episodes = n
-        self._progress.batch_episodes = sum(lane._episodes for lane in self._lanes)
+        with self._lock:
+            self._episodes = n
+            self._progress.batch_episodes = sum(lane._episodes for lane in self._lanes)
 
     @property
     def batch_done(self) -> int:
@@ -115,8 +117,9 @@ class _Lane:
 
     @batch_done.setter
     def batch_done(self, n: int) -> None:
-        self._done = n
-        self._progress.batch_done = sum(lane._done for lane in self._lanes)
+        with self._lock:
+            self._done = n
+            self._progress.batch_done = sum(lane._done for lane in self._lanes)
 
 
 def _counting(task: Task, listener: _Listener, slot: int) -> Task:
@@ -183,8 +186,9 @@ def significant(x: float, digits: int = 3) -> str:
     0.166, 15.2, 1520."""
     if x == 0 or not math.isfinite(x):
         return f"{x:.{digits - 1}f}"
-    decimals = max(0, digits - 1 - math.floor(math.log10(abs(x))))
-    return f"{round(x, decimals):.{decimals}f}"
+    decimals = lambda v: max(0, digits - 1 - math.floor(math.log10(abs(v))))
+    rounded = round(x, decimals(x))  # may gain a digit (9.996 -> 10.0): count again
+    return f"{rounded:.{decimals(rounded)}f}"
 
 
 def _rate(episodes: int, seconds: float) -> str:
@@ -259,6 +263,9 @@ class _Worker:
         self._thread = threading.Thread(target=work, name="vinejax-batch", daemon=True)
         self._thread.start()
 
+    def join(self, timeout: float) -> None:
+        self._thread.join(timeout)
+
     def result(self, progress: Progress, report: _Reporter):
         """fn's result, reporting while it runs. On Ctrl-C asks every running batch to stop
         (`progress.stop`), waits STOP_WAIT_S at most and re-raises KeyboardInterrupt."""
@@ -267,8 +274,7 @@ class _Worker:
                 self._thread.join(0.25)
                 report(progress)
         except KeyboardInterrupt:
-            progress.stop = True
-            self._thread.join(STOP_WAIT_S)
+            _stop(progress, [self])
             raise
         err = self._box.get("err")
         if isinstance(err, Interrupted):  # stopped before the caller saw the signal
@@ -278,11 +284,25 @@ class _Worker:
         return self._box["out"]
 
 
-def default_lanes(params: base.EnvParams, episodes: int, batch_size: int, mesh=None) -> int:
-    """Two lanes for a C-engine collection of two batches or more on one device with
-    LANES_FROM_THREADS threads or more; one otherwise (the dataset is the same either way)."""
-    many = params.engine == engine.C and params.c_engine.threads >= LANES_FROM_THREADS
-    return 2 if many and mesh is None and episodes > batch_size else 1
+def _stop(progress: Progress, workers) -> None:
+    """Asks every running batch to stop and waits STOP_WAIT_S at most for them all (a
+    batch on MJX runs to its end: its daemon thread is left behind)."""
+    progress.stop = True
+    deadline = time.perf_counter() + STOP_WAIT_S
+    for w in workers:
+        w.join(max(0.0, deadline - time.perf_counter()))
+
+
+def lanes_for(
+    params: base.EnvParams, episodes: int, batch_size: int, mesh=None, lanes: int | None = None
+) -> int:
+    """The batches a collection runs at once: `lanes`, by default two for a C-engine
+    collection on one device with LANES_FROM_THREADS threads or more, one otherwise (the
+    dataset is the same either way); never more than the collection has batches."""
+    if lanes is None:
+        many = params.engine == engine.C and params.c_engine.threads >= LANES_FROM_THREADS
+        lanes = 2 if many and mesh is None else 1
+    return min(lanes, -(-episodes // max(batch_size, 1)))
 
 
 def batch_key(key: jax.Array, b: int) -> jax.Array:
@@ -320,7 +340,7 @@ def collect_dataset(
     mesh: split each batch over its "data" axis (`collect.sharded_rollout`). progress: a
     stream for progress lines (None: quiet). overwrite / append: what to do where `out`
     already holds a dataset (`datasets.check_target`; by default it is refused). lanes:
-    batches simulated at once (C engine on one device; default `default_lanes`), the same
+    batches simulated at once (C engine on one device; `lanes_for`), the same
     dataset whatever the number; each lane compiles its own copy of the rollout (its
     counting task is its own) and holds a batch.
 
@@ -338,14 +358,16 @@ def collect_dataset(
     n_steps = params.max_steps if n_steps is None else n_steps
     cfg = datasets.DatasetConfig() if cfg is None else cfg
     n = len(schedule)
+    if batch_size < 1:
+        raise ValueError(f"batch_size={batch_size}: expected 1 or more")
     batch_size = min(batch_size, n) if mesh is None else batch_size
-    if lanes is None:
-        lanes = default_lanes(params, n, batch_size, mesh)
-    if lanes < 1:
+    if lanes is not None and lanes < 1:
         raise ValueError(f"lanes={lanes}: expected 1 or more")
-    if lanes > 1 and (mesh is not None or params.engine != engine.C):
+    if lanes is not None and lanes > 1 and (mesh is not None or params.engine != engine.C):
         where = "a device mesh" if mesh is not None else f"the {params.engine} engine"
         raise ValueError(f"lanes={lanes}: only the C engine on one device has lanes, not {where}")
+    lanes = lanes_for(params, n, batch_size, mesh, lanes)  # a lane without a batch: none
+    bounds = [(lo, min(lo + batch_size, n)) for lo in range(0, n, batch_size)]
     layout = None
     if mesh is not None:
         layout = parallel.batch_layout(mesh, global_batch=batch_size)
@@ -361,14 +383,13 @@ def collect_dataset(
         engine=params.engine,
         lanes=lanes,
     )
-    bounds = [(lo, min(lo + batch_size, n)) for lo in range(0, n, batch_size)]
-    state = Progress(total=n, batches=len(bounds), running=min(lanes, len(bounds)))
+    state = Progress(total=n, batches=len(bounds), running=lanes)
     report = _Reporter(progress)
     counting = mesh is None and params.engine == engine.C
     views = [state]
     if lanes > 1:
-        views = []
-        views.extend(_Lane(state, views) for _ in range(lanes))
+        views, lock = [], threading.Lock()
+        views.extend(_Lane(state, views, lock) for _ in range(lanes))
     held = [_take_counting(task, v) for v in views] if counting else [(task, None)] * lanes
     programs = []  # one compiled rollout per lane (each counts into its own view)
 
@@ -408,9 +429,9 @@ def collect_dataset(
         view.batch_done, view.batch_episodes = 0, hi - lo
         running[b] = _Worker(lambda: run_batch(b))
 
+    writer = datasets.DatasetWriter(out, task.name, info, overwrite=overwrite, append=append)
     written = []  # seconds from the start (compile included) at which each batch was written
     t0 = time.perf_counter()
-    writer = datasets.DatasetWriter(out, task.name, info, overwrite=overwrite, append=append)
     try:
         state.batch = 1
         if mesh is None:
@@ -437,24 +458,12 @@ def collect_dataset(
             for sim_task, listener in held:
                 _return_counting(task, sim_task, listener)
     except BaseException as e:
+        _stop(state, running.values())
         report.end()
         writer.abandon()
         if progress is not None:
             what = "interrupted" if isinstance(e, KeyboardInterrupt) else "failed"
-            if writer.staging is None and writer.dir != writer.root:
-                line = f"{what}: {writer.root} still holds the previous dataset, unchanged"
-            else:
-                line = (
-                    f"{what}: {writer.dir} keeps {len(writer.manifest['shards'])} whole "
-                    f"shard(s), {writer.manifest['episodes']} episodes (manifest complete: false"
-                    + (
-                        f"; {writer.root} still holds the previous dataset"
-                        if writer.staging
-                        else ""
-                    )
-                    + ")"
-                )
-            progress.write(line + "\n")
+            progress.write(f"{what}: {writer.on_disk()}\n")
             progress.flush()
         raise
     report.end()
