@@ -56,6 +56,11 @@ def test_an_unbound_key_and_a_wrong_result_are_named():
         jax.block_until_ready(
             jax.jit(lambda x: hostcall.call("test.wrong", wrong, [shape], x))(jnp.ones(3))
         )
+    wider = lambda x: [np.zeros(3, np.float64)]
+    with pytest.raises(Exception, match="test.wider: result 0 has dtype float64, expected float32"):
+        jax.block_until_ready(
+            jax.jit(lambda x: hostcall.call("test.wider", wider, [shape], x))(jnp.ones(3))
+        )
 
 
 def test_a_program_with_a_host_call_is_kept_by_the_persistent_cache():

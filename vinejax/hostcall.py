@@ -191,6 +191,8 @@ def _run(frame: _CallFrame) -> None:
         value = np.asarray(value)
         if value.shape != ret.shape:
             raise ValueError(f"{key}: result {i} has shape {value.shape}, expected {ret.shape}")
+        if value.dtype != ret.dtype:  # a silent cast would hide a host function's bug
+            raise TypeError(f"{key}: result {i} has dtype {value.dtype}, expected {ret.dtype}")
         ret[...] = value
 
 
