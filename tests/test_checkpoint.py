@@ -82,6 +82,44 @@ def test_garbled_header_is_reported(saved):
         ckpt.load_checkpoint(saved)
 
 
+def _edit_header(path, edit) -> None:
+    """Rewrites a checkpoint's JSON header through edit(header) (the tensors kept)."""
+    raw = path.read_bytes()
+    (n,) = struct.unpack("<Q", raw[:8])
+    header = json.loads(raw[8 : 8 + n])
+    edit(header)
+    head = json.dumps(header).encode()
+    head += b" " * (-len(head) % 8)
+    path.write_bytes(struct.pack("<Q", len(head)) + head + raw[8 + n :])
+
+
+def test_an_edited_tensor_table_is_caught_without_a_template(saved):
+    # float32 read as int32: the same bytes, so only the table's own hash can tell
+    _edit_header(saved, lambda h: h["params/embed/table"].update(dtype="I32"))
+    with pytest.raises(ckpt.CheckpointError, match=f"{saved}: corrupted header.*table"):
+        ckpt.load_checkpoint(saved)
+
+
+@pytest.mark.parametrize(
+    "edit",
+    [
+        lambda h: h["__metadata__"].update(step="forty-two"),
+        lambda h: h["__metadata__"].update(schema_version="one"),
+        lambda h: h["__metadata__"].pop("sha256"),
+        lambda h: h["__metadata__"].update(config="{not json"),
+    ],
+)
+def test_a_header_that_parses_but_is_not_a_checkpoints_names_the_file(saved, edit):
+    _edit_header(saved, edit)
+    with pytest.raises(ckpt.CheckpointError, match=f"{saved}: malformed header"):
+        ckpt.load_checkpoint(saved)
+
+
+def test_extra_facts_round_trip_as_strings(tmp_path, params):
+    path = ckpt.save_checkpoint(tmp_path / "x.safetensors", params, CFG, extra={"data": "ab12"})
+    assert ckpt.load_checkpoint(path).extra == {"data": "ab12"}
+
+
 def test_shape_mismatch_with_the_config_names_the_leaf(saved):
     wider = dataclasses.replace(CFG, d_ff=24)
     like = _like(wider)

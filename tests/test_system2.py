@@ -6,6 +6,8 @@ outputs (copied from a C-engine collection), so every node parses."""
 import dataclasses
 import functools
 import itertools
+import json
+import shutil
 
 import jax
 import jax.numpy as jnp
@@ -1079,6 +1081,32 @@ def test_training_resumes_to_the_parameters_of_an_uninterrupted_run(uninterrupte
     assert not np.array_equal(init.params["value"]["w"], a.params["value"]["w"])
     assert [r["step"] for r in metrics["train"]] == [2, 4, 6]
     assert [r["step"] for r in metrics["val"]] == [3, 6]
+    resumed = json.loads((tmp_path / T.METRICS).read_text())
+    assert [r["step"] for r in resumed["train"]] == [2, 4, 6]  # stopping logs no extra row
+    assert [r["step"] for r in resumed["val"]] == [3, 6]
+
+
+def test_an_interrupt_during_validation_loses_no_metrics_row(uninterrupted, monkeypatch, tmp_path):
+    """Ctrl-C lands where the host waits: in a validation, or reading a step's loss. The
+    checkpoint then holds the last step whose rows were written, and resuming makes the
+    rest, so the run ends with every row an uninterrupted one has."""
+    validation = T.validation
+
+    def interrupted(state, *args):
+        if int(state.step) == 3:
+            raise KeyboardInterrupt
+        return validation(state, *args)
+
+    monkeypatch.setattr(T, "validation", interrupted)
+    with pytest.raises(KeyboardInterrupt):
+        T.train(TRAIN, _data(), tmp_path, progress=None)
+    assert int(T.load(tmp_path / T.CHECKPOINT, TRAIN)[0].step) == 2
+    monkeypatch.setattr(T, "validation", validation)
+    metrics = T.train(TRAIN, _data(), tmp_path, resume=True, progress=None)
+    assert [r["step"] for r in metrics["train"]] == [2, 4, 6]
+    assert [r["step"] for r in metrics["val"]] == [3, 6]
+    full = uninterrupted[1]
+    assert metrics["val"][0]["loss"] == pytest.approx(full["val"][0]["loss"], rel=1e-6)
 
 
 def test_a_corrupt_checkpoint_names_the_file(uninterrupted, tmp_path):
@@ -1104,6 +1132,24 @@ def test_a_checkpoint_of_another_config_names_the_file_and_the_difference(uninte
         T.load(path, lr)
 
 
+def test_a_resume_on_other_data_is_refused_even_without_the_metrics_file(uninterrupted, tmp_path):
+    shutil.copy(uninterrupted[0] / T.CHECKPOINT, tmp_path / T.CHECKPOINT)  # no metrics.json
+    other = dataclasses.replace(_data(), digest="another dataset")
+    with pytest.raises(checkpoint.CheckpointError, match="another dataset or split"):
+        T.train(TRAIN, other, tmp_path, resume=True, progress=None)
+
+
+def test_validation_is_the_mean_over_the_whole_set_whatever_the_batch_size():
+    """Sums over every batch reduced once: per token and per tuple over the set, not a
+    mean of batch means (which would weigh a short last batch's tokens more)."""
+    state = T.init_train_state(jax.random.key(0), TRAIN)
+    table = _data().val
+    whole = T.validation(state, table, None, TRAIN)
+    smaller = T.validation(state, table, None, dataclasses.replace(TRAIN, batch_size=1))
+    for name in ("loss", "lm", "value", "v_mean", "tokens"):
+        assert smaller[name] == pytest.approx(whole[name], rel=1e-5), name
+
+
 def test_a_fresh_run_refuses_to_overwrite_a_checkpoint(uninterrupted):
     with pytest.raises(checkpoint.CheckpointError, match="exists"):
         T.train(TRAIN, _data(), uninterrupted[0], progress=None)
@@ -1121,6 +1167,7 @@ def test_training_checks_the_context_against_the_data():
         (["--tau", "1.5"], ["--tau", "1.5", "(0, 1)"]),
         (["--gamma", "0"], ["gamma=0.0", "(0, 1]"]),
         (["--td-lambda", "1.5"], ["td_lambda=1.5", "[0, 1]"]),
+        (["--td-lambda", "0.5", "--rows", "tuple"], ["td_lambda=0.5", "whole-episode rows"]),
         (["--variant", "bush"], ["--variant", "'bush'", "full", "chain"]),
         (["--steps", "0"], ["--steps", "1 or more"]),
         (["--resume"], ["--resume", "checkpoint.safetensors does not exist"]),

@@ -2,11 +2,14 @@
 
 The file is a safetensors container (readable by any safetensors tool): tensors
 `params/...` and `norm_stats/...`, and string metadata holding the schema version,
-the config as JSON, the step, and a sha256 per tensor. Writes are atomic, so an
-interrupted save leaves the previous checkpoint intact. Loading checks, in order:
-the file is complete, the header parses, every tensor's bytes match its hash, the
-schema version is known, and (given a template) every leaf has the expected shape
-and dtype. Each failure raises `CheckpointError` naming the file and the leaf.
+the config as JSON, the step, string facts of the caller's (`extra`), a sha256 per
+tensor and one of the tensor table (names, dtypes, shapes, offsets). Writes are
+atomic, so an interrupted save leaves the previous checkpoint intact. Loading checks,
+in order: the file is complete, the header parses, the tensor table and every tensor's
+bytes match their hashes, the schema version is known, and (given a template) every
+leaf has the expected shape and dtype. Each failure raises `CheckpointError` naming the
+file (and the leaf where there is one); so does any header that does not parse as one.
+Files written before the table's hash load without that check.
 """
 
 from __future__ import annotations
@@ -52,10 +55,20 @@ class Checkpoint:
     norm_stats: dict | None
     step: int
     schema_version: int
+    extra: dict = dataclasses.field(default_factory=dict)  # str -> str, as saved
 
 
-def save_checkpoint(path, params, config, norm_stats=None, step: int = 0) -> Path:
-    """Writes params (nested dict of arrays), config (dataclass) and norm_stats atomically."""
+def _table_hash(header: dict) -> str:
+    """sha256 of the tensor table (every entry but the metadata), canonical JSON."""
+    table = {k: v for k, v in header.items() if k != "__metadata__"}
+    return io.sha256(json.dumps(table, sort_keys=True, separators=(",", ":")).encode())
+
+
+def save_checkpoint(
+    path, params, config, norm_stats=None, step: int = 0, extra: dict | None = None
+) -> Path:
+    """Writes params (nested dict of arrays), config (dataclass), norm_stats and extra
+    (str -> str: facts to check on load, e.g. the training data's digest) atomically."""
     path = Path(path)
     tensors = {f"params/{k}": v for k, v in io.flatten_dict(params).items()}
     if norm_stats is not None:
@@ -81,6 +94,8 @@ def save_checkpoint(path, params, config, norm_stats=None, step: int = 0) -> Pat
         "config": json.dumps(io.config_to_json(config)),
         "step": str(int(step)),
         "sha256": json.dumps(hashes),
+        "table_sha256": _table_hash(header),
+        "extra": json.dumps({str(k): str(v) for k, v in (extra or {}).items()}),
     }
     head = json.dumps(header, separators=(",", ":")).encode()
     head += b" " * (-len(head) % 8)  # safetensors aligns the data section to 8 bytes
@@ -113,8 +128,19 @@ def load_checkpoint(path, like=None) -> Checkpoint:
     path = Path(path)
     if not path.is_file():
         raise CheckpointError(f"{path}: no such checkpoint file")
-    raw = path.read_bytes()
+    try:
+        return _load(path, path.read_bytes(), like)
+    except CheckpointError:
+        raise
+    except (ValueError, KeyError, TypeError, AttributeError, IndexError) as e:
+        # a header that parses as JSON but not as a checkpoint's (an edited or damaged one)
+        raise CheckpointError(f"{path}: malformed header ({type(e).__name__}: {e})") from None
+
+
+def _load(path: Path, raw: bytes, like) -> Checkpoint:
     header, meta, start = _read_header(path, raw)
+    if "table_sha256" in meta and _table_hash(header) != meta["table_sha256"]:
+        raise CheckpointError(f"{path}: corrupted header (tensor table sha256 mismatch)")
     version = int(meta.get("schema_version", -1))
     if version != SCHEMA_VERSION:
         raise CheckpointError(
@@ -152,6 +178,7 @@ def load_checkpoint(path, like=None) -> Checkpoint:
         norm_stats=io.unflatten_dict(stats) if stats else None,
         step=int(meta["step"]),
         schema_version=version,
+        extra=json.loads(meta.get("extra", "{}")),
     )
 
 

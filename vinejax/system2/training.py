@@ -89,6 +89,11 @@ class TrainConfig:
             raise ValueError(f"TrainConfig.val_fraction={self.val_fraction!r}; expected (0, 1)")
         if not self.lr > 0:
             raise ValueError(f"TrainConfig.lr={self.lr!r}; expected > 0")
+        if self.loss.td_lambda > 0 and not self.whole_episodes:  # caught here, not at step 1
+            raise ValueError(
+                f"LossConfig.td_lambda={self.loss.td_lambda!r} needs whole-episode rows "
+                "(TrainConfig.whole_episodes=True)"
+            )
 
 
 @pytree_dataclass
@@ -197,9 +202,9 @@ def sample_rows(table: datasets.Sys2Table, cfg: TrainConfig) -> np.ndarray:
     return np.nonzero(k == last[e])[0]
 
 
-def _loss(params, target, table, parts, stats, cfg: TrainConfig, lengths):
-    """Loss and metrics over the rows of every part ((rows int32[n], weight float[n]), ...),
-    part i compacted to lengths[i] tokens: as if they were one batch."""
+def _sums(params, target, table, parts, stats, cfg: TrainConfig, lengths) -> dict:
+    """`losses.loss_sums` over the rows of every part ((rows int32[n], weight float[n]),
+    ...), part i compacted to lengths[i] tokens, added up."""
     sums = []
     for (rows, weight), length in zip(parts, lengths):
         batch = datasets.sys2_batch(table, rows)
@@ -211,7 +216,12 @@ def _loss(params, target, table, parts, stats, cfg: TrainConfig, lengths):
         sums.append(
             losses.loss_sums(params, target, batch, weight, model, cfg.loss, stats, **episode)
         )
-    return losses.reduce_sums(jax.tree.map(lambda *x: sum(x), *sums), cfg.loss)
+    return jax.tree.map(lambda *x: sum(x), *sums)
+
+
+def _loss(params, target, table, parts, stats, cfg: TrainConfig, lengths):
+    """Loss and metrics over the rows of every part: as if they were one batch."""
+    return losses.reduce_sums(_sums(params, target, table, parts, stats, cfg, lengths), cfg.loss)
 
 
 def _step(state: TrainState, table, parts, stats, cfg: TrainConfig, lengths):
@@ -228,26 +238,30 @@ train_step = jax.jit(_step, static_argnames=("cfg", "lengths"))
 
 
 @functools.partial(jax.jit, static_argnames="cfg")
+def eval_sums(params, target, table, rows, weight, stats, cfg: TrainConfig) -> dict:
+    """`losses.loss_sums` of one batch of rows at the model's max_len."""
+    return _sums(params, target, table, ((rows, weight),), stats, cfg, (cfg.model.max_len,))
+
+
 def eval_step(params, target, table, rows, weight, stats, cfg: TrainConfig) -> dict:
     """Metrics of one batch of rows at the model's max_len."""
-    return _loss(params, target, table, ((rows, weight),), stats, cfg, (cfg.model.max_len,))[1]
+    sums = eval_sums(params, target, table, rows, weight, stats, cfg=cfg)
+    return losses.reduce_sums(sums, cfg.loss)[1]
 
 
 def validation(state: TrainState, table, stats, cfg: TrainConfig) -> dict:
-    """Mean validation metrics over every row (`sample_rows`), in full batches (padding
-    rows weigh 0)."""
+    """Validation metrics over every row (`sample_rows`), in full batches (padding rows
+    weigh 0): the sums of all batches reduced once, so each is a mean over the whole set
+    (per token, per tuple) whatever the batch size; tokens: of the whole set."""
     pool = jnp.asarray(sample_rows(table, cfg), jnp.int32)
     n, b = int(pool.shape[0]), cfg.batch_size
-    sums, total = {}, 0.0
+    sums = None
     for lo in range(0, n, b):
         rows = pool[jnp.arange(lo, lo + b) % n]
         weight = (jnp.arange(lo, lo + b) < n).astype(jnp.float32)
-        m = eval_step(state.params, state.target, table, rows, weight, stats, cfg=cfg)
-        real = float(weight.sum())
-        for k, v in m.items():
-            sums[k] = sums.get(k, 0.0) + float(v) * real
-        total += real
-    return {k: v / total for k, v in sums.items()}
+        part = eval_sums(state.params, state.target, table, rows, weight, stats, cfg=cfg)
+        sums = part if sums is None else jax.tree.map(jnp.add, sums, part)
+    return {k: float(v) for k, v in losses.reduce_sums(sums, cfg.loss)[1].items()}
 
 
 # ----------------------------------------------------------------------------- data
@@ -310,20 +324,32 @@ def check_data(data: Data, cfg: TrainConfig) -> None:
 # ----------------------------------------------------------------------------- checkpoints
 
 
-def save(path, state: TrainState, cfg: TrainConfig, stats: dict) -> None:
+def save(path, state: TrainState, cfg: TrainConfig, stats: dict, data: str) -> None:
+    """data: the training data's digest (`Data.digest`), checked on resume."""
     checkpoint.save_checkpoint(
-        path, _as_tree(state), cfg, norm_stats={"s0": stats}, step=int(state.step)
+        path,
+        _as_tree(state),
+        cfg,
+        norm_stats={"s0": stats},
+        step=int(state.step),
+        extra={"data": data},
     )
 
 
-def load(path, cfg: TrainConfig) -> tuple[TrainState, dict]:
-    """The training state of a checkpoint written for cfg; CheckpointError names the file
-    and what differs (another config, a missing or misshapen leaf, corrupt bytes)."""
+def load(path, cfg: TrainConfig, data: str | None = None) -> tuple[TrainState, dict]:
+    """The training state of a checkpoint written for cfg (and, given its digest, the
+    data); CheckpointError names the file and what differs (another config or data, a
+    missing or misshapen leaf, corrupt bytes)."""
     like = jax.eval_shape(lambda: _as_tree(init_train_state(jax.random.key(0), cfg)))
     ck = checkpoint.load_checkpoint(path, like=like)
     if ck.config != cfg:
         diff = _config_diff(ck.config, cfg)
         raise checkpoint.CheckpointError(f"{path}: written for another config ({diff})")
+    if ck.norm_stats is None or "s0" not in ck.norm_stats:
+        raise checkpoint.CheckpointError(f"{path}: no s0 statistics (norm_stats/s0)")
+    saved = ck.extra.get("data")
+    if data is not None and saved is not None and saved != data:  # older files hold none
+        raise checkpoint.CheckpointError(f"{path}: was trained on another dataset or split")
     return _from_tree(ck.params), jax.tree.map(jnp.asarray, ck.norm_stats["s0"])
 
 
@@ -388,17 +414,16 @@ def train(
     key = jax.random.key(cfg.seed)
     data_key = jax.random.fold_in(key, 2)
     if resume:
-        state, stats = load(ck_path, cfg)
         metrics = _read_metrics(metrics_path)
         if metrics is not None and metrics.get("data") != data.digest:
             raise checkpoint.CheckpointError(
                 f"{ck_path}: was trained on another dataset or split than {data.source}"
             )
+        state, stats = load(ck_path, cfg, data.digest)
         start = int(state.step)
         metrics = metrics or {}
         metrics["train"] = [r for r in metrics.get("train", []) if r["step"] <= start]
         metrics["val"] = [r for r in metrics.get("val", []) if r["step"] <= start]
-        stats = data.stats if stats is None else stats
     else:
         if ck_path.exists():
             raise checkpoint.CheckpointError(f"{ck_path}: exists; resume it or choose another out")
@@ -427,11 +452,13 @@ def train(
     clock = {"run": time.perf_counter(), "window": None, "window_step": start, "paused": 0.0}
 
     def write(state):
+        # metrics first: rows past the checkpoint's step are dropped on resume and made
+        # again, while a checkpoint ahead of its rows would lose them for good
         t = time.perf_counter()
-        save(ck_path, state, cfg, stats)
         metrics["train_time_s"] = metrics.get("train_time_s", 0.0) + t - clock["run"]
         clock["run"] = t
         io.atomic_write_json(metrics_path, metrics)
+        save(ck_path, state, cfg, stats, data.digest)
         clock["paused"] += time.perf_counter() - t
 
     step = start
@@ -442,12 +469,13 @@ def train(
             else:
                 rows = (jnp.asarray(pool)[rows_at(step, len(pool), cfg.batch_size, data_key)],)
             parts = tuple(zip(rows, part_weights))
-            state, m = train_step(state, data.train, parts, stats, cfg=cfg, lengths=step_lengths)
+            taken, m = train_step(state, data.train, parts, stats, cfg=cfg, lengths=step_lengths)
             step += 1
             if clock["window"] is None:  # the first step compiles: rates count from after it
-                jax.block_until_ready(state.step)
+                jax.block_until_ready(taken.step)
                 clock.update(window=time.perf_counter(), window_step=step, paused=0.0)
-            if step % cfg.log_every == 0 or step == end:
+            # a step stopped at the end of a run (stop_at) logs nothing the whole run would not
+            if step % cfg.log_every == 0 or step == cfg.steps:
                 m = {k: float(v) for k, v in m.items()}
                 now = time.perf_counter()
                 # rows/s over the steps since the last line, validation and saving excluded
@@ -465,14 +493,15 @@ def train(
                     progress.flush()
             if step % cfg.eval_every == 0 or step == cfg.steps:
                 t = time.perf_counter()
-                v = validation(state, data.val, stats, cfg)
+                v = validation(taken, data.val, stats, cfg)
                 metrics["val"].append({"step": step, **v})
                 if progress is not None:
                     progress.write(f"  validation at step {step}: loss {v['loss']:.4f}\n")
                 clock["paused"] += time.perf_counter() - t
+            state = taken  # the step and its rows are whole: from here an interrupt keeps it
             if step % cfg.save_every == 0 or step == end:
                 write(state)
     except KeyboardInterrupt:
-        write(state)
+        write(state)  # the last whole step: one cut short is taken again on resume
         raise
     return metrics
