@@ -19,6 +19,7 @@ from hypothesis import strategies as st
 from vinejax import checkpoint, cli
 from vinejax.data import datasets
 from vinejax.envs import registry
+from vinejax.scene import graph as G
 from vinejax.scene import text
 from vinejax.system2 import Path, SearchConfig, SearchRoot, search, variants
 from vinejax.system2 import decode as D
@@ -534,6 +535,20 @@ def test_edge_candidates_follow_the_grammar_and_the_node():
     assert all(not w.startswith("<edge> insert") for w in words)
 
 
+def test_a_node_without_the_drawer_takes_no_put_and_a_put_there_does_not_parse():
+    # a decoded node may leave the drawer out; a put names it all the same
+    no_drawer = "<node> gripper x3 y3 closed held spam spam white little x3 y3 x4 y4 <sep> "
+    no_drawer += "gripper holding spam </node>"
+    node = jnp.asarray(_tokens(no_drawer, text.NODE_LEN))
+    tokens, valid = _candidates(DRAWER, node)
+    words = {text.to_words(t) for t, v in zip(np.asarray(tokens), np.asarray(valid)) if v}
+    assert not any(w.startswith("<edge> put") for w in words)
+    assert "<edge> place spam table </edge>" in words
+    put = jnp.asarray(_tokens("<edge> put spam drawer centre </edge>", text.EDGE_LEN))
+    with pytest.raises(ValueError, match="drawer.*not in the node"):
+        text.parse_edge(put, DRAWER, text.parse_node(node))
+
+
 def test_an_occupied_socket_takes_no_insert_and_a_seated_charger_is_not_grasped():
     plugged = (
         "<node> gripper x8 y3 open held none small white little x8 y7 x8 y8 "
@@ -689,10 +704,11 @@ def test_constrained_decoding_never_names_an_object_absent_from_the_node(case):
     for j in np.nonzero(np.asarray(valid[0]))[0]:
         verb, obj, _ = text.parse_edge(tokens[0, j], task, graph)  # raises if absent
         if verb != text.DONE:
-            named = text.to_words(tokens[0, j]).split()[2]
-            assert named in words.split()
+            edge_words = text.to_words(tokens[0, j]).split()
+            # every object the edge names (its object, an insert's socket, a put's drawer)
+            assert {w for w in edge_words if w in G.CLASSES} <= set(words.split())
             if task.verbs[0][0] in ("grasp", "pick") and verb == task.verb_ids[0]:
-                assert named != held
+                assert edge_words[2] != held
 
 
 def test_greedy_node_decoding_over_the_cache_matches_full_forward_passes():

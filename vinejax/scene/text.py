@@ -520,6 +520,8 @@ def parse_edge(tokens, task, node: G.SceneGraph) -> np.ndarray:
         pos = 4
     elif verb == _PUT:
         _take(t, 3, ("drawer",), "'drawer'")
+        if G.DRAWER_CLASS not in classes:
+            _fail(t, 3, f"the drawer of the node ({present})", "not in the node")
         target, pos = SPOTS.index(_take(t, 4, SPOTS, "'centre' or 'beside'")), 5
     _take(t, pos, ("</edge>",), "'</edge>'", "missing </edge>")
     _end(t, pos + 1, "</edge>")

@@ -5,7 +5,7 @@ Edges. Every edge a task can take is one of a few (verb, object, target) triples
 (`edge_triples`); for a node, `edge_candidates` lays each out as `text.serialise_edge`
 does and marks it valid when
 - its verb is one of the task's, with an object role that verb takes (the triples);
-- the object (and an insert's socket) exists in the node;
+- the object (and an insert's socket, a put's drawer) exists in the node;
 - a grasp / pick does not name the object already held, nor a charger seated in a
   socket (no edge unplugs);
 - an insert names a free socket.
@@ -182,7 +182,9 @@ def edge_candidates(task, node, preconditions: bool = False) -> tuple[jax.Array,
     # takes a seated charger (no edge unplugs: 0 of 2,328 demonstrated grasps did)
     free = present[socket] & ~facts.occupied[socket]
     taken_ok = (obj_class != held) & ~facts.seated[jnp.maximum(obj_class, 0)]
-    valid = (obj_class >= 0) & ((verb != _INSERT) | free) & (~takes | taken_ok)
+    # a put names the drawer too: it must be there (a decoded node may leave it out)
+    drawer = (verb != _PUT) | present[G.DRAWER_CLASS]
+    valid = (obj_class >= 0) & ((verb != _INSERT) | free) & (~takes | taken_ok) & drawer
     if preconditions:
         sets_down = (verb == _INSERT) | (verb == _PLACE) | (verb == _PUT)
         valid = valid & ~(takes & (held >= 0)) & ~(sets_down & (obj_class != held))
