@@ -31,7 +31,7 @@ from vinejax.system2 import (
     search,
     search_batch,
 )
-from vinejax.system2.search import dfs_config
+from vinejax.system2.search import _preorder_keys, dfs_config
 from vinejax.system2.tree import extend_paths
 
 NODE_LEN, EDGE_LEN, VOCAB = 4, 3, 61
@@ -653,6 +653,18 @@ def test_dfs_default_depth_fits_its_float32_preorder_keys():
         dfs_config(dataclasses.replace(cfg, max_depth=16))
 
 
+def test_dfs_preorder_keys_take_no_matmul():
+    """A GPU's default matmul precision (TF32) rounds float32 products: keys of 3^15 would
+    lose their last digits. Sums of exact products do not."""
+    cfg = SearchConfig(iterations=16, frontier=1, width=2, node_len=NODE_LEN, edge_len=EDGE_LEN)
+    root = problem(hash_roots(np.random.default_rng(0), 1), 0)
+    models = with_params(_JAX_MODELS["tree"], salts(np.random.default_rng(0)))
+    _, tree = jax.eval_shape(lambda r: dfs_search(models, r, jax.random.key(0), cfg), root)
+    tree = jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), tree)
+    jaxpr = jax.make_jaxpr(lambda t: _preorder_keys(t, base=3))(tree)
+    assert "dot_general" not in str(jaxpr)
+
+
 def bandit_tables(rng, problems: int, k: int, depth: int, noise: float):
     """Plug-shaped bandits: complete k-ary trees of `<done>`-at-depth plans, uniform
     proposals, V = the best completion's success probability + N(0, noise^2) everywhere.
@@ -762,6 +774,16 @@ def test_nan_probability_takes_no_slot(alpha):
     assert int(tree.cursor) == 4  # root, 2, and 2's two children
     np.testing.assert_array_equal(tree.node_tokens[1:4, 0], [2, 5, 6])
     assert np.isfinite(tree.score).all() and np.isfinite(tree.prior).all()
+
+
+@pytest.mark.parametrize("alpha", [0.0, 0.5])
+def test_nan_probability_takes_no_slot_where_proposals_outnumber_the_budget(alpha):
+    """J = 2 proposals for B K = 1 slot: the NaN must not win it from the 0.5 one."""
+    cfg = dataclasses.replace(PAIR, alpha=alpha, width=1, iterations=1)
+    plans, trees = run(TABLE_MODELS, pair_roots(prob=((0, 0), np.nan)), KEYS[:1], cfg)
+    tree = problem(trees, 0)
+    check_allocation(tree)
+    assert int(tree.cursor) == 2 and int(tree.node_tokens[1, 0]) == 2
 
 
 def test_values_are_clipped_to_0_1_and_nan_counts_as_no_success():

@@ -274,7 +274,9 @@ def _preorder_keys(tree: Tree, base: int) -> jax.Array:
     rows = tree.ancestors[:, 1:]  # [C, D]
     digits = jnp.where(rows >= 0, tree.rank[jnp.maximum(rows, 0)] + 1, 0).astype(jnp.float32)
     weights = float(base) ** jnp.arange(tree.max_depth - 1, -1, -1, dtype=jnp.float32)
-    return digits @ weights
+    # products and sums of integers below 2^24: exact in float32, where a matmul would
+    # round them on GPUs (TF32 by default) and break the preorder at depths dfs allows
+    return jnp.sum(digits * weights, -1)
 
 
 # ----------------------------------------------------------------------------- model calls
