@@ -1,12 +1,19 @@
 """Test-wide setup: one CPU core for XLA (MJX deadlock guard), the persistent
 compilation cache and XLA:CPU settings that compile fast (`runtime.QUICK_COMPILE_FLAGS`:
 most of a cold run is compiling; MJX programs take `runtime.MJX_COMPILER_OPTIONS`),
-via vinejax.runtime (set VINEJAX_PIN=0 to opt out of pinning); the order in which
-pytest-xdist hands out the test files."""
+via vinejax.runtime (set VINEJAX_PIN=0 to opt out of pinning); full-precision matmuls on
+an accelerator; the order in which pytest-xdist hands out the test files."""
+
+import jax
 
 from vinejax import runtime
 
 runtime.configure(quick_compile=True)
+
+if jax.default_backend() != "cpu":
+    # the tests hold results to numpy and float64 references; a GPU's default matmul
+    # precision (TF32) is a speed setting, 1e-3 off them
+    jax.config.update("jax_default_matmul_precision", "highest")
 
 # The longest files first (cold compile cache, this 2-core machine, 2026-12-17: seconds
 # per file), so that the short ones even out the workers' ends. pytest-xdist hands out

@@ -11,7 +11,7 @@ For one problem (`search_batch` vmaps over problems; jit the caller):
         keep the best B * K valid candidates by S                       (lax.top_k)
         n' <- world model(path, e), greedy, for every kept candidate    (one predict call, B * K)
         V(n') <- value model(path to n'), or predict's own              (one value call, B * K)
-        back up N += 1, W += V(n') on n' and its ancestors              (one scatter-add)
+        back up N += 1, W += V(n') on n' and its ancestors              (scatter-adds, in order)
     plan <- the root-to-node path of the highest-Q complete candidate (else any candidate)
 
     run = jax.jit(search_batch, static_argnames="cfg")

@@ -3,7 +3,7 @@
 Node 0 is the root; nodes are allocated compactly in creation order, so [0, cursor)
 are the valid nodes. Each node stores its ancestor row (ancestors[i, d] is the id of
 i's ancestor at depth d, i itself at d = depth[i], -1 deeper), which turns a backup
-into one scatter-add over the rows of the new nodes and a path into one gather.
+into scatter-adds over the rows of the new nodes and a path into one gather.
 
 Shapes: C = capacity, D = depth limit, L = node_len, E = edge_len.
 """
@@ -80,16 +80,21 @@ def q_values(tree: Tree) -> jax.Array:
 def backup(tree: Tree, ids: jax.Array, values: jax.Array) -> Tree:
     """Adds values[j] to W and 1 to N of node ids[j] and all its ancestors.
 
-    ids: int[n] (out-of-range ids are skipped), values: float[n]. One scatter-add per
-    statistic over the ancestor rows.
+    ids: int[n] (out-of-range ids are skipped), values: float[n]. N is one scatter-add
+    over the ancestor rows. W takes the nodes one after another, each a scatter-add over
+    its own ancestors (distinct rows): the float sums then run in one fixed order on
+    every device, where one scatter-add of them all is a GPU's atomics, whose order
+    changes from run to run (and with it the last bit of Q, and a near tie's plan). On a
+    CPU the order, and so every bit, is the same as one scatter-add's.
     """
     rows = tree.ancestors.at[ids].get(mode="fill", fill_value=-1)  # [n, D + 1]
-    rows = jnp.where(rows >= 0, rows, tree.capacity).reshape(-1)
-    values = jnp.broadcast_to(values[:, None], (ids.shape[0], tree.max_depth + 1)).reshape(-1)
+    rows = jnp.where(rows >= 0, rows, tree.capacity)
+    values = values.astype(jnp.float32)
+    value_sum = tree.value_sum
+    for j in range(ids.shape[0]):  # n = B K: a few small scatters a round
+        value_sum = value_sum.at[rows[j]].add(values[j], mode="drop")
     return _replace(
-        tree,
-        value_sum=tree.value_sum.at[rows].add(values.astype(jnp.float32), mode="drop"),
-        visits=tree.visits.at[rows].add(1, mode="drop"),
+        tree, value_sum=value_sum, visits=tree.visits.at[rows.reshape(-1)].add(1, mode="drop")
     )
 
 
