@@ -776,10 +776,10 @@ def test_nan_probability_takes_no_slot(alpha):
     assert np.isfinite(tree.score).all() and np.isfinite(tree.prior).all()
 
 
-@pytest.mark.parametrize("alpha", [0.0, 0.5])
-def test_nan_probability_takes_no_slot_where_proposals_outnumber_the_budget(alpha):
-    """J = 2 proposals for B K = 1 slot: the NaN must not win it from the 0.5 one."""
-    cfg = dataclasses.replace(PAIR, alpha=alpha, width=1, iterations=1)
+def test_nan_probability_takes_no_slot_where_proposals_outnumber_the_budget():
+    """J = 2 proposals for B K = 1 slot: the NaN must not win it from the 0.5 one (S is the
+    probability at alpha 0)."""
+    cfg = dataclasses.replace(PAIR, alpha=0.0, width=1, iterations=1)
     plans, trees = run(TABLE_MODELS, pair_roots(prob=((0, 0), np.nan)), KEYS[:1], cfg)
     tree = problem(trees, 0)
     check_allocation(tree)
