@@ -253,6 +253,25 @@ def test_one_layer_cache_decoding_gives_causal_attention():
     np.testing.assert_allclose(jnp.concatenate(got, axis=1), full, atol=1e-5, rtol=1e-5)
 
 
+def test_rows_of_their_own_cache_ends_decode_at_their_own_slots(base):
+    """With end int32[B] and no positions or mask, row r's tokens sit at its own slots
+    end_r.. (B = T = 3 here: [B] + [T] would broadcast silently to the wrong positions),
+    equal to a full forward over that row's tokens. A fused causal flag is refused."""
+    tokens = jax.random.randint(jax.random.key(2), (3, 9), 0, TINY.vocab_size)
+    ends = jnp.array([4, 5, 6], jnp.int32)
+    cache = nn.init_stack_cache(TINY, 3, 12)
+    _, cache = nn.apply_transformer(base, TINY, tokens[:, :6], cache=cache)
+    # rows 0 and 1 go back to slots 4 and 5 and go on with the tokens after them there
+    new = jnp.stack([tokens[r, e : e + 3] for r, e in enumerate([4, 5, 6])])
+    hidden, cache = nn.apply_transformer(base, TINY, new, cache={**cache, "end": ends})
+    np.testing.assert_array_equal(cache["end"], ends + 3)
+    for r, e in enumerate([4, 5, 6]):
+        want, _ = nn.apply_transformer(base, TINY, tokens[r : r + 1, : e + 3])
+        np.testing.assert_allclose(hidden[r], want[0, e:], atol=1e-5, rtol=1e-5)
+    with pytest.raises(ValueError, match="is_causal"):
+        nn.apply_transformer(base, TINY, new, cache=cache, is_causal=True)
+
+
 # ----------------------------------------------------------------------------- LoRA
 
 

@@ -223,18 +223,24 @@ def apply_transformer(
 ) -> tuple[jax.Array, dict | None]:
     """tokens: [B, T] int -> (final hidden states [B, T, D] in `dtype`, cache).
 
-    Without positions, tokens sit at 0..T-1 (after `cache["end"]` with a cache).
-    Without a mask: causal (a cache: `cache_causal_mask`).
+    Without positions, tokens sit at 0..T-1 (with a cache: at the slots they are written
+    to, `cache["end"]` on, a row's own with end int32[B]). Without a mask: causal (with a
+    cache: over slots, so that positions which skip padding still see the right slots).
+    is_causal is for cacheless calls: a fused causal kernel aligns its mask top-left, which
+    is wrong for a query at slot end > 0.
     """
     b, t = tokens.shape
-    start = 0 if cache is None else cache["end"]
+    if cache is not None and is_causal:
+        raise ValueError("is_causal=True with a cache: pass a mask (or none) instead")
+    slots = jnp.arange(t) if cache is None else cache["end"][..., None] + jnp.arange(t)
+    slots = jnp.broadcast_to(slots, (b, t))
     if positions is None:
-        positions = jnp.broadcast_to(start + jnp.arange(t), (b, t))
+        positions = slots
     if mask is None and not is_causal:
         if cache is None:
             is_causal = True
         else:
-            mask = attn.cache_causal_mask(positions, attn.cache_slots(cache))
+            mask = attn.cache_causal_mask(slots, attn.cache_slots(cache))
     x = apply_embed(params["embed"], tokens, dtype)
     x, cache = apply_stack(params["layers"], cfg, x, positions, mask, cache, is_causal)
     return apply_norm(params["final_norm"], cfg.norm_cfg, x), cache
