@@ -104,8 +104,20 @@ def run_info(*packages: str, seeds: dict | None = None) -> dict:
 
 
 def write_result(path, result: dict, *, complete: bool = False) -> None:
-    """Writes `result` atomically with its `complete` flag (true only for the last write)."""
-    io.atomic_write_json(path, {**result, "complete": complete})
+    """Writes `result` atomically with its `complete` flag (true only for the last write).
+    A value that is not a finite number (a metric with no data: nan) is written as null,
+    which strict JSON readers accept; Python's `NaN` they do not."""
+    io.atomic_write_json(path, _finite({**result, "complete": complete}))
+
+
+def _finite(tree):
+    if isinstance(tree, dict):
+        return {k: _finite(v) for k, v in tree.items()}
+    if isinstance(tree, list | tuple):
+        return [_finite(v) for v in tree]
+    if isinstance(tree, float) and not np.isfinite(tree):
+        return None
+    return tree
 
 
 def _run(*cmd: str, cwd=None) -> str | None:

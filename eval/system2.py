@@ -47,14 +47,19 @@ Metrics of one (run, dataset), each over the held-out D_sys2 rows named:
   than level 1's reads what decides outcomes beyond the configuration and the prefix, and
   so cannot match P_mix node by node (value_ece) however well calibrated it is.
 - value_spearman: Spearman correlation, over (configuration, first edge) groups, between
-  the mean V of the first-step children n_1 and their P_mix (value_spearman_best: P_best).
+  the mean V of the first-step children n_1 and their P_mix (value_spearman_best: P_best),
+  pooled over the configurations; value_spearman_within: the same within each
+  configuration, averaged (how the search ranks the children of one root, which the
+  pooled rho can overstate: it also credits V for telling configurations apart).
+  n_nodes_no_truth: nodes on their plan that the level-1 table has no truth for.
 Tree and Chain train no value: their rows carry the world-model metrics only. They train
 the same model (the same episodes and losses, `system2/variants.py`; they differ only in
 the search), so a run of either gives both rows.
 
 The result JSON (`eval/results/system2.json`) keeps one row per (family, split, variant,
-tau_e, seed), seed being the run's training seed (which also draws its held-out
-episodes; rows written before it was recorded count as seed 0); a run replaces its own
+tau_e, td_lambda, seed), seed being the run's training seed (which also draws its held-out
+episodes; rows written before it was recorded count as seed 0); two runs of one call with
+the same row are refused (one would hide the other); a run replaces its own
 rows and keeps the others, written atomically with the provenance of every run that
 contributed (commit, date, hardware, versions, command, training time and hardware of
 each checkpoint, the digest of the data it trained on) and, in each row, of the
@@ -77,7 +82,7 @@ import numpy as np
 
 from eval.truth import load_or_make_episodes as episode_truth
 from eval.truth import load_or_make_nodes as state_truth
-from eval.truth import node_truth
+from eval.truth import node_truth, read_table
 from vinejax import checkpoint, io
 from vinejax.data import datasets
 from vinejax.envs import registry
@@ -103,6 +108,10 @@ def expected_calibration_error(v, p, bins: int = ECE_BINS) -> float:
     v, p = np.asarray(v, np.float64), np.asarray(p, np.float64)
     if v.shape != p.shape or v.ndim != 1 or len(v) == 0:
         raise ValueError(f"expected two equal non-empty 1-d arrays; got {v.shape} and {p.shape}")
+    for name, x in (("values", v), ("references", p)):
+        if not np.all((x >= 0) & (x <= 1)):  # nan fails too: its bin would be arbitrary
+            bad = x[~((x >= 0) & (x <= 1))]
+            raise ValueError(f"{len(bad)} {name} outside [0, 1] (the first: {bad[0]})")
     b = _bin_of(v, bins)
     total = 0.0
     for i in np.unique(b):
@@ -235,15 +244,25 @@ def compare_nodes(pred_tokens, true_tokens) -> tuple[bool, list[float]]:
 # ----------------------------------------------------------------------------- the model
 
 
-def load_run(run_dir) -> tuple[training.TrainConfig, dict, dict, dict]:
-    """(TrainConfig, params, s0 statistics, metrics.json) of a training run directory."""
+def load_run(run_dir, seen: datasets.Dataset | None = None):
+    """(TrainConfig, params, s0 statistics, metrics.json) of a training run directory.
+
+    seen: the dataset the run is evaluated on as trained on; CheckpointError unless the run
+    was trained on it (its shards and the episodes its split gives), as the checkpoint and
+    metrics record it: otherwise the held-out episodes would not be the run's."""
     run_dir = Path(run_dir)
     path = run_dir / training.CHECKPOINT
     cfg = checkpoint.load_checkpoint(path).config
     if not isinstance(cfg, training.TrainConfig):
         raise checkpoint.CheckpointError(f"{path}: not a System 2 training checkpoint")
-    state, stats = training.load(path, cfg)
+    digest = None if seen is None else training.data_digest(seen, cfg)
+    state, stats = training.load(path, cfg, digest)
     metrics = json.loads((run_dir / training.METRICS).read_text())
+    if digest is not None and metrics.get("data", digest) != digest:
+        raise checkpoint.CheckpointError(
+            f"{run_dir}: trained on {metrics.get('dataset')}, not on {seen.root} as it is now "
+            "(other shards or episodes): its held-out episodes are not this split's"
+        )
     return cfg, state.params, stats, metrics
 
 
@@ -328,6 +347,8 @@ def row_truth(
 ) -> dict:
     """Per table row: its node's P_mix and P_best (nan where unknown), whether its recorded
     edges so far are its plan (aligned), k, and the (configuration, first edge) group.
+    A `<done>` row is aligned only after the whole plan: a success whose segmentation
+    missed an edge ends on the goal node, not on the plan prefix its edges match.
     own: level-2 tables of episodes (`truth.episode_table`); "own" is then each row's P_mix
     from its episode's own initial state (nan for episodes without one). states: a level-3
     table (`truth.node_table`); "state" is then each row's P_mix from its node's own state."""
@@ -344,6 +365,8 @@ def row_truth(
         group.append((config, tuple(int(x) for x in plan[0])))
         node.append((config, plan[:ki].tobytes()))
         if ki > plan_len or not np.array_equal(ep.edge[ei, :ki], plan[:ki]):
+            continue
+        if ep.edge[ei, ki, 0] == text.DONE and ki != plan_len:
             continue
         aligned[i] = True
         prefix, w = plan[:ki].tolist(), weights.get(config, {})
@@ -368,15 +391,35 @@ def row_truth(
 # ----------------------------------------------------------------------------- one evaluation
 
 
-def _grouped_spearman(v, truth, groups, keep) -> tuple[float, int]:
+def _children(v, truth, groups, keep) -> dict:
+    """{configuration: {first edge: (mean V, truth)}} of the kept rows with a truth."""
     by: dict = {}
-    for vi, ti, g, ok in zip(v, truth, groups, keep):
+    for vi, ti, (config, edge), ok in zip(v, truth, groups, keep):
         if ok and np.isfinite(ti):
-            by.setdefault(g, ([], ti))[0].append(vi)
-    if len(by) < 2:
-        return float("nan"), len(by)
-    means = [np.mean(vs) for vs, _ in by.values()]
-    return spearman(means, [t for _, t in by.values()]), len(by)
+            by.setdefault(config, {}).setdefault(edge, ([], ti))[0].append(vi)
+    return {c: {e: (np.mean(vs), t) for e, (vs, t) in kids.items()} for c, kids in by.items()}
+
+
+def _grouped_spearman(v, truth, groups, keep) -> tuple[float, int]:
+    """Spearman's rho of the first-step children of every configuration, pooled."""
+    pairs = [pair for kids in _children(v, truth, groups, keep).values() for pair in kids.values()]
+    if len(pairs) < 2:
+        return float("nan"), len(pairs)
+    return spearman(*zip(*pairs)), len(pairs)
+
+
+def _spearman_within(v, truth, groups, keep) -> tuple[float, int]:
+    """(Spearman's rho among one configuration's first-step children, averaged over the
+    configurations weighted by their children; configurations counted). This is how the
+    search ranks siblings under one root; the pooled rho also credits V for ranking one
+    configuration above another. Configurations with one child, or whose children's
+    truths (or values) are all equal, have no rho and are left out."""
+    rhos, weights = [], []
+    for kids in _children(v, truth, groups, keep).values():
+        if len(kids) >= 2 and np.isfinite(rho := spearman(*zip(*kids.values()))):
+            rhos.append(rho)
+            weights.append(len(kids))
+    return (float(np.average(rhos, weights=weights)) if rhos else float("nan")), len(rhos)
 
 
 def _eval_buckets(cfg: training.TrainConfig, table) -> tuple[int, ...]:
@@ -440,6 +483,7 @@ def evaluate(
     first = known & (t["k"] == 1)
     rho, groups = _grouped_spearman(v, t["mix"], t["group"], first)
     rho_best, _ = _grouped_spearman(v, t["best"], t["group"], first)
+    rho_within, configs = _spearman_within(v, t["mix"], t["group"], first)
     keep_best = np.isfinite(t["best"])
     own = known & np.isfinite(t["own"])
     simulated = {}
@@ -487,9 +531,12 @@ def evaluate(
         "truth_brier": float(np.mean(np.square(t["mix"][known] - success[known]))),
         "value_spearman": rho,
         "value_spearman_best": rho_best,
+        "value_spearman_within": rho_within,
         "n_nodes": int(known.sum()),
         "n_nodes_unaligned": int((~t["aligned"]).sum()),
+        "n_nodes_no_truth": int((t["aligned"] & ~known).sum()),
         "n_spearman_groups": groups,
+        "n_spearman_configs": configs,
         "v_mean": float(v[known].mean()),
         "truth_mean": float(t["mix"][known].mean()),
         **simulated,
@@ -594,9 +641,19 @@ def main(argv=None) -> int:
         for s, ds in sets.items()
         if s in own_files or s in node_files
     }
-    truths = {s: json.loads(Path(f).read_text())["configs"] for s, f in truth_files.items()}
+    missing = sorted(set(sets) - set(truth_files))
+    if missing:  # before any model work: a row without truth would fail after it
+        raise SystemExit(f"--truth has no table for {', '.join(missing)} (--data has)")
+    try:
+        truths = {
+            s: read_table(f, args.task, sets[s].manifest["info"]["engine"])
+            for s, f in truth_files.items()
+            if s in sets
+        }
+    except ValueError as e:
+        raise SystemExit(f"--truth {e}") from None
     for run_dir in args.runs:
-        cfg, params, stats, metrics = load_run(run_dir)
+        cfg, params, stats, metrics = load_run(run_dir, sets["seen"])
         facts = _run_facts(run_dir, cfg, metrics)
         for split, ds in sets.items():
             if ds.manifest["task"] != args.task:
@@ -619,7 +676,7 @@ def main(argv=None) -> int:
                 stats,
                 ds,
                 episodes,
-                truths.get(split, {}),
+                truths[split],
                 schedule_weights(ds),
                 args.batch,
                 own,
@@ -636,6 +693,7 @@ def main(argv=None) -> int:
                     "seed": cfg.seed,
                     **m,
                     "td_lambda": facts["td_lambda"],
+                    "gamma": cfg.loss.gamma,
                     "train_time_s": facts["train_time_s"],
                     "train_hardware": f"{facts['train_device']}, {facts['train_host_cpus']} host CPUs",
                     "run": str(run_dir),
@@ -650,6 +708,12 @@ def main(argv=None) -> int:
                     if k not in ("run", "dataset", "dataset_sha256", "truth", "evaluated")
                 }
                 print(json.dumps(shown))
+                twin = [r["run"] for r in rows if _row_id(r) == _row_id(row)]
+                if twin and twin[0] != row["run"]:
+                    raise SystemExit(
+                        f"{run_dir} and {twin[0]} give the same row {_row_id(row)}: "
+                        "evaluate them in separate result files (--out)"
+                    )
                 rows = [r for r in rows if _row_id(r) != _row_id(row)] + [row]
         runs = [r for r in runs if r["run"] != str(run_dir)] + [facts]
         write_result(out, _merged(out, info, rows, runs))
@@ -659,7 +723,8 @@ def main(argv=None) -> int:
 
 
 def _row_id(row: dict) -> tuple:
-    return tuple(row[f] for f in ("family", "split", "variant", "tau_e")) + (row.get("seed", 0),)
+    named = ("family", "split", "variant", "tau_e", "td_lambda")
+    return tuple(row.get(f) for f in named) + (row.get("seed", 0),)
 
 
 def _merged(out: Path, info: dict, rows: list, runs: list) -> dict:

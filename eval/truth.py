@@ -190,6 +190,19 @@ def _key_change(old, new: dict) -> str:
     return ", ".join(changed)
 
 
+def read_table(path, family: str, engine: str) -> dict:
+    """The `configs` of a level-1 table (`load_or_make`) made for `family` and `engine` by
+    this checkout's simulation code; ValueError naming the file and what differs otherwise
+    (a table of other physics would score V against outcomes that no longer happen)."""
+    table = json.loads(Path(path).read_text())
+    key, want = table.get("key"), {"family": family, "engine": engine}
+    want["simulation"] = simulation_digest()
+    if not isinstance(key, dict) or any(key.get(k) != v for k, v in want.items()):
+        old = {k: key.get(k) for k in want} if isinstance(key, dict) else key
+        raise ValueError(f"{path}: a table made for another {_key_change(old, want)}; remake it")
+    return table["configs"]
+
+
 def load_or_make(path, task, params, configs, n: int, seed: int = 0, progress=sys.stderr) -> dict:
     """The truth table of `path` if it was made for the same (family, configs, n, seed,
     engine, simulation code); otherwise made afresh (`truth_table`) and written there atomically."""

@@ -85,12 +85,38 @@ def test_reliability_bins_are_the_bins_ece_sums_over():
     assert ece == pytest.approx(E.expected_calibration_error(v, p))
 
 
-def test_ece_refuses_mismatched_inputs():
+def test_ece_refuses_mismatched_inputs_and_values_that_are_not_probabilities():
     with pytest.raises(ValueError, match="equal"):
         E.expected_calibration_error([0.1, 0.2], [0.1])
+    with pytest.raises(ValueError, match="1 values outside"):
+        E.expected_calibration_error([0.1, np.nan], [0.1, 0.2])  # would take some bin
+    with pytest.raises(ValueError, match=r"1 references outside \[0, 1\] \(the first: 1.5"):
+        E.expected_calibration_error([0.1, 0.2], [1.5, 0.2])
 
 
 # ----------------------------------------------------------------------------- ranking
+
+
+def test_spearman_within_configurations_sees_siblings_ranked_backwards():
+    """Nine configurations of two first-step children, truths 0.15 apart within each and
+    far apart between them; V ranks every pair backwards. Pooled, rho still passes issue
+    16's 0.8 (it ranks the configurations); within each configuration it is -1."""
+    v, truth, groups = [], [], []
+    for c in range(9):
+        for edge, offset in ((0, 0.0), (1, 0.15)):
+            truth.append(0.05 + 0.1 * c + offset)
+            v.append(0.05 + 0.1 * c + 0.15 - offset)  # the better child gets the lower V
+            groups.append((f"config{c}", (edge,)))
+    keep = np.ones(len(v), bool)
+    pooled, n = E._grouped_spearman(v, truth, groups, keep)
+    within, configs = E._spearman_within(v, truth, groups, keep)
+    assert n == 18 and pooled > 0.8
+    assert configs == 9 and within == pytest.approx(-1.0)
+    # one child (no rho) and equal truths (no rho) are left out
+    one = E._spearman_within(v[:1], truth[:1], groups[:1], keep[:1])
+    assert np.isnan(one[0]) and one[1] == 0
+    tied = E._spearman_within([0.2, 0.4], [0.5, 0.5], groups[:2], keep[:2])
+    assert np.isnan(tied[0]) and tied[1] == 0
 
 
 def test_spearman_without_ties_is_one_minus_six_sum_d2_over_n_n2_minus_1():
@@ -274,6 +300,23 @@ def test_a_truth_table_of_other_simulation_source_is_remade(tmp_path, monkeypatc
     # the message names the field that changed, not the whole key
     assert "another simulation (" in said.getvalue() and '-> "other physics")' in said.getvalue()
     assert "configs" not in said.getvalue()
+
+
+def test_an_evaluation_reads_only_a_truth_table_of_its_family_engine_and_physics(tmp_path):
+    path = tmp_path / "truth.json"
+    key = {"family": "plug", "engine": "c", "simulation": T.simulation_digest(), "n": 4}
+    path.write_text(json.dumps({"key": key, "configs": {"c": {}}}))
+    assert T.read_table(path, "plug", "c") == {"c": {}}
+    with pytest.raises(ValueError, match=f'{path}: .*family \\("plug" -> "drawer"\\)'):
+        T.read_table(path, "drawer", "c")
+    with pytest.raises(ValueError, match='engine \\("c" -> "mjx"\\)'):
+        T.read_table(path, "plug", "mjx")
+    path.write_text(json.dumps({"key": {**key, "simulation": "old"}, "configs": {}}))
+    with pytest.raises(ValueError, match="another simulation"):
+        T.read_table(path, "plug", "c")
+    path.write_text(json.dumps({"configs": {}}))  # no key at all
+    with pytest.raises(ValueError, match=str(path)):
+        T.read_table(path, "plug", "c")
 
 
 def test_the_simulation_digest_reads_code_not_comments_docstrings_or_layout():

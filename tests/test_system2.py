@@ -335,6 +335,18 @@ def test_lambda_targets_of_a_three_edge_episode_row_match_by_hand(terminal_y):
     np.testing.assert_allclose(cut[0, :3], [gamma**3 * 0.3, gamma**2 * 0.3, gamma * 0.3], rtol=1e-6)
 
 
+def test_history_len_is_the_longest_body_the_rows_build():
+    """Whatever the node slots past an episode's chain hold (datasets fills them from its
+    final frame), history_len counts what the rows read: the longest compacted body."""
+    batch = datasets.sys2_batch(TABLE, ALL_ROWS)
+    longest = int(np.max(np.sum(np.asarray(_rows(batch).body) != text.PAD, 1)))
+    assert Lo.history_len(TABLE) == longest
+    filled = np.asarray(TABLE.node_tokens).copy()
+    for i, (nodes, _, _) in enumerate(EPISODES):
+        filled[i, len(nodes) :] = filled[i, len(nodes) - 1]
+    assert Lo.history_len(dataclasses.replace(TABLE, node_tokens=jnp.asarray(filled))) == longest
+
+
 def test_training_rows_target_exactly_the_edge_and_next_node_tokens():
     batch = datasets.sys2_batch(TABLE, ALL_ROWS)
     r = _rows(batch)
@@ -1153,6 +1165,18 @@ def test_a_resume_on_other_data_is_refused_even_without_the_metrics_file(uninter
     other = dataclasses.replace(_data(), digest="another dataset")
     with pytest.raises(checkpoint.CheckpointError, match="another dataset or split"):
         T.train(TRAIN, other, tmp_path, resume=True, progress=None)
+
+
+def test_an_evaluation_refuses_a_run_trained_on_other_data(uninterrupted, monkeypatch):
+    """eval.system2 holds out the run's own validation episodes only if the dataset it is
+    given is the one the run split: same shards, same episodes (`training.data_digest`)."""
+    from eval import system2 as E
+
+    monkeypatch.setattr(T, "data_digest", lambda ds, cfg: "synthetic")  # _data()'s digest
+    assert E.load_run(uninterrupted[0], seen="the training set")[0] == TRAIN
+    monkeypatch.setattr(T, "data_digest", lambda ds, cfg: "the set, appended to since")
+    with pytest.raises(checkpoint.CheckpointError, match="another dataset or split"):
+        E.load_run(uninterrupted[0], seen="the training set")
 
 
 def test_validation_is_the_mean_over_the_whole_set_whatever_the_batch_size():

@@ -283,12 +283,23 @@ def split_episodes(ds: datasets.Dataset, cfg: TrainConfig) -> tuple[np.ndarray, 
     return datasets.split(len(ds), cfg.val_fraction, key)
 
 
-def prepare_data(ds: datasets.Dataset, cfg: TrainConfig) -> Data:
-    """Split by episode (seeded), keep the variant's episodes, build D_sys2 tables."""
+def variant_episodes(ds: datasets.Dataset, cfg: TrainConfig) -> tuple[np.ndarray, np.ndarray]:
+    """(training, validation) episode indices of cfg's split that cfg's variant keeps."""
     train_eps, val_eps = split_episodes(ds, cfg)
     success = ds.episodes.success
-    train_eps = variants.select_episodes(cfg.variant, success, train_eps)
-    val_eps = variants.select_episodes(cfg.variant, success, val_eps)
+    return tuple(variants.select_episodes(cfg.variant, success, e) for e in (train_eps, val_eps))
+
+
+def data_digest(ds: datasets.Dataset, cfg: TrainConfig) -> str:
+    """What a run was trained on: its dataset's shards and its episodes (`Data.digest`)."""
+    train_eps, val_eps = variant_episodes(ds, cfg)
+    return io.sha256(repr((ds.shard_hashes, train_eps.tolist(), val_eps.tolist())).encode())
+
+
+def prepare_data(ds: datasets.Dataset, cfg: TrainConfig) -> Data:
+    """Split by episode (seeded), keep the variant's episodes, build D_sys2 tables."""
+    train_eps, val_eps = variant_episodes(ds, cfg)
+    success = ds.episodes.success
     for name, eps in (("training", train_eps), ("validation", val_eps)):
         if len(eps) == 0:
             raise ValueError(
@@ -301,8 +312,7 @@ def prepare_data(ds: datasets.Dataset, cfg: TrainConfig) -> Data:
         "mean": jnp.asarray(s0.mean(0), jnp.float32),
         "std": jnp.asarray(np.maximum(s0.std(0), 1e-3), jnp.float32),
     }
-    digest = io.sha256(repr((ds.shard_hashes, train_eps.tolist(), val_eps.tolist())).encode())
-    return Data(train, val, stats, digest, f"{ds.root} ({ds.manifest['task']})")
+    return Data(train, val, stats, data_digest(ds, cfg), f"{ds.root} ({ds.manifest['task']})")
 
 
 def check_data(data: Data, cfg: TrainConfig) -> None:
