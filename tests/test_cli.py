@@ -222,6 +222,19 @@ def test_a_writer_stopped_early_says_what_is_on_disk(dataset, tmp_path):
     assert not (tmp_path / "new").exists()
 
 
+def test_writing_no_episodes_leaves_the_dataset_it_would_replace(dataset, tmp_path):
+    root, before = dataset
+    old = datasets.load(root)
+    nothing = datasets.take_episodes(old.record, np.arange(0))
+    with pytest.raises(datasets.DatasetError, match=f"{root} still holds the previous dataset"):
+        datasets.write(root, plug.NAME, nothing, old.manifest["info"])
+    assert_unchanged(root, before)
+    assert sorted(p.name for p in root.parent.iterdir()) == ["plug"]  # no staging left
+    with pytest.raises(datasets.DatasetError, match="no shard was written"):
+        datasets.write(tmp_path / "new", plug.NAME, nothing, old.manifest["info"])
+    assert not (tmp_path / "new").exists()
+
+
 def test_an_overwrite_stopped_while_removing_the_old_set_says_the_new_one_is_complete(
     dataset, monkeypatch
 ):

@@ -452,6 +452,11 @@ class DatasetWriter:
         self.added += 1
 
     def close(self) -> None:
+        """Marks the dataset complete (and swaps it in for the one it replaces). A writer
+        given no episodes refuses: an empty set would replace a dataset with nothing."""
+        if not self.manifest["shards"]:
+            self.abandon()
+            raise DatasetError(f"no episodes to write: {self.on_disk()}")
         complete = {**self.manifest, "complete": True}
         io.atomic_write_json(self.dir / MANIFEST, complete)
         self.manifest = complete
