@@ -494,6 +494,39 @@ def test_lerobot_export_reads_back_with_its_schema(collected, tmp_path):
     np.testing.assert_array_equal(state, ds.frames.obs)
     meta = json.loads((tmp_path / "lr/meta/info.json").read_text())
     assert meta["codebase_version"] == "v3.0" and set(meta["features"]) == set(table.schema.names)
+    # LeRobot reads the task text as the row name of pandas' frame: the table's index
+    tasks = pq.read_table(tmp_path / "lr/meta/tasks.parquet")
+    assert tasks.schema.pandas_metadata["index_columns"] == ["task"]
+    assert tasks.column("task").to_pylist()[0].startswith("<instr>")
+
+
+def test_lerobot_files_hold_whole_episodes_and_a_new_export_replaces_the_old(collected, tmp_path):
+    import pyarrow.parquet as pq
+
+    _, _, ds, _ = collected
+    length = ds.episodes.length
+    cap = int(length.max()) + 1  # at most two short episodes to a file: several files
+    assert lerobot.episode_files([3, 3, 5, 1, 9], 6).tolist() == [0, 0, 1, 1, 2]
+    out = tmp_path / "lr"
+    lerobot.export(ds, out, frames_per_file=cap)
+    episodes = pq.read_table(out / "meta/episodes/chunk-000/file-000.parquet").to_pydict()
+    files = sorted((out / "data/chunk-000").iterdir())
+    assert len(files) == int(max(episodes["data/file_index"])) + 1 > 1
+    for e, f in zip(episodes["episode_index"], episodes["data/file_index"]):
+        frames = pq.read_table(files[f]).column("episode_index").to_numpy()
+        assert (frames == e).sum() == length[e]  # the episode's file holds all of it
+    # a smaller export in its place leaves none of the old files behind
+    one = datasets.Dataset(ds.root, ds.manifest, datasets.take_episodes(ds.record, [0]))
+    lerobot.export(one, out, frames_per_file=cap)
+    assert [f.name for f in (out / "data/chunk-000").iterdir()] == ["file-000.parquet"]
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["lr"]  # no staging left
+    # a directory that holds anything else is refused, and stays as it was
+    other = tmp_path / "notes"
+    other.mkdir()
+    (other / "mine.txt").write_text("keep")
+    with pytest.raises(datasets.DatasetError, match=f"{other}: holds something other"):
+        lerobot.export(one, other)
+    assert [p.name for p in other.iterdir()] == ["mine.txt"]
 
 
 def test_path_tree_counts_and_figure(collected, tmp_path):

@@ -11,11 +11,20 @@ Frames carry observation.state, action, timestamp, frame/episode/global index,
 task_index, next.done / next.success / next.failure, and the subtask annotation this
 project adds: subtask.index (segment k, -1 outside), subtask.edge (the edge's words) and
 subtask.done (the done label). Episodes carry their length, frame range, file, path,
-configuration, operator profile and outcome.
+configuration, operator profile and outcome. An episode lies whole in one data file, as
+LeRobot's readers (which open an episode's `data/file_index` only) expect. tasks.parquet
+is what pandas writes for LeRobot's task table (the task text its index, `task_index` a
+column), so `pd.read_parquet(...).iloc[i].name` is the instruction, without pandas here.
+
+The export is written beside `out` and swapped in whole: a previous export at `out` is
+replaced (no file of it is left for a reader's glob to find), anything else is refused.
 """
 
 from __future__ import annotations
 
+import json
+import os
+import shutil
 from pathlib import Path
 
 import numpy as np
@@ -76,10 +85,60 @@ def _stats(x: np.ndarray) -> dict:
     }
 
 
-def export(ds: datasets.Dataset, out, robot_type: str = "vinejax_arm6") -> dict:
-    """Writes ds to `out` in the LeRobot v3 layout; returns the info.json it wrote."""
-    pa, pq = _pyarrow()
+def episode_files(length: np.ndarray, frames_per_file: int = FRAMES_PER_FILE) -> np.ndarray:
+    """int64[E]: the data file of each episode, episodes whole and in order, a new file
+    begun where an episode would take one past frames_per_file (a longer episode has a
+    file of its own)."""
+    files, f, used = np.zeros(len(length), np.int64), 0, 0
+    for e, n in enumerate(np.asarray(length, np.int64)):
+        if used and used + n > frames_per_file:
+            f, used = f + 1, 0
+        files[e], used = f, used + int(n)
+    return files
+
+
+def export(
+    ds: datasets.Dataset,
+    out,
+    robot_type: str = "vinejax_arm6",
+    frames_per_file: int = FRAMES_PER_FILE,
+) -> dict:
+    """Writes ds to `out` in the LeRobot v3 layout; returns the info.json it wrote.
+    DatasetError if `out` holds something other than a LeRobot export (module docstring)."""
     out = Path(out)
+    if out.exists() and not _replaceable(out):
+        raise datasets.DatasetError(
+            f"{out}: holds something other than a LeRobot export (no meta/info.json); "
+            "export to a new or empty directory"
+        )
+    out.parent.mkdir(parents=True, exist_ok=True)
+    staging = out.with_name(f".{out.name}.export-{os.getpid()}")
+    shutil.rmtree(staging, ignore_errors=True)
+    try:
+        info = _write_export(ds, staging, robot_type, frames_per_file)
+        if out.exists():
+            io.exchange(staging, out)  # the previous export now sits at the staging path
+        else:
+            os.rename(staging, out)
+    finally:
+        shutil.rmtree(staging, ignore_errors=True)
+    return info
+
+
+def _replaceable(out: Path) -> bool:
+    """An empty directory, or an earlier export of this module's (its info.json says so)."""
+    if not out.is_dir():
+        return False
+    if not any(out.iterdir()):
+        return True
+    try:
+        return "vinejax" in json.loads((out / "meta/info.json").read_text())
+    except (OSError, ValueError):
+        return False
+
+
+def _write_export(ds: datasets.Dataset, out: Path, robot_type: str, frames_per_file: int):
+    pa, pq = _pyarrow()
     ep, fr = ds.episodes, ds.frames
     n_ep, n_fr = len(ds), len(fr.obs)
     starts = datasets.frame_start(ds.record)
@@ -117,7 +176,8 @@ def export(ds: datasets.Dataset, out, robot_type: str = "vinejax_arm6") -> dict:
         "subtask.edge": np.array(subtask_edge, object),
         "subtask.done": fr.done_label.astype(bool),
     }
-    file_of_frame = np.arange(n_fr) // FRAMES_PER_FILE
+    file_of_episode = episode_files(length, frames_per_file)
+    file_of_frame = file_of_episode[episode_index]
     for f in range(int(file_of_frame.max()) + 1 if n_fr else 0):
         rows = file_of_frame == f
         arrays = []
@@ -147,7 +207,7 @@ def export(ds: datasets.Dataset, out, robot_type: str = "vinejax_arm6") -> dict:
             "dataset_from_index": pa.array(starts, pa.int64()),
             "dataset_to_index": pa.array(starts + length, pa.int64()),
             "data/chunk_index": pa.array(np.zeros(n_ep, np.int64)),
-            "data/file_index": pa.array(starts // FRAMES_PER_FILE, pa.int64()),
+            "data/file_index": pa.array(file_of_episode, pa.int64()),
             "path": pa.array([name(paths, int(i)) for i in ep.path_id], pa.string()),
             "config": pa.array([name(configs, int(i)) for i in ep.config_id], pa.string()),
             "profile": pa.array([name(profiles, int(i)) for i in ep.profile_id], pa.string()),
@@ -167,16 +227,7 @@ def export(ds: datasets.Dataset, out, robot_type: str = "vinejax_arm6") -> dict:
         }
     )
     _write_table(pq, episodes, out / "meta/episodes/chunk-000/file-000.parquet")
-    _write_table(
-        pq,
-        pa.table(
-            {
-                "task_index": pa.array(np.arange(len(tasks)), pa.int64()),
-                "task": pa.array(tasks, pa.string()),
-            }
-        ),
-        out / "meta/tasks.parquet",
-    )
+    _write_table(pq, task_table(pa, tasks), out / "meta/tasks.parquet")
     stats = {
         k: _stats(np.asarray(columns[k]))
         for k in (
@@ -226,6 +277,37 @@ def export(ds: datasets.Dataset, out, robot_type: str = "vinejax_arm6") -> dict:
     }
     io.atomic_write_json(out / "meta/info.json", info)
     return info
+
+
+def task_table(pa, tasks: list[str]):
+    """LeRobot's task table as pandas writes it: the column task_index, the index "task"
+    (pandas' metadata names it the index, so pandas reads the text back as the row name)."""
+    table = pa.table(
+        {"task_index": pa.array(np.arange(len(tasks)), pa.int64()), "task": pa.array(tasks)}
+    )
+    column = lambda name, kind: {
+        "name": name,
+        "field_name": name,
+        "pandas_type": kind,
+        "numpy_type": "int64" if kind == "int64" else "object",
+        "metadata": None,
+    }
+    pandas = {
+        "index_columns": ["task"],
+        "column_indexes": [
+            {
+                "name": None,
+                "field_name": None,
+                "pandas_type": "unicode",
+                "numpy_type": "object",
+                "metadata": {"encoding": "UTF-8"},
+            }
+        ],
+        "columns": [column("task_index", "int64"), column("task", "unicode")],
+        "creator": {"library": "pyarrow", "version": pa.__version__},
+        "pandas_version": "2.2.3",
+    }
+    return table.replace_schema_metadata({b"pandas": json.dumps(pandas).encode()})
 
 
 def _write_table(pq, table, path: Path) -> None:
