@@ -138,7 +138,9 @@ def test_batch_size_rejects_a_tree_without_arrays():
         parallel.batch_size({"a": None})
 
 
-def test_shard_batch_keeps_values_dtypes_and_keys():
+@pytest.mark.parametrize("shard", [parallel.shard_batch, parallel.shard_host_batch])
+def test_shard_batch_keeps_values_dtypes_and_keys(shard):
+    """On one host, shard_host_batch is shard_batch, typed PRNG keys included."""
     mesh = parallel.make_mesh()
     n = mesh.shape["data"]
     batch = {
@@ -146,11 +148,12 @@ def test_shard_batch_keeps_values_dtypes_and_keys():
         "obs": jnp.arange(2 * n * 3, dtype=jnp.float32).reshape(2 * n, 3),
         "done": np.arange(2 * n) % 2 == 0,
     }
-    out = parallel.shard_batch(batch, mesh)
+    out = shard(batch, mesh)
     for name in ("obs", "done"):
         assert out[name].dtype == np.asarray(batch[name]).dtype
         np.testing.assert_array_equal(out[name], batch[name])
         assert out[name].sharding.spec == jax.sharding.PartitionSpec("data")
+    assert jax.random.key_impl(out["keys"]) == jax.random.key_impl(batch["keys"])
     np.testing.assert_array_equal(
         jax.random.key_data(out["keys"]), jax.random.key_data(batch["keys"])
     )

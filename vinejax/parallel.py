@@ -208,12 +208,17 @@ def shard_host_batch(tree, mesh: Mesh):
         )
     layout = batch_layout(mesh, per_device=local // rows)
     sharding = NamedSharding(mesh, P(DATA))
-    return jax.tree.map(
-        lambda x: jax.make_array_from_process_local_data(
-            sharding, np.asarray(x), (layout.global_batch,) + tuple(np.shape(x)[1:])
-        ),
-        tree,
-    )
+
+    def assemble(x):
+        if isinstance(x, jax.Array) and jax.dtypes.issubdtype(x.dtype, jax.dtypes.prng_key):
+            # keys travel as their data (numpy holds no key type), typed again after
+            return jax.random.wrap_key_data(
+                assemble(jax.random.key_data(x)), impl=jax.random.key_impl(x)
+            )
+        shape = (layout.global_batch,) + tuple(np.shape(x)[1:])
+        return jax.make_array_from_process_local_data(sharding, np.asarray(x), shape)
+
+    return jax.tree.map(assemble, tree)
 
 
 def param_shardings(tree, mesh: Mesh, model_min_size: int | None = None):

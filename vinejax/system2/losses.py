@@ -184,11 +184,14 @@ def episode_rows(batch: Sys2Batch, length: int) -> Rows:
 
 
 def history_len(table: Sys2Table) -> int:
-    """Host-side: the longest compacted history (body tokens) of any episode of the table."""
-    nodes = np.asarray(table.node_tokens) != text.PAD
-    edges = np.asarray(table.edge_tokens) != text.PAD
-    episodes = np.unique(np.asarray(table.episode))
-    return int((nodes.sum((1, 2)) + edges.sum((1, 2)))[episodes].max())
+    """Host-side: the longest compacted history (body tokens) of any row of the table,
+    n_0 e_0 ... e_k n_k+1 as `_rows` builds it (node slots past an episode's chain are
+    not read, whatever they hold)."""
+    e, k = np.asarray(table.episode), np.asarray(table.k)
+    nodes = np.cumsum(np.sum(np.asarray(table.node_tokens) != text.PAD, -1), 1)
+    edges = np.cumsum(np.sum(np.asarray(table.edge_tokens) != text.PAD, -1), 1)
+    last = np.asarray(table.next_node)[e, k]  # n_k+1 (n_k itself after `<done>`)
+    return int((nodes[e, last] + edges[e, k]).max())
 
 
 # ----------------------------------------------------------------------------- the loss
