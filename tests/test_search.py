@@ -204,6 +204,9 @@ HASH = {
 _JAX_MODELS = {name: spec[1].jax() for name, spec in HASH.items()}
 
 
+Q_ULPS = 0 if jax.default_backend() == "cpu" else 1
+
+
 def run_hash(name, roots, params):
     cfg, _, dfs = HASH[name]
     return run(
@@ -259,7 +262,11 @@ def assert_matches_reference(name, roots, params):
             np.testing.assert_array_equal(
                 got, np.asarray(want, got.dtype), err_msg=f"{name} {field}"
             )
-        np.testing.assert_array_equal(np.asarray(q_values(tree))[:n], [x.q for x in nodes])
+        # W and N are exact; Q = W / N is one division, correctly rounded on a CPU and
+        # within an ulp of it on a GPU (measured on an H200: 1 ulp at most)
+        np.testing.assert_array_max_ulp(
+            np.asarray(q_values(tree))[:n], np.asarray([x.q for x in nodes], np.float32), Q_ULPS
+        )
         np.testing.assert_array_equal(plan.node_ids[: len(plan_ids)], plan_ids)
         assert int(plan.length) == len(plan_ids) - 1
 
