@@ -775,7 +775,7 @@ def test_phi_of_every_drawer_reset_round_trips_and_says_what_the_scene_is(resets
         assert (c.distractor, "on_table", None) not in rel
         _boxes_in_image(drawer, obs)
         edge = T.serialise_edge(np.array([V["pick"], 1, 0]), drawer, g)
-        assert T.to_words(edge) == f"<edge> pick {c['distractor']} </edge>"
+        assert T.to_words(edge) == f"<edge> pick {c.distractor} </edge>"
 
 
 def test_phi_reports_no_blocks_relation_unless_asked():
