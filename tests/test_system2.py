@@ -957,7 +957,12 @@ def test_search_plans_with_the_model_adapters():
     plan, tree = jax.jit(search, static_argnames="cfg")(models, root, jax.random.key(0), cfg)
     assert int(tree.cursor) >= 2
     node = text.parse_node(root.node)
-    text.parse_edge(plan.edges[0], DRAWER, node)  # the first edge is valid from the root
+    children = np.flatnonzero(np.asarray(tree.valid) & (np.asarray(tree.parent) == 0))
+    assert len(children) >= 1
+    for child in children:  # every edge proposed at the root is valid there
+        text.parse_edge(np.asarray(tree.edge_tokens)[child], DRAWER, node)
+    # an untrained model may call every child a failure: the plan is then the root alone
+    assert int(plan.length) == 0 or int(plan.node_ids[1]) in children
     assert 0.0 <= float(plan.value) <= 1.0
 
 
