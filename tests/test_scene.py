@@ -86,6 +86,9 @@ def graphs(draw, cfg=CFG):
         if triples
         else []
     )
+    holding = (G.GRIPPER, G.PREDICATES.index("holding"), held)
+    if held != G.NONE and holding not in rels:  # as phi: a held object says so
+        rels = [holding] + rels[: cfg.max_relations - 1]
     r_pad = cfg.max_relations - len(rels)
     rel = np.array(
         rels + list(zip(junk(G.GRIPPER, r_pad), junk(len(G.PREDICATES), r_pad), junk(3, r_pad))),
@@ -98,7 +101,7 @@ def graphs(draw, cfg=CFG):
         obj_box=jnp.array(box, jnp.int32),
         obj_valid=jnp.arange(cfg.max_objects) < n,
         gripper_xy=jnp.array(junk(cfg.bins, 2), jnp.int32),
-        gripper_open=jnp.asarray(draw(st.booleans())),
+        gripper_open=jnp.asarray(held == G.NONE and draw(st.booleans())),  # held: closed
         held=jnp.asarray(held, jnp.int32),
         rel_subject=jnp.asarray(rel[:, 0]),
         rel_predicate=jnp.asarray(rel[:, 1]),
@@ -260,6 +263,8 @@ MALFORMED_NODES = [
     (_edit(NODE, "strip on_table", "strip on_table strip on_table"), "strip", 51, "repeated"),
     (_edit(NODE, "held small", "held round"), "round", 6, "not in the node"),
     (_edit(NODE, "held small", "held strip"), "strip", 6, "not graspable"),
+    (_edit(NODE, "closed held", "open held"), "small", 6, "held with the gripper open"),
+    (_edit(NODE, " gripper holding small", ""), "</node>", 51, "without its relation"),
     (_edit(NODE, "x6 y6 x7 y7", "x6 y6 x5 y7"), "x5", 12, "lo > hi"),
     (_edit(NODE, "x6 y6 x7 y7", "x6 y6 x7 y5"), "y5", 13, "lo > hi"),
     (_edit(NODE, "x6 y6 x7 y7", "y6 x6 x7 y7"), "y6", 10, "an x bin"),
@@ -506,6 +511,9 @@ def test_perturb_keeps_any_graph_valid_and_only_jitters_and_drops(graph, seed):
     assert after <= before
 
 
+HOLDING = G.PREDICATES.index("holding")
+
+
 def test_perturb_jitters_and_drops_at_the_configured_rates():
     g = T.parse_node(T.from_words(NODE))
     valid = np.asarray(g.obj_valid)
@@ -517,8 +525,11 @@ def test_perturb_jitters_and_drops_at_the_configured_rates():
     assert abs(np.mean(delta != 0) - 0.3) < 0.01
     assert set(np.unique(delta)) == {-2, -1, 0, 1, 2}
     assert abs(np.mean(delta > 0) - np.mean(delta < 0)) < 0.01
-    n_rel = int(np.sum(g.rel_valid))
-    assert abs(1 - np.asarray(noisy.rel_valid).sum(1).mean() / n_rel - 0.2) < 0.015
+    holding = lambda x: np.asarray(x.rel_valid) & (np.asarray(x.rel_predicate) == HOLDING)
+    assert holding(g).sum() == 1 and holding(noisy).sum(1).min() == 1  # never dropped
+    droppable = int(np.sum(g.rel_valid)) - 1
+    kept = np.asarray(noisy.rel_valid).sum(1) - 1
+    assert abs(1 - kept.mean() / droppable - 0.2) < 0.015
     assert G.equal(perturb_noisy(keys[7], g), jax.tree.map(lambda a: a[7], noisy))
 
 

@@ -804,6 +804,8 @@ _SEMANTIC = (
     "not graspable",
     "takes a socket",
     "is a state of the drawer",
+    "held with the gripper open",
+    "a held object without its relation",
 )
 
 

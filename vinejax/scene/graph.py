@@ -424,7 +424,9 @@ def perturb(key: jax.Array, graph: SceneGraph, cfg: GraphConfig = GraphConfig())
     """Perception noise (cfg.noise): box coordinates jittered by whole bins, relations dropped.
 
     A jittered coordinate moves by 1..box_jitter_bins bins either way; boxes stay inside the
-    image and keep lo <= hi (the two ends are re-sorted). The result is canonical.
+    image and keep lo <= hi (the two ends are re-sorted). `gripper holding X` is never
+    dropped: it is what the held object says (one detection, not a separate relation), and
+    a node that holds X without it does not parse. The result is canonical.
     """
     noise = cfg.noise
     k_hit, k_mag, k_sign, k_drop = jax.random.split(key, 4)
@@ -436,4 +438,5 @@ def perturb(key: jax.Array, graph: SceneGraph, cfg: GraphConfig = GraphConfig())
     lo, hi = jnp.minimum(box[..., :2], box[..., 2:]), jnp.maximum(box[..., :2], box[..., 2:])
     box = jnp.where(graph.obj_valid[..., None], jnp.concatenate([lo, hi], -1), 0)
     keep = ~jax.random.bernoulli(k_drop, noise.drop_relation_prob, graph.rel_valid.shape)
+    keep = keep | (graph.rel_predicate == HOLDING)
     return canonical(replace(graph, obj_box=box, rel_valid=graph.rel_valid & keep))

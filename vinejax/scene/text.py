@@ -281,7 +281,8 @@ def parse_node(tokens, cfg: G.GraphConfig = G.GraphConfig()) -> G.SceneGraph:
     <node> / <sep> / </node>, a word of the wrong kind, a bin out of range or a box with
     lo > hi, a repeated object or relation, too many objects or relations for cfg, a
     relation of the wrong arity or on an object not in the node, and a held object or a
-    `holding` relation inconsistent with the node.
+    `holding` relation inconsistent with the node (phi holds an object only between closed
+    fingers, and says so with `gripper holding X`).
     """
     t = _text(tokens, "node")
     _take(t, 0, ("<node>",), "'<node>'")
@@ -320,6 +321,8 @@ def parse_node(tokens, cfg: G.GraphConfig = G.GraphConfig()) -> G.SceneGraph:
             _fail(t, 6, "'none' or a class of the node", "held object not in the node")
         if held not in G.GRASPABLE:
             _fail(t, 6, "'none' or a graspable class", "not graspable")
+        if grip == "open":  # phi holds an object only between closed fingers
+            _fail(t, 6, "'none' (the gripper is open)", "held with the gripper open")
 
     present = tuple(G.CLASSES[c] for c in objects)
     relations = []
@@ -355,6 +358,8 @@ def parse_node(tokens, cfg: G.GraphConfig = G.GraphConfig()) -> G.SceneGraph:
             _fail(t, pos, "'</node>'", f"more than max_relations={cfg.max_relations} relations")
         relations.append(triple)
         pos += 2 if object_kind is None else 3
+    if held != G.NONE and (G.GRIPPER, G.PREDICATES.index("holding"), held) not in relations:
+        _fail(t, pos, f"'gripper holding {held_word}'", "a held object without its relation")
     _end(t, pos + 1, "</node>")
     return _graph(cfg, (gx, gy), grip == "open", held, objects, relations)
 

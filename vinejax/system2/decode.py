@@ -265,8 +265,8 @@ def decode_edges(
 # the gripper is the subject of `holding` alone, once, of the held object, a binary
 # relation never relates an object to itself, and relations come in phi's order:
 # (subject, predicate, object) ids strictly increasing, so none is repeated. (The
-# argument kinds of other predicates are left to the model: `text.parse_node` checks
-# them.)
+# argument kinds of other predicates, and that a held object has closed fingers and its
+# `gripper holding` relation, are left to the model: `text.parse_node` checks them.)
 
 _HEADER, _OBJECTS, _RELATIONS, _ENDED = range(4)
 _MAX_RELATIONS = G.GraphConfig().max_relations
