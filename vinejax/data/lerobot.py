@@ -227,7 +227,7 @@ def _write_export(ds: datasets.Dataset, out: Path, robot_type: str, frames_per_f
         }
     )
     _write_table(pq, episodes, out / "meta/episodes/chunk-000/file-000.parquet")
-    _write_table(pq, task_table(pa, tasks), out / "meta/tasks.parquet")
+    _write_table(pq, task_table(tasks), out / "meta/tasks.parquet")
     stats = {
         k: _stats(np.asarray(columns[k]))
         for k in (
@@ -279,9 +279,10 @@ def _write_export(ds: datasets.Dataset, out: Path, robot_type: str, frames_per_f
     return info
 
 
-def task_table(pa, tasks: list[str]):
+def task_table(tasks: list[str]):
     """LeRobot's task table as pandas writes it: the column task_index, the index "task"
     (pandas' metadata names it the index, so pandas reads the text back as the row name)."""
+    pa, _ = _pyarrow()
     table = pa.table(
         {"task_index": pa.array(np.arange(len(tasks)), pa.int64()), "task": pa.array(tasks)}
     )

@@ -292,7 +292,10 @@ def variant_episodes(ds: datasets.Dataset, cfg: TrainConfig) -> tuple[np.ndarray
 
 def data_digest(ds: datasets.Dataset, cfg: TrainConfig) -> str:
     """What a run was trained on: its dataset's shards and its episodes (`Data.digest`)."""
-    train_eps, val_eps = variant_episodes(ds, cfg)
+    return _digest(ds, *variant_episodes(ds, cfg))
+
+
+def _digest(ds: datasets.Dataset, train_eps: np.ndarray, val_eps: np.ndarray) -> str:
     return io.sha256(repr((ds.shard_hashes, train_eps.tolist(), val_eps.tolist())).encode())
 
 
@@ -312,7 +315,8 @@ def prepare_data(ds: datasets.Dataset, cfg: TrainConfig) -> Data:
         "mean": jnp.asarray(s0.mean(0), jnp.float32),
         "std": jnp.asarray(np.maximum(s0.std(0), 1e-3), jnp.float32),
     }
-    return Data(train, val, stats, data_digest(ds, cfg), f"{ds.root} ({ds.manifest['task']})")
+    digest = _digest(ds, train_eps, val_eps)  # the episodes above: split and selected once
+    return Data(train, val, stats, digest, f"{ds.root} ({ds.manifest['task']})")
 
 
 def check_data(data: Data, cfg: TrainConfig) -> None:
