@@ -298,12 +298,12 @@ _next_nodes_jit = jax.jit(_next_nodes, static_argnames="cfg")
 
 def _batched(fn, params, cfg: M.Config, stats, table, rows, buckets=(), batch: int = BATCH):
     """fn over table rows in fixed-size batches (the last of a bucket padded with repeats,
-    dropped), in the input order. buckets: history-length bounds (`training.row_lengths`);
+    dropped), in the input order. buckets: history-length bounds (`losses.history_lengths`);
     the rows of a bucket run with their histories compacted to its bound, as in
     bucketed training (a model's outputs do not depend on the row length it is given)."""
     rows = np.asarray(rows)
     bounds = tuple(buckets) or (cfg.max_len,)
-    lengths = training.row_lengths(table)[rows]
+    lengths = losses.history_lengths(table)[rows]
     which = np.minimum(np.searchsorted(np.asarray(bounds), lengths), len(bounds) - 1)
     out = [None] * len(rows)
     for b, bound in enumerate(bounds):
@@ -424,7 +424,7 @@ def _spearman_within(v, truth, groups, keep) -> tuple[float, int]:
 
 def _eval_buckets(cfg: training.TrainConfig, table) -> tuple[int, ...]:
     """The run's length buckets, the last widened to the longest row of the table."""
-    longest = int(training.row_lengths(table).max())
+    longest = losses.history_len(table)
     if longest > cfg.model.max_len:
         raise ValueError(f"a held-out history of {longest} tokens exceeds the run's max_len")
     b = cfg.length_buckets

@@ -363,8 +363,9 @@ def test_bucketed_model_calls_return_rows_in_their_input_order():
         k=np.array([1, 0, 0, 0]),
         node_tokens=nodes,
         edge_tokens=edges,
+        next_node=np.tile(np.arange(1, 5), (3, 1)),  # no <done>: n_k+1 follows e_k
     )
-    lengths = E.training.row_lengths(table)
+    lengths = E.losses.history_lengths(table)
     np.testing.assert_array_equal(lengths, [152, 51, 101, 101])
     seen_bounds = []
 

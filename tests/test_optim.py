@@ -79,11 +79,23 @@ def test_clip_by_global_norm_caps_the_norm_and_keeps_direction():
     np.testing.assert_array_equal(same["b"], tree["b"])
 
 
-def test_decay_mask_skips_vectors():
-    mask = optim.default_decay_mask(
-        {"w": jnp.ones((2, 2)), "scale": jnp.ones(2), "s": jnp.ones(())}
-    )
-    assert mask == {"w": True, "scale": False, "s": False}
+def test_decay_mask_decays_matrices_by_name_whatever_the_rank():
+    params = {
+        "w": jnp.ones((2, 2)),
+        "table": jnp.ones((5, 2)),
+        "scale": jnp.ones(2),
+        "s": jnp.ones(()),
+        # stacked layers: [L, d] norm scales and biases are matrices by rank, not by name
+        "layers": {"attn_norm": {"scale": jnp.ones((3, 4))}, "b": jnp.ones((3, 4))},
+    }
+    mask = optim.default_decay_mask(params)
+    assert mask == {
+        "w": True,
+        "table": True,
+        "scale": False,
+        "s": False,
+        "layers": {"attn_norm": {"scale": False}, "b": False},
+    }
 
 
 def test_mixed_precision_step_keeps_fp32_masters_and_learns():

@@ -335,16 +335,18 @@ def test_lambda_targets_of_a_three_edge_episode_row_match_by_hand(terminal_y):
     np.testing.assert_allclose(cut[0, :3], [gamma**3 * 0.3, gamma**2 * 0.3, gamma * 0.3], rtol=1e-6)
 
 
-def test_history_len_is_the_longest_body_the_rows_build():
+def test_history_lengths_count_the_body_each_row_builds():
     """Whatever the node slots past an episode's chain hold (datasets fills them from its
-    final frame), history_len counts what the rows read: the longest compacted body."""
-    batch = datasets.sys2_batch(TABLE, ALL_ROWS)
-    longest = int(np.max(np.sum(np.asarray(_rows(batch).body) != text.PAD, 1)))
-    assert Lo.history_len(TABLE) == longest
+    final frame), history_lengths counts what each row reads, `<done>` rows included (they
+    end at e_k: n_k+1 is n_k), and history_len is the longest."""
+    body = np.asarray(_rows(datasets.sys2_batch(TABLE, ALL_ROWS)).body)
+    want = (body != text.PAD).sum(1)
     filled = np.asarray(TABLE.node_tokens).copy()
     for i, (nodes, _, _) in enumerate(EPISODES):
         filled[i, len(nodes) :] = filled[i, len(nodes) - 1]
-    assert Lo.history_len(dataclasses.replace(TABLE, node_tokens=jnp.asarray(filled))) == longest
+    for table in (TABLE, dataclasses.replace(TABLE, node_tokens=jnp.asarray(filled))):
+        np.testing.assert_array_equal(Lo.history_lengths(table), want)
+        assert Lo.history_len(table) == want.max()
 
 
 def test_training_rows_target_exactly_the_edge_and_next_node_tokens():
@@ -403,16 +405,69 @@ def test_the_episode_row_loss_is_the_tuple_row_loss_of_all_its_tuples():
         assert float(whole[name]) == pytest.approx(float(tuples[name]), rel=1e-5, abs=1e-6), name
 
 
-def test_loss_is_finite_and_the_failure_target_marks_failed_transitions():
+def _reference_sums(params, target_params, cfg: Lo.LossConfig) -> dict:
+    """loss_sums' sums over every tuple of EPISODES, each tuple's history written out from
+    the episode's text (n_0 e_0 ... e_k n_k+1, no n_k+1 after `<done>`) and run as a row of
+    its own; targets, labels and read positions from the text, not from the table."""
+    forward = jax.jit(lambda p, i, s0, body: M.apply_model(p, CFG, i, s0, body))
+    sums = dict.fromkeys(("lm", "lm_n", "value", "failure", "n"), 0.0)
+    for i, (nodes, edges, success) in enumerate(EPISODES):
+        for k, word in enumerate(edges):
+            done, terminal = word == "<done>", k == len(edges) - 1
+            parts = [w for j in range(k + 1) for w in (nodes[j], f"<edge> {edges[j]} </edge>")]
+            ids = text.from_words(" ".join(parts + ([] if done else [nodes[k + 1]])))
+            body = np.full((1, CFG.max_len), text.PAD, np.int32)
+            body[0, : len(ids)] = ids
+            heads, target = (
+                forward(p, TABLE.instruction[i : i + 1], TABLE.s0[i : i + 1], jnp.asarray(body))
+                for p in (params, target_params)
+            )
+            node_ends = np.flatnonzero(ids == text.END_NODE)
+            first = np.flatnonzero(ids == text.EDGE)[k]  # e_k's tokens and n_k+1's follow
+            logp = np.asarray(jax.nn.log_softmax(heads.logits[0]), np.float64)
+            sums["lm"] -= sum(logp[t - 1, ids[t]] for t in range(first, len(ids)))
+            sums["lm_n"] += len(ids) - first
+            v = float(heads.value[0, node_ends[k]])
+            v_next = float(target.value[0, node_ends[k] if done else node_ends[k + 1]])
+            u = (float(success) if terminal else cfg.gamma * v_next) - v
+            sums["value"] += abs(cfg.tau - (u < 0)) * u * u
+            logit = float(heads.failure[0, np.flatnonzero(ids == text.END_EDGE)[k]])
+            failed = terminal and not success and not done
+            sums["failure"] += np.logaddexp(0.0, logit) - failed * logit
+            sums["n"] += 1
+    return sums
+
+
+def test_loss_sums_are_the_sums_of_each_tuples_terms_written_out_by_hand():
+    cfg = Lo.LossConfig(tau=0.3, gamma=0.9)
+    target = jax.tree.map(lambda x: 0.8 * x + 0.01, model_params())
+    want = _reference_sums(model_params(), target, cfg)
+    sums = jax.jit(lambda *a, **k: Lo.loss_sums(*a, CFG, cfg, **k))
+    tuples = sums(
+        model_params(), target, datasets.sys2_batch(TABLE, ALL_ROWS), jnp.ones(len(ALL_ROWS))
+    )
+    last = _last_tuples(TABLE)
+    e = TABLE.episode[last]
+    whole = sums(
+        model_params(),
+        target,
+        datasets.sys2_batch(TABLE, last),
+        jnp.ones(len(last)),
+        reward=TABLE.reward[e],
+        terminal=TABLE.terminal[e],
+    )
+    for got in (tuples, whole):
+        for name, value in want.items():
+            assert float(got[name]) == pytest.approx(value, rel=2e-5), name
+
+
+def test_eval_step_loss_is_finite():
     table = _data().val  # the shapes of the training fixture's validation: one compile
     rows = jnp.arange(TRAIN.batch_size)
     m = T.eval_step(
         model_params(), model_params(), table, rows, jnp.ones(len(rows)), None, cfg=TRAIN
     )
     assert np.isfinite(float(m["loss"])) and float(m["lm"]) > 0
-    batch = datasets.sys2_batch(TABLE, ALL_ROWS)
-    failed = np.asarray(batch.terminal & (batch.reward == 0))
-    assert failed.sum() == 2  # the two failure episodes' last tuples
 
 
 # ----------------------------------------------------------------------------- beam search
@@ -1010,12 +1065,6 @@ def test_rows_at_follows_the_shuffled_batches_of_datasets():
         np.testing.assert_array_equal(a, b)
 
 
-def test_row_lengths_count_the_visible_tokens_of_each_training_row():
-    lengths = T.row_lengths(TABLE)
-    body = np.asarray(_rows(datasets.sys2_batch(TABLE, ALL_ROWS)).body)
-    np.testing.assert_array_equal(lengths, (body != text.PAD).sum(1))
-
-
 def test_bucketed_steps_draw_from_every_bucket_and_take_each_row_at_most_once_an_epoch():
     lengths = np.array([2, 3, 5, 5, 6, 8, 9, 9, 1, 4, 7, 6, 5, 2])
     buckets = (3, 6, 9)
@@ -1057,7 +1106,7 @@ def test_a_step_over_several_buckets_has_the_loss_of_its_rows_as_one_batch():
     # Each part runs at its own length; the sums behind the means add up, so the step's
     # loss is that of one batch of all its rows with their weights.
     last = np.asarray(_last_tuples(TABLE))
-    lengths = T.row_lengths(TABLE)[last]
+    lengths = Lo.history_lengths(TABLE)[last]
     order = np.argsort(lengths)
     short, long = last[order[: len(order) // 2]], last[order[len(order) // 2 :]]
     w_short, w_long = jnp.full(len(short), 0.7), jnp.full(len(long), 1.6)
@@ -1079,7 +1128,7 @@ def test_a_row_longer_than_every_bucket_is_refused():
 
 
 def test_bucketed_training_resumes_to_the_parameters_of_an_uninterrupted_run(tmp_path):
-    lengths = T.row_lengths(_data().train)
+    lengths = Lo.history_lengths(_data().train)
     cfg = dataclasses.replace(
         TRAIN, length_buckets=(int(np.median(lengths)), int(lengths.max())), batch_size=2
     )
@@ -1088,7 +1137,7 @@ def test_bucketed_training_resumes_to_the_parameters_of_an_uninterrupted_run(tmp
     T.train(cfg, _data(), tmp_path / "b", resume=True, progress=None)
     a, _ = T.load(tmp_path / "a" / T.CHECKPOINT, cfg)
     b, _ = T.load(tmp_path / "b" / T.CHECKPOINT, cfg)
-    for x, y in zip(jax.tree.leaves(a.params), jax.tree.leaves(b.params)):
+    for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b)):
         np.testing.assert_array_equal(x, y)
     assert full["train"][-1]["step"] == cfg.steps
 

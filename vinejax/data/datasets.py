@@ -103,7 +103,8 @@ class Episodes:
     # the chain n_0 --e_0--> n_1 ... (D_sys2 tuples k < n_tuples)
     n_nodes: np.ndarray  # int32[E]
     node_frame: np.ndarray  # int32[E, MAX_NODES] frame of each node (may be `length`: the end)
-    node_tokens: np.ndarray  # int16[E, MAX_NODES, NODE_LEN] tokens of n_k (PAD past n_nodes)
+    # tokens of n_k; slots past n_nodes hold the final frame's node (keyframe padding)
+    node_tokens: np.ndarray  # int16[E, MAX_NODES, NODE_LEN]
     n_tuples: np.ndarray  # int32[E]
     edge: np.ndarray  # int32[E, MAX_TUPLES, 3] e_k (verb, object, target; -1 past n_tuples)
     edge_tokens: np.ndarray  # int16[E, MAX_TUPLES, EDGE_LEN] tokens of e_k

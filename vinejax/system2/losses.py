@@ -183,15 +183,19 @@ def episode_rows(batch: Sys2Batch, length: int) -> Rows:
     return _rows(batch, length, whole=True)
 
 
-def history_len(table: Sys2Table) -> int:
-    """Host-side: the longest compacted history (body tokens) of any row of the table,
-    n_0 e_0 ... e_k n_k+1 as `_rows` builds it (node slots past an episode's chain are
-    not read, whatever they hold)."""
+def history_lengths(table: Sys2Table) -> np.ndarray:
+    """Host-side: int[N] compacted body tokens of each row's history, n_0 e_0 ... e_k n_k+1
+    as `_rows` builds it (n_k+1 is n_k itself after `<done>`; node slots past an episode's
+    chain are not read, whatever they hold)."""
     e, k = np.asarray(table.episode), np.asarray(table.k)
     nodes = np.cumsum(np.sum(np.asarray(table.node_tokens) != text.PAD, -1), 1)
     edges = np.cumsum(np.sum(np.asarray(table.edge_tokens) != text.PAD, -1), 1)
-    last = np.asarray(table.next_node)[e, k]  # n_k+1 (n_k itself after `<done>`)
-    return int((nodes[e, last] + edges[e, k]).max())
+    return nodes[e, np.asarray(table.next_node)[e, k]] + edges[e, k]
+
+
+def history_len(table: Sys2Table) -> int:
+    """Host-side: the longest compacted history (body tokens) of any row of the table."""
+    return int(history_lengths(table).max())
 
 
 # ----------------------------------------------------------------------------- the loss

@@ -33,7 +33,6 @@ import numpy as np
 
 from vinejax import checkpoint, io, optim
 from vinejax.data import datasets
-from vinejax.scene import text
 from vinejax.system2 import losses, variants
 from vinejax.system2 import model as M
 from vinejax.types import pytree_dataclass
@@ -132,15 +131,6 @@ def rows_at(step: int, n_rows: int, batch_size: int, key: jax.Array) -> jax.Arra
     epoch, i = divmod(step, per_epoch)
     perm = jax.random.permutation(jax.random.fold_in(key, epoch), n_rows)
     return perm[i * batch_size : (i + 1) * batch_size].astype(jnp.int32)
-
-
-def row_lengths(table: datasets.Sys2Table) -> np.ndarray:
-    """Host-side: int[N] compacted body tokens of each row's history (n_0 .. n_k+1)."""
-    nodes = (np.asarray(table.node_tokens) != text.PAD).sum(-1)  # [E, MAX_NODES]
-    edges = (np.asarray(table.edge_tokens) != text.PAD).sum(-1)  # [E, MAX_TUPLES]
-    e, k = np.asarray(table.episode), np.asarray(table.k)
-    node_sum = np.cumsum(nodes, 1)[e, np.minimum(k + 1, nodes.shape[1] - 1)]
-    return node_sum + np.cumsum(edges, 1)[e, k]
 
 
 def bucket_members(lengths: np.ndarray, buckets) -> list[np.ndarray]:
@@ -454,7 +444,7 @@ def train(
         host_cpus=_usable_cores(),
     )
     if cfg.length_buckets:  # every step draws from every bucket (see TrainConfig)
-        members = bucket_members(row_lengths(data.train)[pool], cfg.length_buckets)
+        members = bucket_members(losses.history_lengths(data.train)[pool], cfg.length_buckets)
         used = [b for b, m in enumerate(members) if len(m)]
         members = [pool[members[b]] for b in used]
         step_lengths = tuple(cfg.length_buckets[b] for b in used)
