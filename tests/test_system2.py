@@ -1000,7 +1000,11 @@ def test_a_path_bound_changes_what_the_models_read_not_what_they_give():
 
 @pytest.mark.slow
 def test_search_plans_with_the_model_adapters():
-    models = dataclasses.replace(_MODELS["drawer"], params=model_params())
+    # the failure head's bias far below zero: no child is a predicted failure, so the plan
+    # leaves the root whatever the untrained value says
+    params = model_params()
+    params = {**params, "failure": {**params["failure"], "b": params["failure"]["b"] - 30.0}}
+    models = dataclasses.replace(_MODELS["drawer"], params=params)
     cfg = SearchConfig(
         iterations=2,
         frontier=1,
@@ -1018,8 +1022,10 @@ def test_search_plans_with_the_model_adapters():
     assert len(children) >= 1
     for child in children:  # every edge proposed at the root is valid there
         text.parse_edge(np.asarray(tree.edge_tokens)[child], DRAWER, node)
-    # an untrained model may call every child a failure: the plan is then the root alone
-    assert int(plan.length) == 0 or int(plan.node_ids[1]) in children
+    assert not np.asarray(tree.failure)[children].any()
+    assert int(plan.length) >= 1 and int(plan.node_ids[1]) in children
+    text.parse_edge(np.asarray(plan.edges)[0], DRAWER, node)
+    np.testing.assert_array_equal(np.asarray(plan.nodes)[0], np.asarray(root.node))
     assert 0.0 <= float(plan.value) <= 1.0
 
 
@@ -1032,6 +1038,9 @@ def test_variants_map_to_their_data_and_search():
     assert variants.search_config("tree", base).variant == "tree"
     chain = variants.search_config("chain", base)
     assert (chain.variant, chain.frontier, chain.width) == ("chain", 1, 1)
+    assert chain.proposals == 3  # the base's beam: one beam would be token-greedy
+    wide = dataclasses.replace(base, proposals=5)
+    assert variants.search_config("chain", wide).proposals == 5
     success = np.array([True, False, True, False])
     np.testing.assert_array_equal(variants.select_episodes("full", success, [0, 1, 3]), [0, 1, 3])
     np.testing.assert_array_equal(variants.select_episodes("tree", success, [0, 1, 3]), [0])

@@ -69,8 +69,9 @@ loop above follows DESIGN.md's account of Algorithm 1):
   (the root counts 1), and never calls the value model. The per-edge probability, not
   the path product, so that Q has no bias towards shallow nodes and the plan (the
   highest-Q leaf) is not pulled towards short paths. "chain" is frontier 1 and width
-  1, one edge per round (with J > 1 proposals, the most probable valid one whatever
-  alpha: greedy decoding; at alpha = 1, S would tie every sibling).
+  1, one edge per round: the most probable valid one of its J proposals whatever alpha
+  (at alpha = 1, S would tie every sibling); `variants.search_config` gives it the base's
+  J, since one beam is token-greedy and can miss the most probable edge.
 - DFS (`dfs_search`): the ablation baseline. Same tree and models, but leaves are taken
   in depth-first preorder of their edge ranks and each keeps its first K valid
   proposals in proposal order, so the tree it builds does not depend on Q, S or V; V

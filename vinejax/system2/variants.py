@@ -56,8 +56,15 @@ def loss_config(v: str | Variant, base: LossConfig = LossConfig()) -> LossConfig
 
 
 def search_config(v: str | Variant, base: SearchConfig) -> SearchConfig:
-    """The search of the variant from a base config (its sizes and alpha)."""
+    """The search of the variant from a base config (its sizes and alpha).
+
+    Chain keeps the base's beam (J = its proposals, or K): it takes the most probable of
+    J beams, where one beam is token-greedy decoding, which can miss the most probable
+    edge (a verb whose mass is split over several objects loses to a verb with one): on
+    a drawer root node under 12 random tiny models, beam 0 of J = 1 was not the most
+    probable valid edge in 5, that of J = 4 in none."""
     v = variant(v)
     if v is Variant.CHAIN:
-        return dataclasses.replace(base, variant="chain", frontier=1, width=1)
+        beams = base.proposals or base.width
+        return dataclasses.replace(base, variant="chain", frontier=1, width=1, proposals=beams)
     return dataclasses.replace(base, variant=v.value)
