@@ -65,9 +65,39 @@ def init_embed(key: jax.Array, cfg: EmbedConfig) -> Params:
     return {"table": cfg.init_std * jax.random.normal(key, (cfg.vocab_size, cfg.dim), jnp.float32)}
 
 
+# Vocabularies up to this size take the table's gradient as a one-hot matmul instead of
+# the gather's scatter-add: on a GPU the scatter-add of repeated ids is atomic, in no fixed
+# order, so two runs of one training differed in 64 of 74 leaves after 40 steps (an H200,
+# jaxlib 0.11.2; --xla_gpu_deterministic_ops, XLA's remedy, made the loss itself 0.08% off)
+DETERMINISTIC_GRAD_VOCAB = 4096
+
+
 def apply_embed(params: Params, ids: jax.Array, dtype=jnp.float32) -> jax.Array:
     """ids: [...] int -> [..., dim] in `dtype`."""
-    return jnp.take(params["table"], ids, axis=0).astype(dtype)
+    table = params["table"]
+    if table.shape[0] <= DETERMINISTIC_GRAD_VOCAB:
+        return _take_rows(table, ids).astype(dtype)
+    return jnp.take(table, ids, axis=0).astype(dtype)
+
+
+@jax.custom_vjp
+def _take_rows(table: jax.Array, ids: jax.Array) -> jax.Array:
+    return jnp.take(table, ids, axis=0)
+
+
+def _take_rows_fwd(table, ids):
+    return _take_rows(table, ids), (ids, table.shape[0])
+
+
+def _take_rows_bwd(saved, g):
+    ids, vocab = saved
+    flat = ids.reshape(-1)
+    one_hot = (flat[:, None] == jnp.arange(vocab)[None, :]).astype(g.dtype)  # [N, V]
+    grad = jnp.matmul(one_hot.T, g.reshape(flat.shape[0], -1), precision="highest")
+    return grad, None
+
+
+_take_rows.defvjp(_take_rows_fwd, _take_rows_bwd)
 
 
 def embed_logits(params: Params, x: jax.Array) -> jax.Array:
