@@ -73,7 +73,8 @@ DETERMINISTIC_GRAD_VOCAB = 4096
 
 
 def apply_embed(params: Params, ids: jax.Array, dtype=jnp.float32) -> jax.Array:
-    """ids: [...] int -> [..., dim] in `dtype`."""
+    """ids: [...] int -> [..., dim] in `dtype`. Reverse-mode only up to
+    DETERMINISTIC_GRAD_VOCAB (a custom VJP: jax.jvp through it raises)."""
     table = params["table"]
     if table.shape[0] <= DETERMINISTIC_GRAD_VOCAB:
         return _take_rows(table, ids).astype(dtype)
