@@ -480,6 +480,8 @@ def test_lerobot_export_reads_back_with_its_schema(collected, tmp_path):
     episodes = pq.read_table(tmp_path / "lr/meta/episodes/chunk-000/file-000.parquet")
     assert episodes.num_rows == info["total_episodes"] == len(ds)
     assert episodes.column("length").to_numpy().sum() == table.num_rows
+    names = ds.task.config_names  # config_id indexes the task's, not the collection's, list
+    assert episodes.column("config").to_pylist() == [names[c] for c in ds.episodes.config_id]
     stats = json.loads((tmp_path / "lr/meta/stats.json").read_text())
     state = np.stack(table.column("observation.state").to_numpy(zero_copy_only=False))
     np.testing.assert_allclose(

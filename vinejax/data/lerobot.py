@@ -195,7 +195,7 @@ def _write_export(ds: datasets.Dataset, out: Path, robot_type: str, frames_per_f
         )
 
     paths = ds.manifest["info"].get("paths", [])
-    configs = ds.manifest["info"].get("configs", [])
+    configs = ds.task.config_names  # what config_id indexes (info["configs"] is those run)
     profiles = ds.manifest["info"].get("profiles", [])
     name = lambda names, i: names[i] if i < len(names) else str(i)
     causes = base.failure_causes(ds.task)
