@@ -290,11 +290,12 @@ def test_an_unfinished_append_leaves_the_old_dataset_complete(dataset):
     root, before = dataset
     old = datasets.load(root)
     writer = datasets.DatasetWriter(root, plug.NAME, old.manifest["info"], append=True)
-    writer.add(datasets.take_episodes(old.record, [0]))  # then the process dies
+    # both episodes in one shard: not a copy of either shard (a writer refuses those)
+    writer.add(datasets.take_episodes(old.record, [0, 1]))  # then the process dies
     assert_unchanged(root, before)
     staged = datasets.load(writer.dir, allow_incomplete=True)
     assert [s["file"] for s in staged.manifest["shards"]][-1] == "shard-00002.npz"
-    assert not staged.manifest["complete"] and len(staged) == 3
+    assert not staged.manifest["complete"] and len(staged) == 4
 
 
 def test_append_continues_the_shard_numbering(dataset):
@@ -316,6 +317,44 @@ def test_append_of_another_task_or_other_paths_is_refused(dataset):
     code, _, err = run(["collect", "--configs", "seen/A/3s", "--append", "--out", root])
     assert_one_line_error(code, err, "paths")
     assert_unchanged(root, before)
+
+
+@pytest.mark.parametrize("flag", ["--overwrite", "--append"])
+def test_a_dataset_directory_holding_other_files_is_refused_for_a_swap(dataset, flag):
+    root, _ = dataset
+    (root / "NOTES.txt").write_text("mine")
+    (root / "export").mkdir()
+    before = files(root)
+    code, _, err = run(["collect", "--episodes", 1, *TINY, flag, "--seed", 1, "--out", root])
+    assert_one_line_error(code, err, str(root), "NOTES.txt", "export/", flag, "move them out")
+    assert files(root) == before and (root / "export").is_dir()
+
+
+def test_an_append_with_a_seed_the_dataset_was_collected_with_is_refused(dataset):
+    root, before = dataset
+    code, _, err = run(["collect", "--episodes", 2, "--batch", 1, *TINY, "--append", "--out", root])
+    assert_one_line_error(code, err, "--seed 0", "repeats its episodes", "another --seed")
+    assert_unchanged(root, before)
+
+
+def test_a_writer_refuses_a_shard_the_dataset_already_holds(dataset):
+    root, before = dataset
+    ds = datasets.load(root)
+    first = datasets.take_episodes(ds.record, np.arange(ds.manifest["shards"][0]["episodes"]))
+    writer = datasets.DatasetWriter(
+        root, plug.NAME, append=True, paths=ds.manifest["info"]["paths"]
+    )
+    with pytest.raises(datasets.DatasetError, match="repeats shard-00000.npz byte for byte"):
+        writer.add(first)
+    writer.abandon()
+    assert_unchanged(root, before)
+
+
+def test_an_output_file_inside_the_dataset_directory_is_refused(tmp_path):
+    out = tmp_path / "d"
+    code, _, err = run(["collect", *TINY, "--json", out / "manifest.json", "--out", out])
+    assert_one_line_error(code, err, "--json", "inside the dataset directory")
+    assert not out.exists()
 
 
 def test_the_manifest_records_the_configurations_collected(original):

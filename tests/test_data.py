@@ -369,7 +369,7 @@ def test_an_interrupted_collection_leaves_only_whole_shards(collected, tmp_path,
     real = io.atomic_write_bytes
     monkeypatch.setattr(io, "atomic_write_bytes", lambda path, chunks: real(path, torn(chunks)))
     with pytest.raises(KeyboardInterrupt):
-        writer.add(one)
+        writer.add(datasets.take_episodes(ds.record, [1]))
     monkeypatch.undo()
     assert sorted(p.name for p in root.iterdir()) == ["manifest.json", "shard-00000.npz"]
     with pytest.raises(datasets.DatasetError, match="did not finish"):

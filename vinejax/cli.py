@@ -80,12 +80,23 @@ def _configs(task, spec: str) -> tuple[str, ...]:
     return chosen
 
 
-def _output_file(path: str | None, flag: str, suffix: str) -> None:
+def _seeds(manifest: dict) -> list[int]:
+    """The --seed of a dataset's collection and of each append to it (those recorded)."""
+    infos = [manifest["info"], *(a.get("info", {}) for a in manifest.get("appended", []))]
+    return sorted({i["seed"] for i in infos if isinstance(i.get("seed"), int)})
+
+
+def _output_file(path: str | None, flag: str, suffix: str, out: str | None = None) -> None:
     if path is None:
         return
     p = Path(path)
     if p.suffix.lower() != suffix:
         raise UsageError(f"{flag} {path!r}: expected a file name ending in {suffix}")
+    if out is not None and Path(out).resolve() in p.resolve().parents:
+        raise UsageError(
+            f"{flag} {path!r}: inside the dataset directory {out}, which holds only the "
+            "dataset; write it elsewhere"
+        )
     if p.is_dir():
         raise UsageError(f"{flag} {path!r} is a directory; expected a {suffix} file")
     above = next(q for q in (p.parent, *p.parent.parents) if q.exists())
@@ -131,7 +142,7 @@ def _jobs(args) -> list[dict]:
         except ValueError as e:
             raise UsageError(str(e)) from None
         try:
-            datasets.check_target(
+            old = datasets.check_target(
                 out,
                 task.name,
                 overwrite=args.overwrite,
@@ -141,6 +152,12 @@ def _jobs(args) -> list[dict]:
             )
         except datasets.DatasetError as e:
             raise UsageError(f"--out {e}") from None
+        if old is not None and args.seed in (used := _seeds(old)):
+            raise UsageError(
+                f"--seed {args.seed}: {out} was collected with seeds "
+                f"{', '.join(map(str, used))}; appending with one of them repeats its episodes "
+                "(its batches' keys come from the seed): pass another --seed"
+            )
         params = task.make_params(engine=physics, threads=args.threads)
         if args.lanes is not None and args.lanes > 1 and physics != engine.C:
             raise UsageError(f"--lanes {args.lanes}: lanes are for --engine c, not {physics}")
@@ -156,8 +173,8 @@ def _jobs(args) -> list[dict]:
             )
         png = _per_task(args.png, name, len(names) > 1)
         js = _per_task(args.json, name, len(names) > 1)
-        _output_file(png, "--png", ".png")
-        _output_file(js, "--json", ".json")
+        _output_file(png, "--png", ".png", out)
+        _output_file(js, "--json", ".json", out)
         jobs.append(dict(task=task, params=params, schedule=schedule, out=out, png=png, json=js))
     return jobs
 

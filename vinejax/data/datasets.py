@@ -342,6 +342,15 @@ def check_target(
                 "empty directory"
             )
         return None
+    if (append or overwrite) and (foreign := _foreign_entries(root)):
+        shown = ", ".join(foreign[:4]) + (
+            f" and {len(foreign) - 4} more" if len(foreign) > 4 else ""
+        )
+        raise DatasetError(
+            f"{root}: also holds {shown}, not part of its dataset; "
+            f"{flags[1] if append else flags[0]} swaps the whole directory for a new one and "
+            "would delete them: move them out first"
+        )
     if append:
         manifest = read_manifest(root)
         if manifest["task"] != task:
@@ -438,12 +447,19 @@ class DatasetWriter:
         name = f"shard-{self._next:05d}.npz"
         self._next += 1
         data = _shard_bytes(record)
+        digest = io.sha256(data)
+        for listed in self.manifest["shards"]:
+            if listed.get("sha256") == digest:  # an append with the same key and schedule
+                raise DatasetError(
+                    f"{self.dir}: the new shard repeats {listed['file']} byte for byte (the "
+                    "same episodes: collected with the same key?); not written"
+                )
         io.atomic_write_bytes(self.dir / name, data)
         e, f = len(record.episodes.length), len(record.frames.obs)
         entry = {"file": name, "episodes": e, "frames": f, "bytes": len(data)}
         manifest = {
             **self.manifest,
-            "shards": [*self.manifest["shards"], {**entry, "sha256": io.sha256(data)}],
+            "shards": [*self.manifest["shards"], {**entry, "sha256": digest}],
             "episodes": self.manifest["episodes"] + e,
             "frames": self.manifest["frames"] + f,
         }
@@ -518,6 +534,17 @@ def _link_or_copy(src: Path, dst: Path) -> None:
         os.link(src, dst)
     except OSError:
         shutil.copy2(src, dst)
+
+
+def _foreign_entries(root: Path) -> list[str]:
+    """Entries of a dataset directory that no writer made: not the manifest, a shard
+    (listed or orphaned by an interruption) or an atomic write's temporary file."""
+    ours = lambda name: (
+        name == MANIFEST
+        or (name.endswith(".npz") and _shard_index(name) is not None)
+        or (name.startswith(".") and name.endswith(".tmp"))
+    )
+    return sorted(p.name + ("/" if p.is_dir() else "") for p in root.iterdir() if not ours(p.name))
 
 
 def _shard_index(name: str) -> int | None:
