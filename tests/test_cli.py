@@ -85,6 +85,12 @@ def dataset(original, tmp_path):
     return root, files(root)
 
 
+def siblings(root: Path) -> list[str]:
+    """What lies beside a dataset directory (staging left behind?), its writers' lock
+    file aside."""
+    return sorted(p.name for p in root.parent.iterdir() if p.name != f".{root.name}.lock")
+
+
 def assert_unchanged(root, before):
     assert files(root) == before
     ds = datasets.load(root)
@@ -184,7 +190,7 @@ def test_overwrite_replaces_the_dataset_and_leaves_no_old_shard(dataset):
     assert code == 0, err
     ds = datasets.load(root)
     assert len(ds) == 1 and sorted(files(root)) == ["manifest.json", "shard-00000.npz"]
-    assert sorted(p.name for p in root.parent.iterdir()) == ["plug"]  # no staging left
+    assert siblings(root) == ["plug"]  # no staging left
 
 
 def test_an_unfinished_overwrite_leaves_the_old_dataset_loading(dataset):
@@ -197,7 +203,7 @@ def test_an_unfinished_overwrite_leaves_the_old_dataset_loading(dataset):
     assert not staged.manifest["complete"] and len(staged) == 1
     writer.close()
     assert len(datasets.load(root)) == 1
-    assert sorted(p.name for p in root.parent.iterdir()) == ["plug"]
+    assert siblings(root) == ["plug"]
 
 
 def test_a_writer_stopped_early_says_what_is_on_disk(dataset, tmp_path):
@@ -207,7 +213,7 @@ def test_a_writer_stopped_early_says_what_is_on_disk(dataset, tmp_path):
     writer = datasets.DatasetWriter(root, plug.NAME, info, overwrite=True)
     writer.abandon()  # failed before its first shard: the staging directory goes
     assert writer.on_disk() == f"{root} still holds the previous dataset, unchanged"
-    assert sorted(p.name for p in root.parent.iterdir()) == ["plug"]
+    assert siblings(root) == ["plug"]
     writer = datasets.DatasetWriter(root, plug.NAME, info, overwrite=True)
     writer.add(one)
     writer.abandon()  # a shard written: kept
@@ -222,6 +228,75 @@ def test_a_writer_stopped_early_says_what_is_on_disk(dataset, tmp_path):
     assert not (tmp_path / "new").exists()
 
 
+def test_a_second_writer_of_a_directory_is_refused_while_the_first_writes(dataset, tmp_path):
+    root, before = dataset
+    old = datasets.load(root)
+    info = old.manifest["info"]
+    first = datasets.DatasetWriter(root, plug.NAME, info, overwrite=True)
+    for kw in ({"overwrite": True}, {"append": True}):
+        with pytest.raises(datasets.DatasetError, match="another writer is writing it"):
+            datasets.DatasetWriter(root, plug.NAME, info, **kw)
+    first.add(datasets.take_episodes(old.record, [0]))
+    first.close()
+    assert siblings(root) == ["plug"]  # the refused writers left no staging behind
+    datasets.DatasetWriter(root, plug.NAME, info, overwrite=True).abandon()  # free again
+    new = datasets.DatasetWriter(tmp_path / "new", plug.NAME, info)
+    with pytest.raises(datasets.DatasetError, match="another writer"):
+        datasets.DatasetWriter(tmp_path / "new", plug.NAME, info)
+    new.abandon()
+
+
+def test_an_overwrite_interrupted_after_its_swap_says_the_new_set_is_in_place(dataset, monkeypatch):
+    root, _ = dataset
+    old = datasets.load(root)
+    writer = datasets.DatasetWriter(root, plug.NAME, old.manifest["info"], overwrite=True)
+    writer.add(datasets.take_episodes(old.record, [0]))
+    staging = writer.staging
+
+    from vinejax import io
+
+    swap = io.exchange
+
+    def interrupted(a, b):  # Ctrl-C as the swap returns
+        swap(a, b)
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(io, "exchange", interrupted)
+    with pytest.raises(KeyboardInterrupt):
+        writer.close()
+    monkeypatch.undo()
+    assert len(datasets.load(root)) == 1 and len(datasets.load(staging)) == 2
+    assert writer.on_disk() == (
+        f"{root} holds the complete new dataset (1 whole shard(s), 1 episodes); "
+        f"the previous one is left at {staging}"
+    )
+
+
+def test_an_append_to_a_dataset_missing_a_shard_leaves_no_staging(dataset):
+    root, _ = dataset
+    (root / "shard-00001.npz").unlink()
+    with pytest.raises(OSError):
+        datasets.DatasetWriter(root, plug.NAME, append=True)
+    assert siblings(root) == ["plug"]
+
+
+def test_a_malformed_shard_count_names_the_entry_and_the_value(dataset):
+    root, _ = dataset
+    _edit_manifest(root, lambda m: m["shards"][0].update(episodes="two"))
+    with pytest.raises(
+        datasets.DatasetError, match=r"shard entry 0 \(shard-00000.npz\) has episodes 'two'"
+    ):
+        datasets.load(root)
+
+
+def test_training_on_an_unfinished_collection_is_a_usage_error(dataset, tmp_path):
+    root, _ = dataset
+    _edit_manifest(root, lambda m: m.update(complete=False))
+    code, _, err = run(["train-system2", "--data", root, "--out", tmp_path / "run"])
+    assert_one_line_error(code, err, "--data", str(root), "did not finish", "--overwrite")
+    assert not (tmp_path / "run").exists()
+
+
 def test_writing_no_episodes_leaves_the_dataset_it_would_replace(dataset, tmp_path):
     root, before = dataset
     old = datasets.load(root)
@@ -229,7 +304,7 @@ def test_writing_no_episodes_leaves_the_dataset_it_would_replace(dataset, tmp_pa
     with pytest.raises(datasets.DatasetError, match=f"{root} still holds the previous dataset"):
         datasets.write(root, plug.NAME, nothing, old.manifest["info"])
     assert_unchanged(root, before)
-    assert sorted(p.name for p in root.parent.iterdir()) == ["plug"]  # no staging left
+    assert siblings(root) == ["plug"]  # no staging left
     with pytest.raises(datasets.DatasetError, match="no shard was written"):
         datasets.write(tmp_path / "new", plug.NAME, nothing, old.manifest["info"])
     assert not (tmp_path / "new").exists()
@@ -372,6 +447,12 @@ def test_files_are_readable_as_the_umask_allows(dataset, tmp_path, umask):
         os.umask(old)
     for p in (tmp_path / "d").iterdir():
         assert p.stat().st_mode & 0o777 == 0o666 & ~umask, p
+    old = os.umask(umask)
+    try:  # an overwrite's directory is made beside it and swapped in
+        datasets.write(tmp_path / "d", plug.NAME, record, {"paths": []}, overwrite=True)
+    finally:
+        os.umask(old)
+    assert (tmp_path / "d").stat().st_mode & 0o777 == 0o777 & ~umask
 
 
 # ----------------------------------------------------------------------------- loading

@@ -428,9 +428,15 @@ def _train_system2_config(args):
     except ValueError as e:
         raise UsageError(str(e)) from None
     try:
-        datasets.read_manifest(args.data)
+        manifest = datasets.read_manifest(args.data)
     except datasets.DatasetError as e:
         raise UsageError(f"--data {e}") from None
+    if not manifest["complete"]:
+        raise UsageError(
+            f"--data {args.data}: its collection did not finish (manifest complete: false, "
+            f"{manifest['episodes']} episodes in whole shards); collect it again with "
+            "--overwrite"
+        )
     return cfg
 
 
@@ -520,10 +526,10 @@ def main(argv=None) -> int:
     from vinejax import runtime
 
     argv = sys.argv[1:] if argv is None else list(argv)
-    # only MJX needs the one-core pin; training and inspection step no physics and keep
-    # every core (two pinned trainings would share the first core, the rest idle)
-    runtime.configure(pin_cpu=False if argv[:1] in (["train-system2"], ["inspect"]) else None)
     try:
+        # only MJX needs the one-core pin; training and inspection step no physics and keep
+        # every core (two pinned trainings would share the first core, the rest idle)
+        runtime.configure(pin_cpu=False if argv[:1] in (["train-system2"], ["inspect"]) else None)
         args = _parser().parse_args(argv)
         args.argv = argv  # provenance, kept in the manifest
         jobs = _jobs(args) if args.command in ("demo", "collect") else []
@@ -534,6 +540,9 @@ def main(argv=None) -> int:
             message = f"vinejax {argv[0] if argv else ''}: error: {message}"
         print(message, file=sys.stderr)
         return EXIT_USAGE
+    except KeyboardInterrupt:  # before any batch runs: nothing to stop or report
+        print("vinejax: interrupted", file=sys.stderr)
+        return EXIT_INTERRUPTED
     handlers = {}
     if threading.current_thread() is threading.main_thread():
         # SIGINT may arrive ignored (a background job); SIGTERM should stop as cleanly

@@ -33,6 +33,7 @@ import io as _io
 import json
 import os
 import shutil
+import tempfile
 import warnings
 from pathlib import Path
 
@@ -406,12 +407,25 @@ class DatasetWriter:
         task_module(task)
         self.root = Path(root)
         info = dict(info or {})
-        old = check_target(self.root, task, overwrite, append, paths or info.get("paths"))
         self.staging = None
-        if (self.root / MANIFEST).exists():  # overwrite or append: stage beside it, swap on close
-            stamp = f"{datetime.datetime.now():%Y%m%d-%H%M%S}-{os.getpid()}"
-            self.staging = self.root.absolute().with_name(f"{self.root.name}.new-{stamp}")
-            self.staging.mkdir()
+        self._lock = _take_lock(self.root)
+        try:
+            old = check_target(self.root, task, overwrite, append, paths or info.get("paths"))
+            if (self.root / MANIFEST).exists():  # overwrite or append: stage beside, swap on close
+                stamp = f"{datetime.datetime.now():%Y%m%d-%H%M%S}-{os.getpid()}-"
+                where = self.root.absolute()
+                self.staging = Path(
+                    tempfile.mkdtemp(prefix=f"{where.name}.new-{stamp}", dir=where.parent)
+                )
+                os.chmod(self.staging, 0o777 & ~io.umask())  # mkdtemp's 0700: the set's root
+            self._begin(old, task, info)
+        except BaseException:
+            if self.staging is not None:
+                shutil.rmtree(self.staging, ignore_errors=True)
+            _release_lock(self._lock)
+            raise
+
+    def _begin(self, old: dict | None, task: str, info: dict) -> None:
         self.dir = self.staging or self.root
         self._made_dir = not self.dir.exists()
         self.dir.mkdir(parents=True, exist_ok=True)
@@ -474,22 +488,36 @@ class DatasetWriter:
         if not self.manifest["shards"]:
             self.abandon()
             raise DatasetError(f"no episodes to write: {self.on_disk()}")
+        try:
+            self._complete()
+        finally:  # done, or stopped: either way this writer writes no more
+            _release_lock(self._lock)
+            self._lock = None
+
+    def _complete(self) -> None:
         complete = {**self.manifest, "complete": True}
         io.atomic_write_json(self.dir / MANIFEST, complete)
         self.manifest = complete
-        if self.staging is not None:
+        if self.staging is None:
+            return
+        new = _inode(self.staging)
+        try:
             io.exchange(self.staging, self.root)  # the old set now sits at the staging path
-            self.leftover, self.staging, self.dir = self.staging, None, self.root
-            try:
-                shutil.rmtree(self.leftover)
-            except OSError as e:  # the new set is in place and complete: say so, do not fail
-                warnings.warn(f"the previous dataset is left at {self.leftover}: {e}", stacklevel=2)
-            else:
-                self.leftover = None
+        finally:  # the swap is one step; what interrupted it may have come after it
+            if _inode(self.root) == new:
+                self.leftover, self.staging, self.dir = self.staging, None, self.root
+        try:
+            shutil.rmtree(self.leftover)
+        except OSError as e:  # the new set is in place and complete: say so, do not fail
+            warnings.warn(f"the previous dataset is left at {self.leftover}: {e}", stacklevel=3)
+        else:
+            self.leftover = None
 
     def abandon(self) -> None:
         """After a failure: removes what this writer made and added nothing to (a staging
         directory, or a new dataset's empty directory); shards written stay."""
+        _release_lock(self._lock)
+        self._lock = None
         if self.added:
             return
         if self.staging is not None:
@@ -527,6 +555,44 @@ class DatasetWriter:
     def __exit__(self, exc_type, *_):
         if exc_type is None:
             self.close()
+
+
+def _take_lock(root: Path) -> int | None:
+    """An exclusive lock on writing `root`, held until the writer ends (or its process
+    dies): flock on a hidden file beside it, kept there (removing a lock file races with
+    its next taker). Two writers of one directory would overwrite each other's shards and
+    manifests. None where no lock file can be made (a parent that does not exist yet)."""
+    try:
+        import fcntl
+    except ImportError:  # not a POSIX system
+        return None
+    path = root.absolute().with_name(f".{root.name}.lock")
+    try:
+        fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o666)
+    except OSError:
+        return None
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except OSError:
+        os.close(fd)
+        raise DatasetError(
+            f"{root}: another writer is writing it (it holds {path}); let it finish or "
+            "choose another directory"
+        ) from None
+    return fd
+
+
+def _release_lock(fd: int | None) -> None:
+    if fd is not None:
+        os.close(fd)  # closing the descriptor releases its flock
+
+
+def _inode(path: Path) -> tuple[int, int] | None:
+    try:
+        st = os.stat(path)
+    except OSError:
+        return None
+    return st.st_dev, st.st_ino
 
 
 def _link_or_copy(src: Path, dst: Path) -> None:
@@ -640,8 +706,15 @@ def read_manifest(root) -> dict:
             )
         if Path(str(entry["file"])).name != entry["file"] or entry["file"].startswith("."):
             raise DatasetError(f"{path}: shard entry {i} names {entry['file']!r}, not a shard file")
+        for key in ("episodes", "frames", "bytes"):
+            value = entry[key]
+            if not isinstance(value, int) or isinstance(value, bool) or value < 0:
+                raise DatasetError(
+                    f"{path}: shard entry {i} ({entry['file']}) has {key} {value!r}, "
+                    "expected an int >= 0"
+                )
     for key in ("episodes", "frames"):
-        total = sum(int(s[key]) for s in manifest["shards"])
+        total = sum(s[key] for s in manifest["shards"])
         if total != manifest[key]:
             raise DatasetError(f"{path}: says {manifest[key]!r} {key}, its shards hold {total}")
     return manifest
