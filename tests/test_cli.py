@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
+import gc
 import hashlib
 import io
 import json
@@ -240,10 +241,26 @@ def test_a_second_writer_of_a_directory_is_refused_while_the_first_writes(datase
     first.close()
     assert siblings(root) == ["plug"]  # the refused writers left no staging behind
     datasets.DatasetWriter(root, plug.NAME, info, overwrite=True).abandon()  # free again
-    new = datasets.DatasetWriter(tmp_path / "new", plug.NAME, info)
+    # a first collection into directories that do not exist yet is locked as well
+    new = datasets.DatasetWriter(tmp_path / "a" / "b" / "new", plug.NAME, info)
     with pytest.raises(datasets.DatasetError, match="another writer"):
-        datasets.DatasetWriter(tmp_path / "new", plug.NAME, info)
+        datasets.DatasetWriter(tmp_path / "a" / "b" / "new", plug.NAME, info)
     new.abandon()
+
+
+def test_a_writer_that_failed_or_was_dropped_frees_its_directory(dataset):
+    root, _ = dataset
+    old = datasets.load(root)
+    info, one = old.manifest["info"], datasets.take_episodes(old.record, [0])
+    with pytest.raises(RuntimeError):
+        with datasets.DatasetWriter(root, plug.NAME, info, overwrite=True):
+            raise RuntimeError("the collection failed")
+    assert siblings(root) == ["plug"]  # abandoned: its staging directory went
+    dropped = datasets.DatasetWriter(root, plug.NAME, info, overwrite=True)
+    del dropped
+    gc.collect()
+    datasets.write(root, plug.NAME, one, info)  # neither holds the lock any more
+    assert len(datasets.load(root)) == 1
 
 
 def test_an_overwrite_interrupted_after_its_swap_says_the_new_set_is_in_place(dataset, monkeypatch):

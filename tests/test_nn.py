@@ -56,11 +56,11 @@ def test_embedding_grad_adds_each_ids_cotangents_into_its_row(vocab):
     """The one-hot matmul (small vocabularies) and the gather's scatter-add (large ones)
     give the table gradient numpy's add.at gives, repeated ids summed."""
     table = nn.init_embed(jax.random.key(0), nn.EmbedConfig(vocab, 4))
-    ids = jnp.array([[0, 3, 3, 6], [6, 6, 1, 3]])
+    ids = jnp.array([[0, 3, 3, 6], [6, 6, 1, -1]])  # -1: the last row, as take reads it
     ct = np.asarray(_cotangent((2, 4, 4)), np.float32)
     grad = jax.grad(lambda p: jnp.sum(nn.apply_embed(p, ids) * ct))(table)["table"]
     want = np.zeros((vocab, 4), np.float32)
-    np.add.at(want, np.asarray(ids).reshape(-1), ct.reshape(-1, 4))
+    np.add.at(want, np.asarray(ids).reshape(-1) % vocab, ct.reshape(-1, 4))
     np.testing.assert_allclose(grad, want, rtol=1e-6, atol=1e-7)
 
 

@@ -33,8 +33,10 @@ import io as _io
 import json
 import os
 import shutil
+import stat
 import tempfile
 import warnings
+import weakref
 from pathlib import Path
 
 import jax
@@ -408,7 +410,8 @@ class DatasetWriter:
         self.root = Path(root)
         info = dict(info or {})
         self.staging = None
-        self._lock = _take_lock(self.root)
+        # released by close or abandon, or when the writer is collected
+        self._unlock = weakref.finalize(self, _release_lock, _take_lock(self.root))
         try:
             old = check_target(self.root, task, overwrite, append, paths or info.get("paths"))
             if (self.root / MANIFEST).exists():  # overwrite or append: stage beside, swap on close
@@ -417,12 +420,13 @@ class DatasetWriter:
                 self.staging = Path(
                     tempfile.mkdtemp(prefix=f"{where.name}.new-{stamp}", dir=where.parent)
                 )
-                os.chmod(self.staging, 0o777 & ~io.umask())  # mkdtemp's 0700: the set's root
+                # mkdtemp makes it 0700: the root's own mode (a group's setgid bit too)
+                os.chmod(self.staging, stat.S_IMODE(os.stat(self.root).st_mode))
             self._begin(old, task, info)
         except BaseException:
             if self.staging is not None:
                 shutil.rmtree(self.staging, ignore_errors=True)
-            _release_lock(self._lock)
+            self._unlock()
             raise
 
     def _begin(self, old: dict | None, task: str, info: dict) -> None:
@@ -491,8 +495,7 @@ class DatasetWriter:
         try:
             self._complete()
         finally:  # done, or stopped: either way this writer writes no more
-            _release_lock(self._lock)
-            self._lock = None
+            self._unlock()
 
     def _complete(self) -> None:
         complete = {**self.manifest, "complete": True}
@@ -516,16 +519,17 @@ class DatasetWriter:
     def abandon(self) -> None:
         """After a failure: removes what this writer made and added nothing to (a staging
         directory, or a new dataset's empty directory); shards written stay."""
-        _release_lock(self._lock)
-        self._lock = None
-        if self.added:
-            return
-        if self.staging is not None:
-            shutil.rmtree(self.staging)
-            self.staging = None
-        elif self._made_dir and not self.manifest["complete"]:
-            with contextlib.suppress(OSError):  # not empty: someone else wrote there
-                self.dir.rmdir()
+        try:
+            if self.added:
+                return
+            if self.staging is not None:
+                shutil.rmtree(self.staging)
+                self.staging = None
+            elif self._made_dir and not self.manifest["complete"]:
+                with contextlib.suppress(OSError):  # not empty: someone else wrote there
+                    self.dir.rmdir()
+        finally:
+            self._unlock()
 
     def on_disk(self) -> str:
         """Where the datasets stand, in a sentence (for a collection that stopped early)."""
@@ -555,21 +559,24 @@ class DatasetWriter:
     def __exit__(self, exc_type, *_):
         if exc_type is None:
             self.close()
+        else:
+            self.abandon()
 
 
 def _take_lock(root: Path) -> int | None:
     """An exclusive lock on writing `root`, held until the writer ends (or its process
     dies): flock on a hidden file beside it, kept there (removing a lock file races with
     its next taker). Two writers of one directory would overwrite each other's shards and
-    manifests. None where no lock file can be made (a parent that does not exist yet)."""
+    manifests. None where no lock file can be made."""
     try:
         import fcntl
     except ImportError:  # not a POSIX system
         return None
     path = root.absolute().with_name(f".{root.name}.lock")
     try:
+        path.parent.mkdir(parents=True, exist_ok=True)  # a first collection's new parents
         fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o666)
-    except OSError:
+    except OSError:  # check_target says why the directory cannot be written
         return None
     try:
         fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)

@@ -93,6 +93,7 @@ def _take_rows_fwd(table, ids):
 def _take_rows_bwd(saved, g):
     ids, vocab = saved
     flat = ids.reshape(-1)
+    flat = jnp.where(flat < 0, flat + vocab, flat)  # as take reads a negative id
     one_hot = (flat[:, None] == jnp.arange(vocab)[None, :]).astype(g.dtype)  # [N, V]
     grad = jnp.matmul(one_hot.T, g.reshape(flat.shape[0], -1), precision="highest")
     return grad, None
