@@ -394,7 +394,8 @@ class DatasetWriter:
     interrupted overwrite leaves the old set and the new incomplete one beside it.
     `append` (`check_target`) stages the same way, starting from hard links to the old
     shards and continuing their numbering, so an interrupted append leaves the old set
-    complete too.
+    complete too. A writer holds a lock on its directory from construction to `close` or
+    `abandon` (or its collection), so a second writer of it is refused.
     """
 
     def __init__(
