@@ -109,8 +109,8 @@ def expected_calibration_error(v, p, bins: int = ECE_BINS) -> float:
     if v.shape != p.shape or v.ndim != 1 or len(v) == 0:
         raise ValueError(f"expected two equal non-empty 1-d arrays; got {v.shape} and {p.shape}")
     for name, x in (("values", v), ("references", p)):
-        if not np.all((x >= 0) & (x <= 1)):  # nan fails too: its bin would be arbitrary
-            bad = x[~((x >= 0) & (x <= 1))]
+        bad = x[~((x >= 0) & (x <= 1))]  # nan is bad too: its bin would be arbitrary
+        if len(bad):
             raise ValueError(f"{len(bad)} {name} outside [0, 1] (the first: {bad[0]})")
     b = _bin_of(v, bins)
     total = 0.0

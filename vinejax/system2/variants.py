@@ -65,6 +65,6 @@ def search_config(v: str | Variant, base: SearchConfig) -> SearchConfig:
     probable valid edge in 5, that of J = 4 in none."""
     v = variant(v)
     if v is Variant.CHAIN:
-        beams = base.proposals or base.width
+        beams = base.num_proposals
         return dataclasses.replace(base, variant="chain", frontier=1, width=1, proposals=beams)
     return dataclasses.replace(base, variant=v.value)
