@@ -49,6 +49,47 @@ def test_adamw_matches_numpy_over_ten_steps():
         np.testing.assert_allclose(np.asarray(p[k]), ref[k], rtol=1e-5, atol=1e-6)
 
 
+def test_a_step_with_a_non_finite_gradient_changes_nothing():
+    # NaN in one leaf, inf in another, and finite values whose squares overflow float32:
+    # each such step leaves params and state as they were, and the run goes on as if the
+    # finite steps were its only ones (the reference skips the others, and their lrs).
+    rng = np.random.default_rng(1)
+    params = {"w": rng.standard_normal((4, 3)).astype(np.float32), "b": np.ones(3, np.float32)}
+    grads_seq = [
+        {k: rng.standard_normal(x.shape).astype(np.float32) for k, x in params.items()}
+        for _ in range(6)
+    ]
+    grads_seq[1]["w"][2, 1] = np.nan
+    grads_seq[3]["b"][0] = np.inf
+    grads_seq[4]["w"][:] = 3e38
+    cfg = optim.AdamWConfig(weight_decay=0.05, max_grad_norm=1.0)
+    lrs = [1e-2 * (s + 1) for s in range(6)]
+    step = jax.jit(lambda p, g, s, lr: optim.adamw_update(p, g, s, lr, cfg))
+    p, state = jax.tree.map(jnp.asarray, params), optim.init_adamw(params)
+    for i, (g, lr) in enumerate(zip(grads_seq, lrs)):
+        before = (p, state)
+        p, state, norm = step(p, g, state, lr)
+        if i in (1, 3, 4):
+            assert not np.isfinite(float(norm))
+            for x, y in zip(jax.tree.leaves(before), jax.tree.leaves((p, state))):
+                np.testing.assert_array_equal(x, y)
+    good = [0, 2, 5]
+    assert int(state.count) == len(good)
+    ref = _numpy_adamw(
+        params,
+        [grads_seq[i] for i in good],
+        [lrs[i] for i in good],
+        cfg.b1,
+        cfg.b2,
+        cfg.eps,
+        cfg.weight_decay,
+        {"w": True, "b": False},
+        cfg.max_grad_norm,
+    )
+    for k in params:
+        np.testing.assert_allclose(np.asarray(p[k]), ref[k], rtol=1e-5, atol=1e-6)
+
+
 def test_warmup_cosine_matches_closed_form():
     peak, warm, total, final = 3e-4, 10, 110, 3e-5
     sched = lambda s: float(optim.warmup_cosine(s, peak, warm, total, final))

@@ -1179,6 +1179,39 @@ def test_training_resumes_to_the_parameters_of_an_uninterrupted_run(uninterrupte
     assert [r["step"] for r in resumed["val"]] == [3, 6]
 
 
+def test_steps_with_non_finite_gradients_are_skipped_and_counted(tmp_path):
+    # One training episode's s0 is NaN: every batch holding it has a NaN loss, and only
+    # those steps are skipped. The run ends with finite weights, each metrics row
+    # counting the steps skipped so far, as found from the batches themselves.
+    data = _data()
+    poisoned = 1
+    s0 = data.train.s0.at[poisoned].set(jnp.nan)
+    data = dataclasses.replace(data, train=dataclasses.replace(data.train, s0=s0))
+    metrics = T.train(TRAIN, data, tmp_path, progress=None)
+    pool = T.sample_rows(data.train, TRAIN)
+    key = jax.random.fold_in(jax.random.key(TRAIN.seed), 2)  # train's batch key
+    episodes = np.asarray(data.train.episode)
+    bad = [
+        poisoned in episodes[pool[np.asarray(T.rows_at(s, len(pool), TRAIN.batch_size, key))]]
+        for s in range(TRAIN.steps)
+    ]
+    assert 0 < sum(bad) < TRAIN.steps
+    want = [sum(bad[: r["step"]]) for r in metrics["train"]]
+    assert [r["skipped_steps"] for r in metrics["train"]] == want
+    state, _ = T.load(tmp_path / T.CHECKPOINT, TRAIN)
+    assert int(state.step) - int(state.opt.count) == sum(bad)
+    assert all(np.all(np.isfinite(x)) for x in jax.tree.leaves(state))
+
+
+def test_a_run_whose_every_step_is_non_finite_stops_and_saves_nothing(tmp_path):
+    data = dataclasses.replace(_data(), stats={**_data().stats, "std": jnp.zeros(DRAWER.obs_dim)})
+    with pytest.raises(
+        T.TrainingDiverged, match="steps 1-2 all had non-finite gradients.*nothing was saved"
+    ):
+        T.train(TRAIN, data, tmp_path, progress=None)
+    assert not (tmp_path / T.CHECKPOINT).exists()
+
+
 def test_an_interrupt_during_validation_loses_no_metrics_row(uninterrupted, monkeypatch, tmp_path):
     """Ctrl-C lands where the host waits: in a validation, or reading a step's loss. The
     checkpoint then holds the last step whose rows were written, and resuming makes the

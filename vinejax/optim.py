@@ -68,6 +68,11 @@ def adamw_update(params, grads, state: AdamWState, lr, cfg: AdamWConfig, decay_m
 
     p <- p - lr * (m_hat / (sqrt(v_hat) + eps) + wd * mask * p)
     Returns (new_params, new_state, grad_norm before clipping).
+
+    A step whose gradient norm is not finite (a NaN or inf gradient, or one whose squares
+    overflow float32) changes nothing: params and state come back as they were, the count
+    not advanced, so one bad batch poisons neither the weights nor the moments. Callers
+    see it in the returned norm, and as steps taken minus `state.count`.
     """
     if cfg.max_grad_norm is not None:
         grads, gnorm = clip_by_global_norm(grads, cfg.max_grad_norm)
@@ -91,7 +96,10 @@ def adamw_update(params, grads, state: AdamWState, lr, cfg: AdamWConfig, decay_m
         return (p.astype(jnp.float32) - lr * update).astype(p.dtype)
 
     new_params = jax.tree.map(step, params, mu, nu, decay_mask)
-    return new_params, AdamWState(count, mu, nu), gnorm
+    finite = jnp.isfinite(gnorm)
+    keep = lambda new, old: jax.tree.map(lambda n, o: jnp.where(finite, n, o), new, old)
+    new_state = AdamWState(jnp.where(finite, count, state.count), mu, nu)
+    return keep(new_params, params), keep(new_state, state), gnorm
 
 
 def warmup_cosine(step, peak_lr: float, warmup_steps: int, total_steps: int, final_lr: float = 0.0):

@@ -13,6 +13,11 @@ checkpoint, so a run resumed from its checkpoint at step s takes exactly the ste
 uninterrupted run would: the same parameters, bit for bit. Checkpoints are written atomically (`checkpoint.py`)
 every `save_every` steps, at the end, and on Ctrl-C.
 
+A step whose gradient is not finite is skipped by the optimizer (`optim.adamw_update`),
+so the weights stay finite and a checkpoint never saves a NaN; each metrics row counts
+the skipped steps so far (`skipped_steps`), and a run whose steps were all skipped since
+the last row stops with `TrainingDiverged`, the last checkpoint kept.
+
 Files in the run directory: `checkpoint.safetensors` (the latest state, the TrainConfig,
 s0 statistics), `metrics.json` (training and validation curves, timings, hardware).
 """
@@ -39,6 +44,10 @@ from vinejax.types import pytree_dataclass
 
 CHECKPOINT = "checkpoint.safetensors"
 METRICS = "metrics.json"
+
+
+class TrainingDiverged(RuntimeError):
+    """Every step since the last metrics row had a non-finite gradient (all skipped)."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -384,12 +393,13 @@ def _read_metrics(path: Path) -> dict | None:
         raise checkpoint.CheckpointError(f"{path}: unreadable metrics file ({e})") from None
 
 
-def _line(step, total, m, rate, tokens) -> str:
+def _line(step, total, m, rate, tokens, skipped) -> str:
     bar = "#" * int(20 * step / total)
     speed = "compiling" if rate is None else f"{rate:.1f} rows/s {tokens:.0f} tokens/s"
     return (
         f"[{bar:20}] step {step}/{total}  loss {m['loss']:.4f} (lm {m['lm']:.4f} value "
         f"{m['value']:.4f} failure {m['failure']:.4f})  {speed}"
+        + (f"  {skipped} steps skipped (non-finite gradients)" if skipped else "")
     )
 
 
@@ -454,6 +464,9 @@ def train(
         step_lengths, part_weights = (cfg.model.max_len,), [jnp.ones(cfg.batch_size)]
     end = cfg.steps if stop_at is None else min(stop_at, cfg.steps)
     clock = {"run": time.perf_counter(), "window": None, "window_step": start, "paused": 0.0}
+    # the last metrics row's step and skipped steps so far; the step the checkpoint holds
+    logged = {"step": start, "skipped": start - int(state.opt.count)}
+    saved = {"step": start if resume else None}
 
     def write(state):
         # metrics first: rows past the checkpoint's step are dropped on resume and made
@@ -463,6 +476,7 @@ def train(
         clock["run"] = t
         io.atomic_write_json(metrics_path, metrics)
         save(ck_path, state, cfg, stats, data.digest)
+        saved["step"] = int(state.step)
         clock["paused"] += time.perf_counter() - t
 
     step = start
@@ -481,6 +495,16 @@ def train(
             # a step stopped at the end of a run (stop_at) logs nothing the whole run would not
             if step % cfg.log_every == 0 or step == cfg.steps:
                 m = {k: float(v) for k, v in m.items()}
+                skipped = step - int(taken.opt.count)  # the optimizer counts the steps it took
+                if skipped - logged["skipped"] == step - logged["step"]:
+                    kept = f"{ck_path} keeps step {saved['step']}"
+                    if saved["step"] is None:
+                        kept = "nothing was saved"
+                    raise TrainingDiverged(
+                        f"steps {logged['step'] + 1}-{step} all had non-finite gradients "
+                        f"(loss {m['loss']}, gradient norm {m['grad_norm']}); stopped, {kept}"
+                    )
+                logged.update(step=step, skipped=skipped)
                 now = time.perf_counter()
                 # rows/s over the steps since the last line, validation and saving excluded
                 busy = now - clock["window"] - clock["paused"]
@@ -490,10 +514,16 @@ def train(
                 tokens = None if rate is None else rate * m["tokens"] / cfg.batch_size
                 clock.update(window=now, window_step=step, paused=0.0)
                 metrics["train"].append(
-                    {"step": step, **m, "rows_per_s": rate, "tokens_per_s": tokens}
+                    {
+                        "step": step,
+                        **m,
+                        "skipped_steps": skipped,
+                        "rows_per_s": rate,
+                        "tokens_per_s": tokens,
+                    }
                 )
                 if progress is not None:
-                    progress.write(_line(step, cfg.steps, m, rate, tokens) + "\n")
+                    progress.write(_line(step, cfg.steps, m, rate, tokens, skipped) + "\n")
                     progress.flush()
             if step % cfg.eval_every == 0 or step == cfg.steps:
                 t = time.perf_counter()
