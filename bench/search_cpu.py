@@ -40,6 +40,7 @@ sys.path.insert(0, str(REPO))
 
 from eval import planning  # noqa: E402
 from eval import system2 as E  # noqa: E402
+from eval.truth import read_table  # noqa: E402
 from vinejax.data import datasets  # noqa: E402
 from vinejax.envs import registry  # noqa: E402
 from vinejax.scene import text  # noqa: E402
@@ -101,9 +102,13 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
 
     task = registry.get(args.task)
-    cfg, params, stats, metrics = E.load_run(args.run)
     ds = datasets.load(args.data)
-    truth = json.loads(Path(args.truth).read_text())["configs"]
+    if ds.task.name != task.name:
+        ap.error(f"--data {args.data} holds {ds.task.name} episodes, not {task.name}")
+    # the run must have trained on this dataset (else its held-out episodes are not held
+    # out), and the truth table must be of this family, engine and simulation code
+    cfg, params, stats, metrics = E.load_run(args.run, ds)
+    truth = read_table(args.truth, task.name, ds.manifest["info"]["engine"])
     episodes = problems(ds, E.training.split_episodes(ds, cfg)[1], args.per_config)
     depth = int(ds.episodes.plan_len.max()) + 1  # the plan and its <done>
     search_cfg = variants.search_config(
