@@ -33,14 +33,16 @@ from vinejax.system2 import training as T
 MODELS = {"tiny": M.TINY, "small": M.SMALL}
 
 
-def _leaves(run: Path, cfg: T.TrainConfig) -> list[np.ndarray]:
+def _leaves(run: Path, cfg: T.TrainConfig) -> dict[str, np.ndarray]:
     state, _ = T.load(run / T.CHECKPOINT, cfg)
-    return [np.asarray(x) for x in jax.tree.leaves(state)]
+    flat, _ = jax.tree_util.tree_flatten_with_path(state)
+    return {jax.tree_util.keystr(path): np.asarray(x) for path, x in flat}
 
 
-def _compare(a, b) -> tuple[int, float]:
-    differ = sum(not np.array_equal(x, y) for x, y in zip(a, b))
-    gap = max(float(np.max(np.abs(x.astype(np.float64) - y))) for x, y in zip(a, b) if x.size)
+def _compare(a: dict, b: dict) -> tuple[list[str], float]:
+    """The leaves that differ (by path) and the largest absolute difference."""
+    differ = [k for k in a if not np.array_equal(a[k], b[k])]
+    gap = max(float(np.max(np.abs(a[k].astype(np.float64) - b[k]))) for k in a if a[k].size)
     return differ, gap
 
 
@@ -75,9 +77,11 @@ def row(ds, model: str, steps: int, stop_at: int, batch: int) -> dict:
         "stop_at": stop_at,
         "batch": batch,
         "leaves": len(first),
-        "differ_run_twice": twice,
+        "differ_run_twice": len(twice),
+        "differ_run_twice_leaves": twice,
         "max_abs_run_twice": twice_gap,
-        "differ_resumed": again,
+        "differ_resumed": len(again),
+        "differ_resumed_leaves": again,
         "max_abs_resumed": again_gap,
         "first_run_s": seconds["first"],
         "second_run_s": seconds["second"],
