@@ -1203,13 +1203,23 @@ def test_steps_with_non_finite_gradients_are_skipped_and_counted(tmp_path):
     assert all(np.all(np.isfinite(x)) for x in jax.tree.leaves(state))
 
 
-def test_a_run_whose_every_step_is_non_finite_stops_and_saves_nothing(tmp_path):
+def test_a_run_whose_every_step_is_non_finite_stops_keeping_its_last_checkpoint(
+    monkeypatch, tmp_path
+):
+    # zero s0 std: every loss is NaN. The run stops once its rows have seen DIVERGED_AFTER
+    # skipped steps in a row; the checkpoint of step 2 (save_every) is finite and kept
+    monkeypatch.setattr(T, "DIVERGED_AFTER", 4)
     data = dataclasses.replace(_data(), stats={**_data().stats, "std": jnp.zeros(DRAWER.obs_dim)})
-    with pytest.raises(
-        T.TrainingDiverged, match="steps 1-2 all had non-finite gradients.*nothing was saved"
-    ):
+    match = f"steps 1-4 all had non-finite gradients.*{tmp_path / T.CHECKPOINT} keeps step 2"
+    with pytest.raises(T.TrainingDiverged, match=match):
         T.train(TRAIN, data, tmp_path, progress=None)
-    assert not (tmp_path / T.CHECKPOINT).exists()
+    rows = json.loads((tmp_path / T.METRICS).read_text())["train"]
+    assert [(r["step"], r["skipped_steps"]) for r in rows] == [(2, 2)]
+    state, _ = T.load(tmp_path / T.CHECKPOINT, TRAIN)
+    init = T.init_train_state(jax.random.fold_in(jax.random.key(TRAIN.seed), 0), TRAIN)
+    assert int(state.step) == 2 and int(state.opt.count) == 0
+    for x, y in zip(jax.tree.leaves(state.params), jax.tree.leaves(init.params)):
+        np.testing.assert_array_equal(x, y)
 
 
 def test_an_interrupt_during_validation_loses_no_metrics_row(uninterrupted, monkeypatch, tmp_path):

@@ -15,8 +15,9 @@ every `save_every` steps, at the end, and on Ctrl-C.
 
 A step whose gradient is not finite is skipped by the optimizer (`optim.adamw_update`),
 so the weights stay finite and a checkpoint never saves a NaN; each metrics row counts
-the skipped steps so far (`skipped_steps`), and a run whose steps were all skipped since
-the last row stops with `TrainingDiverged`, the last checkpoint kept.
+the skipped steps so far (`skipped_steps`). A run whose last `DIVERGED_AFTER` or more
+steps were all skipped (as the metrics rows see it: every step since some row) stops with
+`TrainingDiverged`, the last checkpoint kept.
 
 Files in the run directory: `checkpoint.safetensors` (the latest state, the TrainConfig,
 s0 statistics), `metrics.json` (training and validation curves, timings, hardware).
@@ -46,8 +47,13 @@ CHECKPOINT = "checkpoint.safetensors"
 METRICS = "metrics.json"
 
 
+# skipped steps in a row after which a run stops: one bad batch is skipped, a run whose
+# weights no longer give a finite loss is not trained on for nothing
+DIVERGED_AFTER = 10
+
+
 class TrainingDiverged(RuntimeError):
-    """Every step since the last metrics row had a non-finite gradient (all skipped)."""
+    """The last DIVERGED_AFTER or more steps all had non-finite gradients (all skipped)."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -464,8 +470,9 @@ def train(
         step_lengths, part_weights = (cfg.model.max_len,), [jnp.ones(cfg.batch_size)]
     end = cfg.steps if stop_at is None else min(stop_at, cfg.steps)
     clock = {"run": time.perf_counter(), "window": None, "window_step": start, "paused": 0.0}
-    # the last metrics row's step and skipped steps so far; the step the checkpoint holds
-    logged = {"step": start, "skipped": start - int(state.opt.count)}
+    # the last metrics row's step and skipped steps so far, and since which step every
+    # step was skipped (as far as the rows tell); the step the checkpoint holds
+    logged = {"step": start, "skipped": start - int(state.opt.count), "streak_from": start}
     saved = {"step": start if resume else None}
 
     def write(state):
@@ -496,12 +503,14 @@ def train(
             if step % cfg.log_every == 0 or step == cfg.steps:
                 m = {k: float(v) for k, v in m.items()}
                 skipped = step - int(taken.opt.count)  # the optimizer counts the steps it took
-                if skipped - logged["skipped"] == step - logged["step"]:
+                if skipped - logged["skipped"] < step - logged["step"]:
+                    logged["streak_from"] = step  # a step since the last row was taken
+                if step - logged["streak_from"] >= DIVERGED_AFTER:
                     kept = f"{ck_path} keeps step {saved['step']}"
                     if saved["step"] is None:
                         kept = "nothing was saved"
                     raise TrainingDiverged(
-                        f"steps {logged['step'] + 1}-{step} all had non-finite gradients "
+                        f"steps {logged['streak_from'] + 1}-{step} all had non-finite gradients "
                         f"(loss {m['loss']}, gradient norm {m['grad_norm']}); stopped, {kept}"
                     )
                 logged.update(step=step, skipped=skipped)
