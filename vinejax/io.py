@@ -14,6 +14,14 @@ from pathlib import Path
 
 import numpy as np
 
+_TEMP_SUFFIX = ".tmp"
+
+
+def is_temporary(name: str) -> bool:
+    """Whether a file name is one of `atomic_write_bytes`'s temporary files (a write that
+    was interrupted leaves one)."""
+    return name.startswith(".") and name.endswith(_TEMP_SUFFIX)
+
 
 def atomic_write_bytes(path: str | os.PathLike, chunks) -> None:
     """Writes `chunks` (bytes or an iterable of bytes) to path via temp file + fsync + rename.
@@ -26,7 +34,7 @@ def atomic_write_bytes(path: str | os.PathLike, chunks) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
     if isinstance(chunks, (bytes, bytearray, memoryview)):
         chunks = [chunks]
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=_TEMP_SUFFIX, dir=path.parent)
     try:
         with os.fdopen(fd, "wb") as f:
             for chunk in chunks:

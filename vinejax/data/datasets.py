@@ -616,7 +616,7 @@ def _foreign_entries(root: Path) -> list[str]:
     ours = lambda name: (
         name == MANIFEST
         or (name.endswith(".npz") and _shard_index(name) is not None)
-        or (name.startswith(".") and name.endswith(".tmp"))
+        or io.is_temporary(name)
     )
     return sorted(p.name + ("/" if p.is_dir() else "") for p in root.iterdir() if not ours(p.name))
 
