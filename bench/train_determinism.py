@@ -3,10 +3,13 @@ interrupted and resumed, of one config on one dataset, compared leaf by leaf.
 
 On a CPU all three are bit-identical (and `test_system2` holds resumption to that). On a
 GPU, operations whose floating-point sums run in no fixed order (atomic scatter-adds)
-make even two uninterrupted runs differ; XLA's `--xla_gpu_deterministic_ops=true` (pass
-it in XLA_FLAGS) is its remedy. Each row: the leaves of the training state, how many
-differ between the two uninterrupted runs and between the first and the resumed one, the
-largest absolute difference, and each run's seconds (the first holds the compiles).
+make even two uninterrupted runs differ: the embedding's gradient did (64 of 74 leaves at
+a0ea39e), and `nn.apply_embed` now takes it as a one-hot matmul. XLA's
+`--xla_gpu_deterministic_ops=true` (in XLA_FLAGS) is the general remedy, but it made the
+loss itself wrong there: run with it only to compare. Each row: the leaves of the
+training state, which differ between the two uninterrupted runs and between the first
+and the resumed one, the largest absolute difference, and each run's seconds (the first
+holds the compiles).
 
     python bench/train_determinism.py --data runs/demo/drawer --out bench/results/train_determinism.json
     XLA_FLAGS=--xla_gpu_deterministic_ops=true python bench/train_determinism.py --data ... --out ...
